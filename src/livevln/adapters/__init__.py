@@ -1,0 +1,1 @@
+"""Adapters: navigators, robots and time models that implement the ports."""

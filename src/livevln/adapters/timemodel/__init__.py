@@ -1,0 +1,21 @@
+"""Time models for simulation: profiles of latency and unit durations, shipped as TOML."""
+
+from livevln.adapters.timemodel.profile import (
+    Distribution,
+    Profile,
+    ProfileError,
+    ProfileTiming,
+    builtin_profiles,
+    load_profile,
+    parse_profile,
+)
+
+__all__ = [
+    "Distribution",
+    "Profile",
+    "ProfileError",
+    "ProfileTiming",
+    "builtin_profiles",
+    "load_profile",
+    "parse_profile",
+]

@@ -1,0 +1,326 @@
+"""Time-model profiles: TOML files that say how long sensing, inference and each unit take."""
+
+from __future__ import annotations
+
+import math
+import random
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from livevln.core.config import DurationPrior
+from livevln.core.errors import ConfigError
+from livevln.core.units import ActionUnit, Kind
+from livevln.core.variants import PRESETS
+
+DISTRIBUTIONS = ("constant", "normal", "lognormal", "pareto")
+PROFILE_VERSION = 1
+
+
+class ProfileError(ConfigError):
+    """A profile file is missing, unreadable or has an invalid field (named in the message)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Distribution:
+    """A positive random duration given by its median and a spread.
+
+    spread means: normal, the standard deviation in seconds (truncated at 0); lognormal,
+    sigma of log(x); pareto, the tail index (smaller is heavier; the median stays median_s);
+    constant, nothing.
+    """
+
+    kind: str
+    median_s: float
+    spread: float = 0.0
+
+    def sample(self, rng: random.Random) -> float:
+        if self.median_s == 0.0 or self.kind == "constant":
+            return self.median_s
+        if self.kind == "normal":
+            return max(0.0, rng.gauss(self.median_s, self.spread))
+        if self.kind == "lognormal":
+            return self.median_s * math.exp(rng.gauss(0.0, self.spread))
+        # pareto: x_min * U^(-1/a) has median x_min * 2^(1/a)
+        x_min = self.median_s / math.pow(2.0, 1.0 / self.spread)
+        return x_min * rng.paretovariate(self.spread)
+
+    def mean(self) -> float:
+        if self.kind == "lognormal":
+            return self.median_s * math.exp(self.spread**2 / 2)
+        if self.kind == "pareto":
+            if self.spread <= 1:
+                return math.inf
+            x_min = self.median_s / math.pow(2.0, 1.0 / self.spread)
+            return self.spread * x_min / (self.spread - 1)
+        return self.median_s
+
+
+@dataclass(frozen=True, slots=True)
+class UnitTiming:
+    """Execution time of one unit of a kind: overhead + steps * per_step."""
+
+    per_step_s: float
+    overhead_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Profile:
+    """A named, versioned time model (DESIGN.md section 5). See docs/profiles.md."""
+
+    name: str
+    navigator: str
+    description: str
+    sense: Distribution
+    network: Distribution
+    inference: Distribution
+    per_frame_s: float
+    per_unit_s: float
+    max_frames: int
+    spike_probability: float
+    spike_extra_s: float
+    drift_per_minute_s: float
+    forward: UnitTiming
+    turn: UnitTiming
+    relative_noise: float
+    source: str = "<memory>"
+
+    def duration_prior(self) -> DurationPrior:
+        """The nominal durations a runtime starts from (it refines them online)."""
+        return DurationPrior(
+            forward_per_step_s=self.forward.per_step_s,
+            turn_per_step_s=self.turn.per_step_s,
+            forward_overhead_s=self.forward.overhead_s,
+            turn_overhead_s=self.turn.overhead_s,
+        )
+
+    def for_episode(self, seed: int, episode: int) -> ProfileTiming:
+        return ProfileTiming(self, seed, episode)
+
+    def to_dict(self) -> dict[str, Any]:
+        def dist(d: Distribution) -> dict[str, Any]:
+            return {"distribution": d.kind, "median_s": d.median_s, "spread": d.spread}
+
+        return {
+            "name": self.name,
+            "version": PROFILE_VERSION,
+            "navigator": self.navigator,
+            "description": self.description,
+            "source": self.source,
+            "sense": dist(self.sense),
+            "network": dist(self.network),
+            "inference": {
+                **dist(self.inference),
+                "per_frame_s": self.per_frame_s,
+                "per_unit_s": self.per_unit_s,
+                "max_frames": self.max_frames,
+            },
+            "spikes": {"probability": self.spike_probability, "extra_s": self.spike_extra_s},
+            "drift": {"per_minute_s": self.drift_per_minute_s},
+            "units": {
+                "relative_noise": self.relative_noise,
+                "forward": {"per_step_s": self.forward.per_step_s,
+                            "overhead_s": self.forward.overhead_s},
+                "turn": {"per_step_s": self.turn.per_step_s, "overhead_s": self.turn.overhead_s},
+            },
+        }
+
+
+class ProfileTiming:
+    """The TimingModel of one episode: independent seeded streams for each kind of draw, so
+    that two runtimes on the same episode see the same latencies for their n-th request."""
+
+    def __init__(self, profile: Profile, seed: int, episode: int) -> None:
+        self.profile = profile
+        base = f"{profile.name}:{seed}:{episode}"
+        self._sense = random.Random(f"{base}:sense")
+        self._latency = random.Random(f"{base}:latency")
+        self._spike = random.Random(f"{base}:spike")
+        self._units = random.Random(f"{base}:units")
+
+    def sense_s(self) -> float:
+        return self.profile.sense.sample(self._sense)
+
+    def inference_s(self, *, frames: int, units: int, t: float) -> float:
+        p = self.profile
+        frames = max(1, min(frames, p.max_frames))
+        latency = p.network.sample(self._latency) + p.inference.sample(self._latency)
+        latency += p.per_frame_s * frames + p.per_unit_s * units
+        latency += p.drift_per_minute_s * (t / 60.0)
+        if p.spike_probability > 0 and self._spike.random() < p.spike_probability:
+            latency += p.spike_extra_s
+        return max(0.0, latency)
+
+    def unit_s(self, unit: ActionUnit) -> float:
+        if unit.is_stop:
+            return 0.0
+        timing = self.profile.forward if unit.kind is Kind.FORWARD else self.profile.turn
+        nominal = timing.overhead_s + timing.per_step_s * unit.steps
+        noise = self._units.gauss(0.0, self.profile.relative_noise)
+        return max(0.05 * nominal, nominal * (1.0 + noise))
+
+    def duration_prior(self) -> DurationPrior:
+        return self.profile.duration_prior()
+
+
+# ---- parsing ------------------------------------------------------------------------------
+
+
+class _Section:
+    """Reads one table of a profile, naming every field it complains about."""
+
+    def __init__(self, data: Any, path: str, source: str) -> None:
+        if not isinstance(data, dict):
+            raise ProfileError(f"{source}: [{path}] must be a table, got {type(data).__name__}")
+        self.data = dict(data)
+        self.path = path
+        self.source = source
+
+    def field(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def error(self, key: str, message: str) -> ProfileError:
+        return ProfileError(f"{self.source}: field '{self.field(key)}' {message}")
+
+    def number(self, key: str, default: float | None = None, *, low: float = 0.0,
+               high: float = math.inf) -> float:
+        if key not in self.data:
+            if default is None:
+                raise self.error(key, "is missing")
+            return default
+        value = self.data.pop(key)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.error(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value) or not low <= value <= high:
+            raise self.error(key, f"must be between {low} and {high}, got {value}")
+        return value
+
+    def text(self, key: str, default: str | None = None) -> str:
+        if key not in self.data:
+            if default is None:
+                raise self.error(key, "is missing")
+            return default
+        value = self.data.pop(key)
+        if not isinstance(value, str):
+            raise self.error(key, f"must be a string, got {value!r}")
+        return value
+
+    def section(self, key: str, required: bool = True) -> _Section:
+        if key not in self.data:
+            if required:
+                raise self.error(key, "is missing (a table)")
+            return _Section({}, self.field(key), self.source)
+        return _Section(self.data.pop(key), self.field(key), self.source)
+
+    def distribution(self, key: str, required: bool = True) -> tuple[Distribution, _Section]:
+        sec = self.section(key, required)
+        if not sec.data and not required:
+            return Distribution("constant", 0.0), sec
+        kind = sec.text("distribution", "lognormal")
+        if kind not in DISTRIBUTIONS:
+            raise sec.error(
+                "distribution", f"must be one of {', '.join(DISTRIBUTIONS)}, got {kind!r}"
+            )
+        median = sec.number("median_s", high=3600.0)
+        if kind == "constant":
+            spread = sec.number("spread", 0.0)
+        elif kind == "pareto":
+            spread = sec.number("spread", low=0.5, high=100.0)
+        else:
+            spread = sec.number("spread", low=0.0, high=10.0)
+        return Distribution(kind, median, spread), sec
+
+    def done(self) -> None:
+        if self.data:
+            names = ", ".join(repr(self.field(k)) for k in sorted(self.data))
+            raise ProfileError(f"{self.source}: unknown field(s) {names}")
+
+
+def parse_profile(data: dict[str, Any], source: str = "<memory>") -> Profile:
+    """Validate a profile mapping (as read from TOML) and build the Profile."""
+    top = _Section(data, "", source)
+    top.number("version", float(PROFILE_VERSION), low=1, high=PROFILE_VERSION)
+    name = top.text("name")
+    navigator = top.text("navigator")
+    if navigator not in PRESETS:
+        raise top.error("navigator", f"must be one of {', '.join(PRESETS)}, got {navigator!r}")
+    description = top.text("description", "")
+    sense, sense_sec = top.distribution("sense")
+    sense_sec.done()
+    network, net_sec = top.distribution("network", required=False)
+    net_sec.done()
+    inference, inf_sec = top.distribution("inference")
+    per_frame = inf_sec.number("per_frame_s", 0.0, high=60.0)
+    per_unit = inf_sec.number("per_unit_s", 0.0, high=60.0)
+    max_frames = int(inf_sec.number("max_frames", 9.0, low=1, high=1000))
+    inf_sec.done()
+    spikes = top.section("spikes", required=False)
+    spike_p = spikes.number("probability", 0.0, high=1.0)
+    spike_extra = spikes.number("extra_s", 0.0, high=3600.0)
+    spikes.done()
+    drift = top.section("drift", required=False)
+    drift_pm = drift.number("per_minute_s", 0.0, low=-60.0, high=60.0)
+    drift.done()
+    units = top.section("units")
+    noise = units.number("relative_noise", 0.0, high=1.0)
+    timings: dict[str, UnitTiming] = {}
+    for kind in ("forward", "turn"):
+        sec = units.section(kind)
+        timings[kind] = UnitTiming(
+            per_step_s=sec.number("per_step_s", low=0.001, high=600.0),
+            overhead_s=sec.number("overhead_s", 0.0, high=600.0),
+        )
+        sec.done()
+    units.done()
+    top.done()
+    return Profile(
+        name=name,
+        navigator=navigator,
+        description=description,
+        sense=sense,
+        network=network,
+        inference=inference,
+        per_frame_s=per_frame,
+        per_unit_s=per_unit,
+        max_frames=max_frames,
+        spike_probability=spike_p,
+        spike_extra_s=spike_extra,
+        drift_per_minute_s=drift_pm,
+        forward=timings["forward"],
+        turn=timings["turn"],
+        relative_noise=noise,
+        source=source,
+    )
+
+
+def builtin_profiles() -> list[str]:
+    folder = resources.files("livevln.adapters.timemodel") / "profiles"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """Load a shipped profile by name (``navida-g1``) or a user's file by path."""
+    text_name = str(name_or_path)
+    path = Path(text_name)
+    if path.suffix == ".toml" or path.exists() or "/" in text_name:
+        if not path.is_file():
+            raise ProfileError(f"profile file {text_name!r} does not exist")
+        source, raw = str(path), path.read_bytes()
+    else:
+        if text_name not in builtin_profiles():
+            raise ProfileError(
+                f"unknown profile {text_name!r}; shipped: {', '.join(builtin_profiles())}, "
+                "or pass a path to a .toml file"
+            )
+        res = resources.files("livevln.adapters.timemodel") / "profiles" / f"{text_name}.toml"
+        source, raw = f"{text_name}.toml", res.read_bytes()
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{source}: not UTF-8 text ({exc.reason})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{source}: not valid TOML: {exc}") from None
+    return parse_profile(data, source)

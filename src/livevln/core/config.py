@@ -1,0 +1,153 @@
+"""Runtime configuration: every runtime variant is one RuntimeConfig of the same core."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+from livevln.core.errors import ConfigError
+
+
+class SenseTrigger(enum.Enum):
+    """When the inference side captures the next observation."""
+
+    EMPTY = "empty"  # blocking: only once the released queue is used up
+    HANDOFF = "handoff"  # LiveVLN: at every handoff, while the new guard runs
+    JIT = "jit"  # ours: at handoff + max(0, T_guard - psi), the freshest frame that still fits
+    QUEUE = "queue"  # LeRobot async: when remaining / H <= threshold and nothing is in flight
+    EVERY = "every"  # RTC: every s executed units
+
+
+class ApplyMode(enum.Enum):
+    """When a reply takes effect."""
+
+    HOLD = "hold"  # held until the released guard is exhausted, then handed off at the boundary
+    REPLACE = "replace"  # replaces the queue behind the frozen/running units as soon as it arrives
+
+
+class GuardRule(enum.Enum):
+    """How much of a reply is released to the controller at handoff."""
+
+    BUDGET = "budget"  # shortest prefix whose predicted execution covers psi (the paper)
+    COUNT = "count"  # a fixed number of units (blocking's N, livevln-fixed's k)
+    ALL = "all"  # the whole continuation
+
+
+class PrefixMode(enum.Enum):
+    """What the request tells the navigator about units that will still run."""
+
+    FORCE = "force"  # pending = committed units not finished at sensing (LiveVLN)
+    NONE = "none"  # pending = []: the reply starts at the observed pose and is aligned by skipping
+    FROZEN = "frozen"  # pending = the units that cover the max recent latency (RTC's frozen d)
+
+
+class Estimator(enum.Enum):
+    """How the sense-and-inference budget psi is estimated from measured latencies."""
+
+    EMA = "ema"  # the paper: l <- (1 - alpha) l + alpha l_SI; psi = l + delta
+    SRTT = "srtt"  # RFC 6298: psi = SRTT + k RTTVAR + delta
+    QUANTILE = "quantile"  # a recent quantile of l_SI + delta
+    MAX = "max"  # max over a window (RTC's rule) + delta
+
+
+@dataclass(frozen=True, slots=True)
+class BudgetConfig:
+    """The guard budget psi: an estimate of the next hidden sense-and-inference pass."""
+
+    estimator: Estimator = Estimator.EMA
+    alpha: float = 0.3  # EMA gain, in (0, 1]
+    delta_s: float = 0.2  # safety margin added to every estimate
+    srtt_gain: float = 0.125  # RFC 6298 alpha
+    rttvar_gain: float = 0.25  # RFC 6298 beta
+    spread_k: float = 2.0  # psi = SRTT + spread_k * RTTVAR + delta
+    quantile: float = 0.9
+    window: int = 100  # rounds kept for QUANTILE and MAX
+    initial_latency_s: float = 1.0  # used only before the first measurement
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha <= 1.0:
+            raise ConfigError(f"budget.alpha must be in (0, 1], got {self.alpha}")
+        if self.delta_s < 0:
+            raise ConfigError(f"budget.delta_s must be >= 0, got {self.delta_s}")
+        for name in ("srtt_gain", "rttvar_gain"):
+            value = getattr(self, name)
+            if not 0.0 < value <= 1.0:
+                raise ConfigError(f"budget.{name} must be in (0, 1], got {value}")
+        if self.spread_k < 0:
+            raise ConfigError(f"budget.spread_k must be >= 0, got {self.spread_k}")
+        if not 0.0 < self.quantile <= 1.0:
+            raise ConfigError(f"budget.quantile must be in (0, 1], got {self.quantile}")
+        if self.window < 1:
+            raise ConfigError(f"budget.window must be >= 1, got {self.window}")
+        if self.initial_latency_s < 0:
+            raise ConfigError(
+                f"budget.initial_latency_s must be >= 0, got {self.initial_latency_s}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class DurationPrior:
+    """Configured unit durations tau(a) = overhead + steps * per_step, refined online."""
+
+    forward_per_step_s: float = 1.0
+    turn_per_step_s: float = 1.0
+    forward_overhead_s: float = 0.0
+    turn_overhead_s: float = 0.0
+    alpha: float = 0.2  # gain of the online refinement from measured durations
+
+    def __post_init__(self) -> None:
+        for name in (
+            "forward_per_step_s", "turn_per_step_s", "forward_overhead_s", "turn_overhead_s"
+        ):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"durations.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ConfigError(f"durations.alpha must be in [0, 1], got {self.alpha}")
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeConfig:
+    """One runtime variant. Build the named ones with ``livevln.core.variants.make_config``."""
+
+    name: str
+    horizon: int  # H: units the navigator returns per call
+    sense: SenseTrigger = SenseTrigger.HANDOFF
+    apply: ApplyMode = ApplyMode.HOLD
+    guard: GuardRule = GuardRule.BUDGET
+    guard_units: int = 1  # for GuardRule.COUNT
+    keep_tail: bool = True  # hold the unreleased rest of a reply as the revisable tail
+    prefix: PrefixMode = PrefixMode.FORCE
+    max_backups: int = 1  # consecutive backup units after a miss, then HALT
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
+    durations: DurationPrior = field(default_factory=DurationPrior)
+    queue_threshold: float = 0.5  # QUEUE trigger: send when remaining / H <= this
+    resend_every: int = 2  # EVERY trigger: s executed units between sends
+    step_limit: int = 500  # primitive steps per episode
+    time_limit_s: float | None = 600.0  # wall (or virtual) seconds per episode
+    max_failed_rounds: int = 3  # consecutive failed rounds before the episode ends in error
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ConfigError("runtime.name must not be empty")
+        if self.horizon < 1:
+            raise ConfigError(f"runtime.horizon must be >= 1, got {self.horizon}")
+        if self.guard_units < 1:
+            raise ConfigError(f"runtime.guard_units must be >= 1, got {self.guard_units}")
+        if self.max_backups < 0:
+            raise ConfigError(f"runtime.max_backups must be >= 0, got {self.max_backups}")
+        if not 0.0 <= self.queue_threshold <= 1.0:
+            raise ConfigError(
+                f"runtime.queue_threshold must be in [0, 1], got {self.queue_threshold}"
+            )
+        if self.resend_every < 1:
+            raise ConfigError(f"runtime.resend_every must be >= 1, got {self.resend_every}")
+        if self.step_limit < 1:
+            raise ConfigError(f"runtime.step_limit must be >= 1, got {self.step_limit}")
+        if self.time_limit_s is not None and self.time_limit_s <= 0:
+            raise ConfigError(f"runtime.time_limit_s must be > 0, got {self.time_limit_s}")
+        if self.max_failed_rounds < 1:
+            raise ConfigError(
+                f"runtime.max_failed_rounds must be >= 1, got {self.max_failed_rounds}"
+            )
+        if self.apply is ApplyMode.REPLACE and self.keep_tail:
+            raise ConfigError("runtime.keep_tail needs apply=hold: a replacing queue has no tail")

@@ -1,0 +1,17 @@
+"""All exceptions of livevln, in one place (misuse by the caller versus bad input from a peer)."""
+
+
+class LiveVLNError(Exception):
+    """Base class of every error raised by livevln."""
+
+
+class LocalProtocolError(LiveVLNError):
+    """The caller fed the runtime core an event that is not legal in its current phase."""
+
+
+class RemoteProtocolError(LiveVLNError):
+    """A peer (navigator, server, robot) sent something that breaks its contract."""
+
+
+class ConfigError(LiveVLNError):
+    """A configuration or profile is invalid; the message names the offending field."""

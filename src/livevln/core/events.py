@@ -1,0 +1,120 @@
+"""Events fed into the runtime core and commands it returns (frozen, validated dataclasses)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from livevln.core.units import ActionUnit
+
+
+class Outcome(enum.Enum):
+    """How an episode ended: by the task (stopped) or by a limit or an error (truncated)."""
+
+    STOPPED = "stopped"
+    STEP_LIMIT = "step_limit"
+    TIME_LIMIT = "time_limit"
+    ERROR = "error"
+
+
+class Role(enum.Enum):
+    """Why a unit was issued: from a released guard, or as a backup after a miss."""
+
+    GUARD = "guard"
+    BACKUP = "backup"
+
+
+# ---- events in --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Start:
+    """The episode begins now."""
+
+
+@dataclass(frozen=True, slots=True)
+class RequestSent:
+    """The observation of ``round`` has been captured and sent to the navigator."""
+
+    round: int
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyReceived:
+    """The navigator answered ``round`` with the units that follow the request's pending prefix."""
+
+    round: int
+    units: tuple[ActionUnit, ...]
+
+    def __post_init__(self) -> None:
+        if not all(isinstance(u, ActionUnit) for u in self.units):
+            raise TypeError("ReplyReceived.units must be ActionUnit instances")
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyFailed:
+    """``round`` will get no usable reply (unreadable answer, server error, deadline passed)."""
+
+    round: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class UnitDone:
+    """The unit issued with sequence number ``seq`` has finished executing."""
+
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class Abort:
+    """The driver gives up on the episode (robot fault, operator interrupt, lost server)."""
+
+    reason: str
+
+
+Event = Start | RequestSent | ReplyReceived | ReplyFailed | UnitDone | Abort
+
+
+# ---- commands out -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Sense:
+    """Capture an observation now and request a continuation after ``pending``.
+
+    ``progress`` is the completed fraction (0..1) of ``pending[0]`` at this moment; a navigator
+    that cannot use it ignores it.
+    """
+
+    round: int
+    pending: tuple[ActionUnit, ...]
+    progress: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Execute:
+    """Start executing ``unit`` now; report ``UnitDone(seq)`` when it has finished."""
+
+    seq: int
+    unit: ActionUnit
+    source_round: int
+    role: Role
+
+
+@dataclass(frozen=True, slots=True)
+class Halt:
+    """Command zero motion: nothing is left to execute."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class End:
+    """The episode is over; the robot must be halted and any reply still in flight ignored."""
+
+    outcome: Outcome
+    reason: str = ""
+
+
+Command = Sense | Execute | Halt | End

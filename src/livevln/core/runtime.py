@@ -1,0 +1,560 @@
+"""The runtime core: a pure state machine over [executed | guard | tail] (events in, commands out).
+
+It never reads a clock and never does I/O. A driver feeds events with ``handle(event, now)``,
+collects commands with ``poll(now)`` and calls ``poll`` again at ``next_deadline()``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from livevln.core.budget import DurationEstimate, LatencyBudget, shortest_covering_prefix
+from livevln.core.config import (
+    ApplyMode,
+    BudgetConfig,
+    Estimator,
+    GuardRule,
+    PrefixMode,
+    RuntimeConfig,
+    SenseTrigger,
+)
+from livevln.core.errors import LocalProtocolError
+from livevln.core.events import (
+    Abort,
+    Command,
+    End,
+    Event,
+    Execute,
+    Halt,
+    Outcome,
+    ReplyFailed,
+    ReplyReceived,
+    RequestSent,
+    Role,
+    Sense,
+    Start,
+    UnitDone,
+)
+from livevln.core.records import EpisodeRecord, RoundRecord, UnitRecord
+from livevln.core.units import ActionUnit, drop_steps, expand, total_steps, truncate_at_stop
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"  # not started
+    BOOTSTRAP = "bootstrap"  # started, no unit issued yet (waiting for the first reply)
+    RUNNING = "running"  # a released unit is executing
+    BACKUP = "backup"  # a backup unit is executing after a miss
+    WAITING = "waiting"  # nothing executing: halted until a reply arrives
+    DONE = "done"
+
+
+class Tick:
+    """Pseudo-event for the transitions ``poll(now)`` makes when a deadline passes."""
+
+
+_ANY_RUN = frozenset({Phase.RUNNING, Phase.BACKUP, Phase.WAITING, Phase.DONE})
+
+# phase -> event type -> phases the core may be in after handling it. A missing entry is
+# a LocalProtocolError; nothing but ``Runtime._check`` decides what is legal.
+TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
+    Phase.IDLE: {
+        Start: frozenset({Phase.BOOTSTRAP}),
+        Abort: frozenset({Phase.DONE}),
+    },
+    Phase.BOOTSTRAP: {
+        RequestSent: frozenset({Phase.BOOTSTRAP}),
+        ReplyReceived: frozenset({Phase.BOOTSTRAP, Phase.RUNNING, Phase.DONE}),
+        ReplyFailed: frozenset({Phase.BOOTSTRAP, Phase.DONE}),
+        Abort: frozenset({Phase.DONE}),
+        Tick: frozenset({Phase.BOOTSTRAP, Phase.DONE}),
+    },
+    Phase.RUNNING: {
+        RequestSent: frozenset({Phase.RUNNING}),
+        ReplyReceived: frozenset({Phase.RUNNING, Phase.DONE}),
+        ReplyFailed: frozenset({Phase.RUNNING, Phase.DONE}),
+        UnitDone: _ANY_RUN,
+        Abort: frozenset({Phase.DONE}),
+        Tick: frozenset({Phase.RUNNING, Phase.DONE}),
+    },
+    Phase.BACKUP: {
+        RequestSent: frozenset({Phase.BACKUP}),
+        ReplyReceived: frozenset({Phase.BACKUP, Phase.DONE}),
+        ReplyFailed: frozenset({Phase.BACKUP, Phase.DONE}),
+        UnitDone: _ANY_RUN,
+        Abort: frozenset({Phase.DONE}),
+        Tick: frozenset({Phase.BACKUP, Phase.DONE}),
+    },
+    Phase.WAITING: {
+        RequestSent: frozenset({Phase.WAITING}),
+        ReplyReceived: frozenset({Phase.WAITING, Phase.RUNNING, Phase.DONE}),
+        ReplyFailed: frozenset({Phase.WAITING, Phase.DONE}),
+        Abort: frozenset({Phase.DONE}),
+        Tick: frozenset({Phase.WAITING, Phase.DONE}),
+    },
+    Phase.DONE: {
+        # Messages still in flight when the episode ended are ignored, never applied.
+        RequestSent: frozenset({Phase.DONE}),
+        ReplyReceived: frozenset({Phase.DONE}),
+        ReplyFailed: frozenset({Phase.DONE}),
+        UnitDone: frozenset({Phase.DONE}),
+        Abort: frozenset({Phase.DONE}),
+        Tick: frozenset({Phase.DONE}),
+    },
+}
+
+
+def default_backup_check(unit: ActionUnit) -> bool:
+    """A backup may move but never end the episode: STOP is not a valid backup."""
+    return not unit.is_stop
+
+
+@dataclass(slots=True)
+class _InFlight:
+    round: int
+    obs_steps: int  # primitive index at which the reply's first unit applies
+    kept_until_seq: int  # replacing runtimes keep queued units with seq below this
+    t_sense: float
+    sent: bool = False
+
+
+@dataclass(slots=True)
+class _Queued:
+    unit: ActionUnit
+    source_round: int
+    t_obs: float
+
+
+@dataclass(slots=True)
+class _Held:
+    round: int
+    units: tuple[ActionUnit, ...]
+    t_obs: float
+    obs_steps: int
+    kept_until_seq: int
+
+
+class Runtime:
+    """One episode of a runtime variant. See DESIGN.md section 3 for the semantics."""
+
+    def __init__(
+        self,
+        config: RuntimeConfig,
+        backup_check: Callable[[ActionUnit], bool] = default_backup_check,
+    ) -> None:
+        self.config = config
+        self.backup_check = backup_check
+        self.budget = LatencyBudget(config.budget)
+        # RTC freezes what covers the max recent latency, whatever the guard budget says.
+        self._freeze_budget = LatencyBudget(
+            BudgetConfig(estimator=Estimator.MAX, delta_s=0.0, window=config.budget.window)
+        )
+        self.durations = DurationEstimate(config.durations)
+        self.record = EpisodeRecord(runtime=config.name)
+        self._started = False
+        self._done = False
+        self._outbox: list[Command] = []
+        self._queue: deque[_Queued] = deque()
+        self._tail: list[_Queued] = []
+        self._current: UnitRecord | None = None
+        self._inflight: _InFlight | None = None
+        self._held: _Held | None = None
+        self._rounds: dict[int, RoundRecord] = {}
+        self._next_round = 0
+        self._next_seq = 0
+        self._started_steps = 0
+        self._prims: list[ActionUnit] = []  # every issued unit, as primitive steps
+        self._idle_since: float | None = None
+        self._backups_in_row = 0
+        self._failed_in_row = 0
+        self._issued_since_send = 0
+        self._sense_at: float | None = None
+        self._deadline_end: float | None = None
+
+    # ---- public API ----------------------------------------------------------------------
+
+    @property
+    def phase(self) -> Phase:
+        if self._done:
+            return Phase.DONE
+        if not self._started:
+            return Phase.IDLE
+        if self._current is not None:
+            return Phase.BACKUP if self._current.role is Role.BACKUP else Phase.RUNNING
+        return Phase.WAITING if self.record.units else Phase.BOOTSTRAP
+
+    @property
+    def queue(self) -> tuple[ActionUnit, ...]:
+        """Released units not yet started (the rest of the guard)."""
+        return tuple(q.unit for q in self._queue)
+
+    @property
+    def tail(self) -> tuple[ActionUnit, ...]:
+        """The revisable tail: held, never released unless as a backup."""
+        return tuple(q.unit for q in self._tail)
+
+    @property
+    def in_flight(self) -> int | None:
+        """The round whose reply is awaited, if any."""
+        return None if self._inflight is None else self._inflight.round
+
+    @property
+    def executing(self) -> int | None:
+        """The sequence number of the unit executing now, if any."""
+        return None if self._current is None else self._current.seq
+
+    @property
+    def executed(self) -> tuple[ActionUnit, ...]:
+        """Every unit issued so far, in order."""
+        return tuple(u.unit for u in self.record.units)
+
+    def handle(self, event: Event, now: float) -> None:
+        before = self.phase
+        allowed = TRANSITIONS[before].get(type(event))
+        if allowed is None:
+            raise LocalProtocolError(
+                f"{type(event).__name__} is not allowed in phase {before.value}"
+            )
+        if before is Phase.DONE:
+            if isinstance(event, ReplyReceived):
+                self.record.n_stale += 1
+            return
+        if isinstance(event, Start):
+            self._on_start(now)
+        elif isinstance(event, RequestSent):
+            self._on_sent(event, now)
+        elif isinstance(event, ReplyReceived):
+            self._on_reply(event, now)
+        elif isinstance(event, ReplyFailed):
+            self._on_failed(event, now)
+        elif isinstance(event, UnitDone):
+            self._on_unit_done(event, now)
+        elif isinstance(event, Abort):
+            self._end(Outcome.ERROR, event.reason, now)
+        self._check(before, type(event))
+
+    def poll(self, now: float) -> list[Command]:
+        if self._started and not self._done:
+            before = self.phase
+            if self._deadline_end is not None and now >= self._deadline_end:
+                self._end(Outcome.TIME_LIMIT, "wall-time limit reached", now)
+            elif self._sense_at is not None and now >= self._sense_at:
+                self._sense_at = None
+                if self._inflight is None and self._held is None:
+                    self._request(now)
+            self._check(before, Tick)
+        out, self._outbox = self._outbox, []
+        return out
+
+    def next_deadline(self) -> float | None:
+        if self._done or not self._started:
+            return None
+        times = [t for t in (self._sense_at, self._deadline_end) if t is not None]
+        return min(times) if times else None
+
+    # ---- event handlers ------------------------------------------------------------------
+
+    def _on_start(self, now: float) -> None:
+        self._started = True
+        self.record.t_start = now
+        self._idle_since = now
+        if self.config.time_limit_s is not None:
+            self._deadline_end = now + self.config.time_limit_s
+        self._request(now)
+
+    def _on_sent(self, event: RequestSent, now: float) -> None:
+        flight = self._inflight
+        if flight is None or flight.round != event.round or flight.sent:
+            raise LocalProtocolError(
+                f"RequestSent for round {event.round}, which is not awaiting sending"
+            )
+        flight.sent = True
+        self._rounds[event.round].t_send = now
+
+    def _on_reply(self, event: ReplyReceived, now: float) -> None:
+        flight = self._inflight
+        if flight is None or flight.round != event.round:
+            self.record.n_stale += 1
+            return
+        if not flight.sent:
+            raise LocalProtocolError(f"reply for round {event.round} before its RequestSent")
+        self._inflight = None
+        rec = self._rounds[event.round]
+        rec.t_recv = now
+        latency = now - flight.t_sense
+        self.budget.update(latency)
+        self._freeze_budget.update(latency)
+        units = truncate_at_stop(event.units)
+        rec.n_units = len(units)
+        if not units:
+            self._fail_round(rec, "empty continuation", now)
+            return
+        self._failed_in_row = 0
+        held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
+        if self.config.apply is ApplyMode.REPLACE:
+            self._replace_queue(held, now)
+        else:
+            self._held = held
+            if self._current is None:
+                self._boundary(now)
+
+    def _on_failed(self, event: ReplyFailed, now: float) -> None:
+        flight = self._inflight
+        if flight is None or flight.round != event.round:
+            return
+        self._inflight = None
+        self._fail_round(self._rounds[event.round], event.reason, now)
+
+    def _on_unit_done(self, event: UnitDone, now: float) -> None:
+        current = self._current
+        if current is None or current.seq != event.seq:
+            raise LocalProtocolError(f"UnitDone for seq {event.seq}, which is not executing")
+        current.t_done = now
+        self.durations.observe(current.unit, now - current.t_issue)
+        self._rounds[current.source_round].t_done = now
+        self._current = None
+        self._boundary(now)
+
+    # ---- the mechanism -------------------------------------------------------------------
+
+    def _boundary(self, now: float) -> None:
+        """Nothing is executing: issue the next unit, hand off, back up, or halt."""
+        if self._done:
+            return
+        if self._queue:
+            self._issue_from_queue(now)
+            return
+        if self._held is not None:
+            self._handoff(now)
+            return
+        # The released queue is exhausted and no reply is there: a miss.
+        self.record.n_miss += 1
+        backup = self._backup_candidate()
+        if backup is not None:
+            self._backups_in_row += 1
+            self._issue(backup, Role.BACKUP, now)
+            if self._done:
+                return
+        if self._inflight is None and self._needs_request_when_dry():
+            self._sense_at = None
+            self._request(now)
+        if self._current is None and self._idle_since is None:
+            self._idle_since = now
+            self.record.n_halt += 1
+            self._outbox.append(Halt("no unit available: waiting for a reply"))
+
+    def _needs_request_when_dry(self) -> bool:
+        # Every runtime asks for a plan when it has nothing left, but a held reply (HOLD) or a
+        # failure cap (checked in _fail_round) may already decide otherwise.
+        return self._held is None
+
+    def _backup_candidate(self) -> _Queued | None:
+        if not self._tail or self._backups_in_row >= self.config.max_backups:
+            return None
+        if self._inflight is None and self._sense_at is None:
+            # Nothing will ever replace the tail: no point in spending it as a backup.
+            return None
+        candidate = self._tail[0]
+        if not self.backup_check(candidate.unit):
+            return None
+        self._tail.pop(0)
+        return candidate
+
+    def _handoff(self, now: float) -> None:
+        held = self._held
+        assert held is not None
+        self._held = None
+        rec = self._rounds[held.round]
+        units = self._align(held, rec, kept=[])
+        if not units:
+            self._fail_round(rec, "reply fully covered by units already run", now)
+            return
+        cfg = self.config
+        psi = self.budget.psi()
+        rec.psi = psi
+        if cfg.guard is GuardRule.BUDGET:
+            k = shortest_covering_prefix(units, self.durations, psi)
+        elif cfg.guard is GuardRule.COUNT:
+            k = min(cfg.guard_units, len(units))
+        else:
+            k = len(units)
+        guard = units[:k]
+        if any(u.is_stop for u in guard):
+            k = next(i for i, u in enumerate(guard) if u.is_stop) + 1
+            guard = guard[:k]
+        tail = units[k:] if cfg.keep_tail else []
+        rec.guard, rec.tail = len(guard), len(tail)
+        self._queue = deque(_Queued(u, held.round, held.t_obs) for u in guard)
+        self._tail = [_Queued(u, held.round, held.t_obs) for u in tail]
+        self._backups_in_row = 0
+        t_guard = self.durations.total(guard)
+        self._issue_from_queue(now)
+        if self._done:
+            return
+        if cfg.sense is SenseTrigger.HANDOFF:
+            self._request(now)
+        elif cfg.sense is SenseTrigger.JIT:
+            self._sense_at = now + max(0.0, t_guard - psi)
+            if self._sense_at <= now:
+                self._sense_at = None
+                self._request(now)
+
+    def _replace_queue(self, held: _Held, now: float) -> None:
+        rec = self._rounds[held.round]
+        n_kept = max(0, held.kept_until_seq - self._next_seq)
+        kept = list(self._queue)[:n_kept]
+        units = self._align(held, rec, kept=[q.unit for q in kept])
+        rec.psi = self._freeze_budget.psi()
+        rec.guard, rec.tail = len(units), 0
+        self._queue = deque(kept + [_Queued(u, held.round, held.t_obs) for u in units])
+        if self._current is None:
+            self._boundary(now)
+
+    def _align(self, held: _Held, rec: RoundRecord, kept: list[ActionUnit]) -> list[ActionUnit]:
+        """Drop the reply's first steps that other units (backups, old plan) already filled."""
+        committed_end = self._started_steps + total_steps(kept)
+        n_drop = committed_end - held.obs_steps
+        if n_drop <= 0:
+            return list(held.units)
+        units, dropped = drop_steps(held.units, n_drop)
+        committed = (self._prims + expand(kept))[held.obs_steps : committed_end]
+        rec.dropped_steps = total_steps(dropped)
+        rec.agreed = expand(dropped) == committed[: len(expand(dropped))]
+        return units
+
+    def _issue_from_queue(self, now: float) -> None:
+        item = self._queue.popleft()
+        self._issue(item, Role.GUARD, now)
+        if not self._done:
+            self._maybe_request(now)
+
+    def _issue(self, item: _Queued, role: Role, now: float) -> None:
+        unit = item.unit
+        rec = self._rounds[item.source_round]
+        if not unit.is_stop and self._started_steps + unit.steps > self.config.step_limit:
+            self._end(Outcome.STEP_LIMIT, f"step limit of {self.config.step_limit} reached", now)
+            return
+        if role is Role.GUARD and rec.t_issue is None:
+            rec.t_issue = now
+            rec.t_empty = self._idle_since if self._idle_since is not None else now
+        self._close_idle(now)
+        urec = UnitRecord(self._next_seq, unit, role, item.source_round, now, item.t_obs)
+        self._next_seq += 1
+        self.record.units.append(urec)
+        self._issued_since_send += 1
+        if unit.is_stop:
+            urec.t_done = now
+            rec.t_done = now
+            self.record.stop_issued = True
+            self._end(Outcome.STOPPED, "navigator reached STOP", now)
+            return
+        self._started_steps += unit.steps
+        self._prims.extend(unit.primitives())
+        self._current = urec
+        self._outbox.append(Execute(urec.seq, unit, item.source_round, role))
+
+    def _maybe_request(self, now: float) -> None:
+        """Queue-driven triggers, evaluated at unit boundaries (the moment a unit is issued)."""
+        if self._inflight is not None or self._held is not None:
+            return
+        cfg = self.config
+        if cfg.sense is SenseTrigger.QUEUE:
+            if len(self._queue) / cfg.horizon <= cfg.queue_threshold:
+                self._request(now)
+        elif cfg.sense is SenseTrigger.EVERY and self._issued_since_send >= cfg.resend_every:
+            self._request(now)
+
+    def _request(self, now: float) -> None:
+        """Sense now and ask for the continuation after the pending prefix of this mode."""
+        cfg = self.config
+        current = self._current
+        running = () if current is None else (current.unit,)
+        progress = 0.0
+        if current is not None:
+            tau = self.durations.tau(current.unit)
+            progress = min(0.99, max(0.0, (now - current.t_issue) / tau)) if tau > 0 else 0.0
+        queued = [q.unit for q in self._queue]
+        if cfg.prefix is PrefixMode.FORCE:
+            pending = (*running, *queued)
+            obs_steps = self._started_steps + total_steps(queued)
+            kept_until = self._next_seq + len(queued)
+        elif cfg.prefix is PrefixMode.FROZEN:
+            # Freeze the queued units that will run during the next inference (RTC's d).
+            left = 0.0 if current is None else self.durations.tau(current.unit) * (1 - progress)
+            need = self._freeze_budget.psi() - left
+            frozen = shortest_covering_prefix(queued, self.durations, need) if need > 0 else 0
+            pending = (*running, *queued[:frozen])
+            obs_steps = self._started_steps + total_steps(queued[:frozen])
+            kept_until = self._next_seq + frozen
+        else:
+            pending = ()
+            done_in_current = 0 if current is None else math.floor(progress * current.unit.steps)
+            obs_steps = self._started_steps - (0 if current is None else current.unit.steps)
+            obs_steps += done_in_current
+            kept_until = self._next_seq
+        rnd = self._next_round
+        self._next_round += 1
+        rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending))
+        self._rounds[rnd] = rec
+        self.record.rounds.append(rec)
+        self._inflight = _InFlight(rnd, obs_steps, kept_until, now)
+        self._issued_since_send = 0
+        self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
+
+    def _fail_round(self, rec: RoundRecord, reason: str, now: float) -> None:
+        rec.failed = reason
+        self._failed_in_row += 1
+        if self._failed_in_row >= self.config.max_failed_rounds:
+            why = f"{self._failed_in_row} rounds in a row failed: {reason}"
+            self._end(Outcome.ERROR, why, now)
+            return
+        if self.config.sense in (SenseTrigger.QUEUE, SenseTrigger.EVERY, SenseTrigger.EMPTY):
+            # Ask again at the next unit boundary, or now if nothing is left to run.
+            self._issued_since_send = self.config.resend_every
+            if self._current is None and not self._queue:
+                self._request(now)
+        else:
+            self._sense_at = None
+            self._request(now)
+        if self._current is None and not self._queue and self._idle_since is None:
+            self._idle_since = now
+            self.record.n_halt += 1
+            self._outbox.append(Halt(f"round {rec.round} failed: {reason}"))
+
+    def _close_idle(self, now: float) -> None:
+        if self._idle_since is not None:
+            self.record.t_wait += now - self._idle_since
+            self._idle_since = None
+
+    def _end(self, outcome: Outcome, reason: str, now: float) -> None:
+        if self._done:
+            return
+        if self._current is not None:
+            # A limit cut the running unit short: it counts as executed up to now.
+            self._current.t_done = now
+            self._rounds[self._current.source_round].t_done = now
+            self._current = None
+        if self._idle_since is not None:
+            self.record.t_wait_trailing += now - self._idle_since
+        self._close_idle(now)
+        self._done = True
+        self._inflight = None
+        self._held = None
+        self._sense_at = None
+        self.record.t_end = now
+        self.record.outcome = outcome
+        self.record.reason = reason
+        if outcome is not Outcome.STOPPED:
+            self._outbox.append(Halt(reason))
+        self._outbox.append(End(outcome, reason))
+
+    def _check(self, before: Phase, event_type: type) -> None:
+        after = self.phase
+        allowed = TRANSITIONS[before][event_type]
+        if after not in allowed:  # pragma: no cover - a bug in the core, not in the caller
+            raise AssertionError(
+                f"core moved {before.value} -> {after.value} on {event_type.__name__}"
+            )

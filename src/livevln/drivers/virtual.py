@@ -1,0 +1,169 @@
+"""Virtual-time driver: runs one episode of the core as a discrete-event simulation."""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+from livevln.core.events import (
+    End,
+    Execute,
+    Halt,
+    ReplyFailed,
+    ReplyReceived,
+    RequestSent,
+    Sense,
+    Start,
+    UnitDone,
+)
+from livevln.core.records import EpisodeRecord
+from livevln.core.runtime import Runtime
+from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
+from livevln.ports.robot import InProgress, Robot
+from livevln.ports.timing import TimingModel
+
+
+@dataclass(slots=True)
+class _Running:
+    seq: int
+    unit: Any
+    t_start: float
+    duration: float
+
+
+@dataclass(slots=True)
+class VirtualTrace:
+    """What the driver saw, beside the core's own record: for tests and timelines."""
+
+    commands: list[tuple[float, Any]] = field(default_factory=list)
+    requests: list[NavRequest] = field(default_factory=list)
+    replies: list[tuple[float, NavReply]] = field(default_factory=list)
+
+
+class VirtualDriver:
+    """Drives ``runtime`` against a navigator and robot with durations from ``timing``.
+
+    Deterministic: the same inputs and seeds give the same episode, event for event.
+    """
+
+    def __init__(
+        self,
+        runtime: Runtime,
+        navigator: Navigator,
+        robot: Robot,
+        timing: TimingModel,
+        *,
+        instruction: str = "",
+        max_events: int = 200_000,
+    ) -> None:
+        self.runtime = runtime
+        self.navigator = navigator
+        self.robot = robot
+        self.timing = timing
+        self.instruction = instruction
+        self.max_events = max_events
+        self.trace = VirtualTrace()
+        self._heap: list[tuple[float, int, str, Any]] = []
+        self._order = itertools.count()
+        self._running: _Running | None = None
+        self._steps_done = 0
+        self._steps_at_last_sense = 0
+        self._ended = False
+
+    def run(self) -> EpisodeRecord:
+        self.navigator.reset()
+        self.robot.reset()
+        self._feed(Start(), 0.0)
+        for _ in range(self.max_events):
+            if self._ended:
+                return self.runtime.record
+            deadline = self.runtime.next_deadline()
+            t_event = self._heap[0][0] if self._heap else None
+            if deadline is not None and (t_event is None or deadline <= t_event):
+                self._dispatch(self.runtime.poll(deadline), deadline)
+                continue
+            if t_event is None:
+                raise RuntimeError("virtual driver stalled: no event and no deadline")
+            t, _, kind, payload = heapq.heappop(self._heap)
+            self._on_event(kind, payload, t)
+        raise RuntimeError(f"episode did not end within {self.max_events} events")
+
+    # ---- internals -------------------------------------------------------------------------
+
+    def _at(self, t: float, kind: str, payload: Any) -> None:
+        heapq.heappush(self._heap, (t, next(self._order), kind, payload))
+
+    def _feed(self, event: Any, now: float) -> None:
+        self.runtime.handle(event, now)
+        self._dispatch(self.runtime.poll(now), now)
+
+    def _on_event(self, kind: str, payload: Any, now: float) -> None:
+        if kind == "sent":
+            request: NavRequest = payload
+            self._feed(RequestSent(request.round), now)
+            reply = self.navigator.infer(request)
+            frames = request.observation.steps_since_last + 1
+            latency = self.timing.inference_s(frames=frames, units=len(reply.units), t=now)
+            self._at(now + latency, "reply", reply)
+        elif kind == "reply":
+            reply = payload
+            self.trace.replies.append((now, reply))
+            if reply.readable and reply.units:
+                self._feed(ReplyReceived(reply.round, reply.units), now)
+            else:
+                reason = "unreadable answer" if not reply.readable else "empty answer"
+                self._feed(ReplyFailed(reply.round, reason), now)
+        elif kind == "done":
+            running = self._running
+            if running is None or running.seq != payload:
+                return  # cut short by the end of the episode
+            self._running = None
+            self.robot.execute(running.unit)
+            self._steps_done += running.unit.steps
+            self._feed(UnitDone(running.seq), now)
+
+    def _dispatch(self, commands: list[Any], now: float) -> None:
+        for command in commands:
+            self.trace.commands.append((now, command))
+            if isinstance(command, Sense):
+                self._sense(command, now)
+            elif isinstance(command, Execute):
+                duration = self.timing.unit_s(command.unit)
+                self._running = _Running(command.seq, command.unit, now, duration)
+                self._at(now + duration, "done", command.seq)
+            elif isinstance(command, Halt):
+                self.robot.halt()
+            elif isinstance(command, End):
+                self._running = None
+                self.robot.halt()
+                self._ended = True
+
+    def _sense(self, command: Sense, now: float) -> None:
+        in_progress = None
+        running = self._running
+        if running is not None:
+            fraction = (now - running.t_start) / running.duration if running.duration > 0 else 0.0
+            in_progress = InProgress(running.unit, min(max(fraction, 0.0), 1.0))
+        frame = self.robot.sense(in_progress)
+        obs = Observation(
+            round=command.round,
+            t=now,
+            frame=frame,
+            steps_since_last=self._steps_done - self._steps_at_last_sense,
+        )
+        self._steps_at_last_sense = self._steps_done
+        # The robot knows how far the running unit really got; the core only estimated it.
+        progress = command.progress
+        if command.pending and in_progress is not None:
+            progress = in_progress.fraction
+        request = NavRequest(
+            round=command.round,
+            observation=obs,
+            pending=command.pending,
+            progress=progress,
+            instruction=self.instruction,
+        )
+        self.trace.requests.append(request)
+        self._at(now + self.timing.sense_s(), "sent", request)

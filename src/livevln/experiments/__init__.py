@@ -1,0 +1,1 @@
+"""Experiments: scenarios, the episode runner, benchmark aggregation and tables."""

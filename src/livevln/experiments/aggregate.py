@@ -1,0 +1,48 @@
+"""Benchmark aggregation: means over episodes, bootstrap intervals, reductions against blocking."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+REDUCTION_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_pause",
+                     "n_pause_after_boot")
+
+
+def mean_of(values: Sequence[float]) -> float:
+    """Mean where a NaN or inf counts as 0 (REFERENCE.md section 3)."""
+    clean = [v if math.isfinite(v) else 0.0 for v in values]
+    return float(sum(clean) / len(clean)) if clean else 0.0
+
+
+def bootstrap_ci(
+    values: Sequence[float], *, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean."""
+    data = np.asarray([v if math.isfinite(v) else 0.0 for v in values], dtype=float)
+    if data.size == 0:
+        return (0.0, 0.0)
+    if data.size == 1:
+        return (float(data[0]), float(data[0]))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, data.size, size=(n_boot, data.size))
+    means = data[idx].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return (float(lo), float(hi))
+
+
+def episode_means(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:
+    keys = per_episode[0].keys() if per_episode else ()
+    return {k: mean_of([m[k] for m in per_episode]) for k in keys}
+
+
+def reductions(means: dict[str, float], baseline: dict[str, float]) -> dict[str, float]:
+    """1 - runtime / baseline for each waiting metric (0.75 means cut by 75%)."""
+    out: dict[str, float] = {}
+    for key in REDUCTION_METRICS:
+        base = baseline.get(key, 0.0)
+        if base > 0:
+            out[key] = 1.0 - means.get(key, 0.0) / base
+    return out

@@ -1,0 +1,72 @@
+"""Runs timing-only episodes of each runtime variant under a profile, in virtual time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from livevln.adapters.navigators.route import RouteNavigator
+from livevln.adapters.robots.route import RouteRobot
+from livevln.adapters.timemodel.profile import Profile
+from livevln.core.metrics import continuity_metrics
+from livevln.core.records import EpisodeRecord
+from livevln.core.runtime import Runtime
+from livevln.core.units import ActionUnit
+from livevln.core.variants import PRESETS, make_config
+from livevln.drivers.virtual import VirtualDriver
+from livevln.experiments.routes import RouteEpisode, generate_route
+
+
+@dataclass(slots=True)
+class EpisodeResult:
+    """One episode of one runtime: its metrics, its record and what the robot executed."""
+
+    runtime: str
+    episode: int
+    metrics: dict[str, float]
+    record: EpisodeRecord
+    executed: list[ActionUnit] = field(default_factory=list)
+    intended: tuple[ActionUnit, ...] = ()
+
+    def to_dict(self, with_rounds: bool = True) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "episode": self.episode,
+            "outcome": self.record.outcome.value if self.record.outcome else None,
+            "metrics": self.metrics,
+        }
+        if with_rounds:
+            out["rounds"] = [r.to_dict() for r in self.record.rounds]
+        return out
+
+
+def episodes_for(profile: Profile, n: int, seed: int, lengths: str = "short") -> list[RouteEpisode]:
+    preset = PRESETS[profile.navigator]
+    return [generate_route(seed, i, preset, lengths) for i in range(n)]
+
+
+def run_episode(
+    runtime_name: str,
+    profile: Profile,
+    episode: RouteEpisode,
+    seed: int,
+    **overrides: Any,
+) -> EpisodeResult:
+    preset = PRESETS[profile.navigator]
+    config = make_config(runtime_name, preset, profile.duration_prior(), **overrides)
+    runtime = Runtime(config)
+    robot = RouteRobot()
+    driver = VirtualDriver(
+        runtime,
+        RouteNavigator(episode.units, preset.horizon),
+        robot,
+        profile.for_episode(seed, episode.index),
+    )
+    record = driver.run()
+    return EpisodeResult(
+        runtime=runtime_name,
+        episode=episode.index,
+        metrics=continuity_metrics(record),
+        record=record,
+        executed=list(robot.executed),
+        intended=episode.primitives,
+    )

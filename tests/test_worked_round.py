@@ -1,0 +1,61 @@
+"""DESIGN.md section 3's worked round, fed to the core by hand (no driver, no clock)."""
+
+import pytest
+from helpers import kinds, runtime
+
+from livevln.core import (
+    BudgetConfig,
+    Execute,
+    Phase,
+    ReplyReceived,
+    RequestSent,
+    Sense,
+    Start,
+    UnitDone,
+)
+from livevln.core.events import Role
+from livevln.core.units import FORWARD, LEFT, RIGHT
+
+
+def test_worked_round_with_a_latency_spike() -> None:
+    rt = runtime("livevln", budget=BudgetConfig(delta_s=0.2))
+    rt.handle(Start(), 0.0)
+    (sense,) = rt.poll(0.0)
+    assert sense == Sense(0, (), 0.0)  # the bootstrap round: nothing pending
+    rt.handle(RequestSent(0), 0.0)
+
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD, LEFT, FORWARD)), 0.52)
+    cmds = rt.poll(0.52)
+    assert kinds(cmds) == ["Execute", "Sense"]
+    assert cmds[0] == Execute(0, FORWARD, 0, Role.GUARD)
+    assert cmds[1] == Sense(1, (FORWARD,), 0.0)  # pending = the whole new guard
+    assert rt.budget.psi() == pytest.approx(0.72)
+    assert rt.queue == () and rt.tail == (FORWARD, LEFT, FORWARD)  # guard is one unit
+    rt.handle(RequestSent(1), 0.52)
+
+    rt.handle(ReplyReceived(1, (FORWARD, LEFT, FORWARD, FORWARD)), 1.04)
+    assert rt.poll(1.04) == []  # held until the guard ends
+    rt.handle(UnitDone(0), 1.66)
+    cmds = rt.poll(1.66)
+    assert cmds == [Execute(1, FORWARD, 1, Role.GUARD), Sense(2, (FORWARD,), 0.0)]
+    assert rt.tail == (LEFT, FORWARD, FORWARD)
+    rt.handle(RequestSent(2), 1.66)
+
+    # A 1.5 s spike: the guard ends first, so the first unit of the tail runs as a backup.
+    rt.handle(UnitDone(1), 2.80)
+    assert rt.poll(2.80) == [Execute(2, LEFT, 1, Role.BACKUP)]
+    assert rt.phase is Phase.BACKUP
+    rt.handle(ReplyReceived(2, (LEFT, FORWARD, FORWARD, RIGHT)), 3.16)
+    assert rt.poll(3.16) == []
+    rt.handle(UnitDone(2), 3.94)
+    cmds = rt.poll(3.94)
+    # The reply's first unit was for the slot the backup filled: dropped, agreement recorded.
+    assert cmds[0] == Execute(3, FORWARD, 2, Role.GUARD)
+    assert rt.tail == (FORWARD, RIGHT)
+    r0, r1, r2 = rt.record.rounds[:3]
+    assert r0.l_gap == pytest.approx(0.52) and r0.t_empty == 0.0
+    assert r1.l_gap == 0.0 and r1.t_empty == r1.t_issue == 1.66
+    assert r1.t_done == 3.94  # its tail unit ran as the backup, so the round ends there
+    assert r2.dropped_steps == 1 and r2.agreed is True and r2.l_gap == 0.0
+    assert rt.record.t_wait == pytest.approx(0.52)  # only the bootstrap gap
+    assert rt.executed == (FORWARD, FORWARD, LEFT, FORWARD)
