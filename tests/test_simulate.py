@@ -1,0 +1,66 @@
+"""The simulate benchmark: its JSON document, and the paper's claims on the shipped profiles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from livevln.adapters.timemodel import load_profile
+from livevln.cli.main import main
+from livevln.core.metrics import CONTINUITY_METRICS
+from livevln.experiments.paper import CALIBRATION_METRICS, PAPER_ROWS
+from livevln.experiments.simulate import SimulateConfig, simulate_profile
+
+
+def test_json_document_has_the_documented_schema(tmp_path: Path) -> None:
+    out = tmp_path / "out.json"
+    assert main(["simulate", "--profile", "navida-g1", "--runtimes", "blocking,livevln",
+                 "--episodes", "4", "--seed", "3", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["episodes"] == 4 and doc["config"]["seed"] == 3
+    assert doc["config"]["profile"]["name"] == "navida-g1"
+    assert set(doc["runtimes"]) == {"blocking", "livevln"}
+    for entry in doc["runtimes"].values():
+        assert set(CONTINUITY_METRICS) <= set(entry["episode_mean"])
+        assert len(entry["episodes"]) == 4
+        first = entry["episodes"][0]
+        assert set(first["metrics"]) == set(CONTINUITY_METRICS)
+        assert {"t_send", "t_recv", "t_empty", "t_issue", "t_done", "l_gap"} <= set(
+            first["rounds"][0])
+    blocking = doc["runtimes"]["blocking"]["reduction_vs_blocking"]
+    assert blocking["t_wait"] == pytest.approx(0.0)
+    lo, hi = doc["runtimes"]["livevln"]["ci95"]["t_wait"]
+    assert lo <= doc["runtimes"]["livevln"]["episode_mean"]["t_wait"] <= hi
+
+
+def test_same_episodes_for_every_runtime() -> None:
+    profile = load_profile("streamvln-g1")
+    doc = simulate_profile(profile, SimulateConfig(("blocking", "livevln"), episodes=5, seed=2))
+    steps = {name: [e["metrics"]["n_steps"] for e in entry["episodes"]]
+             for name, entry in doc["runtimes"].items()}
+    assert steps["blocking"] == steps["livevln"]
+
+
+def test_bad_runtime_name_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["simulate", "--runtimes", "blocking,warp-drive"])
+    assert exit_.value.code == 2
+    assert "unknown runtime(s) warp-drive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("profile_name", ["navida-g1", "streamvln-g1"])
+def test_paper_profiles_reproduce_the_native_rows_and_livevln_hides_the_rest(
+    profile_name: str,
+) -> None:
+    profile = load_profile(profile_name)
+    doc = simulate_profile(profile, SimulateConfig(("blocking", "livevln"), episodes=40, seed=0))
+    native = PAPER_ROWS[profile.navigator]["native"]
+    blocking = doc["runtimes"]["blocking"]["episode_mean"]
+    for key in CALIBRATION_METRICS:
+        assert blocking[key] == pytest.approx(native[key], rel=0.10), key
+    live = doc["runtimes"]["livevln"]
+    assert live["reduction_vs_blocking"]["t_wait_after_boot"] >= 0.95
+    assert live["episode_mean"]["n_pause_after_boot"] < 0.1
+    assert live["episode_mean"]["t_episode"] < blocking["t_episode"]
