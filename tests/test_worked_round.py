@@ -1,20 +1,23 @@
 """DESIGN.md section 3's worked round, fed to the core by hand (no driver, no clock)."""
 
 import pytest
-from helpers import kinds, runtime
+from helpers import STREAM_PRIOR, kinds, runtime
 
 from livevln.core import (
     BudgetConfig,
     Execute,
+    Halt,
     Phase,
     ReplyReceived,
     RequestSent,
+    Runtime,
     Sense,
     Start,
     UnitDone,
+    make_config,
 )
 from livevln.core.events import Role
-from livevln.core.units import FORWARD, LEFT, RIGHT
+from livevln.core.units import FORWARD, LEFT, RIGHT, Kind
 
 
 def test_worked_round_with_a_latency_spike() -> None:
@@ -59,3 +62,19 @@ def test_worked_round_with_a_latency_spike() -> None:
     assert r2.dropped_steps == 1 and r2.agreed is True and r2.l_gap == 0.0
     assert rt.record.t_wait == pytest.approx(0.52)  # only the bootstrap gap
     assert rt.executed == (FORWARD, FORWARD, LEFT, FORWARD)
+
+
+def test_a_backup_that_fails_validation_becomes_a_halt() -> None:
+    rt = Runtime(make_config("livevln", "streamvln", STREAM_PRIOR),
+                 backup_check=lambda unit: unit.kind is not Kind.TURN_LEFT)
+    rt.handle(Start(), 0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, LEFT, FORWARD)), 0.5)
+    rt.poll(0.5)
+    rt.handle(RequestSent(1), 0.5)
+    rt.handle(UnitDone(0), 1.64)  # miss: the backup would be LEFT, which the check refuses
+    assert rt.poll(1.64) == [Halt("no unit available: waiting for a reply")]
+    assert rt.phase is Phase.WAITING and rt.record.n_miss == 1
+    rt.handle(ReplyReceived(1, (RIGHT, FORWARD)), 2.0)
+    assert rt.poll(2.0)[0] == Execute(1, RIGHT, 1, Role.GUARD)
+    assert rt.record.rounds[1].l_gap == pytest.approx(2.0 - 1.64)

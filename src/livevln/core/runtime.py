@@ -338,18 +338,15 @@ class Runtime:
             self._issue(backup, Role.BACKUP, now)
             if self._done:
                 return
-        if self._inflight is None and self._needs_request_when_dry():
+        if self._inflight is None:
+            # Nothing asked yet (blocking, a JIT sense not yet due, a failed round): ask now,
+            # after the backup was chosen so that the request's pending prefix includes it.
             self._sense_at = None
             self._request(now)
         if self._current is None and self._idle_since is None:
             self._idle_since = now
             self.record.n_halt += 1
             self._outbox.append(Halt("no unit available: waiting for a reply"))
-
-    def _needs_request_when_dry(self) -> bool:
-        # Every runtime asks for a plan when it has nothing left, but a held reply (HOLD) or a
-        # failure cap (checked in _fail_round) may already decide otherwise.
-        return self._held is None
 
     def _backup_candidate(self) -> _Queued | None:
         if not self._tail or self._backups_in_row >= self.config.max_backups:
