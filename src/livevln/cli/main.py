@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln import __version__
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.variants import VARIANT_HELP, VARIANTS
 
 PAPER_PROFILES = ("navida-g1", "streamvln-g1")
@@ -81,16 +81,132 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", type=Path, metavar="PATH",
                      help="write results as JSON (one document, or a list for several profiles)")
 
+    bench = sub.add_parser(
+        "bench",
+        help="benchmark matrix on the embedded MuJoCo world (task and continuity metrics)",
+        description=(
+            "Run runtimes x profiles x episodes on the embedded world: generated apartments, "
+            "an oracle navigator with perception noise, actuation noise. The same episodes and "
+            "seeds for every runtime. Writes one JSON per profile, episodes.csv, tables.md, "
+            "manifest.json and report.html into --out."
+        ),
+        epilog=_runtimes_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bench.add_argument("--runtimes", type=_runtime_list, default=tuple(VARIANTS),
+                       help="comma-separated runtimes, or 'all' (default: all)")
+    bench.add_argument("--profiles", default="navida-g1,streamvln-g1",
+                       help="comma-separated profile names or .toml paths "
+                            "(default: navida-g1,streamvln-g1)")
+    bench.add_argument("--split", default="val_unseen",
+                       help="shipped split (val_seen, val_unseen) or a VLN-CE .json.gz file "
+                            "(default: val_unseen)")
+    bench.add_argument("--episodes", type=_positive, default=None,
+                       help="use the first N episodes of the split (default: all)")
+    bench.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
+    bench.add_argument("--workers", type=_positive, default=1,
+                       help="worker processes (default: 1)")
+    bench.add_argument("--out", type=Path, default=Path("runs/bench"),
+                       help="run folder (default: runs/bench)")
+    bench.add_argument("--report-episode", type=int, default=0, metavar="N",
+                       help="episode shown in the report's timeline and trajectory (default: 0)")
+
+    report = sub.add_parser(
+        "report",
+        help="rebuild tables and the HTML report of a bench run folder",
+        description="Rebuild tables.md, img/ and report.html from the JSON files in RUN_DIR.",
+    )
+    report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    report.add_argument("--episode", type=int, default=0,
+                        help="episode for the timeline and trajectory plots (default: 0)")
+    report.add_argument("--runtimes", type=_runtime_list, default=None,
+                        help="runtimes in the timeline and trajectory plots "
+                             "(default: blocking, livevln, livevln-ours)")
+
+    episodes = sub.add_parser(
+        "episodes",
+        help="generate R2R-style episodes on generated apartments (VLN-CE json.gz)",
+        description="Generate episodes: PER_SCENE episodes on each scene seed, saved as json.gz.",
+    )
+    episodes.add_argument("--scenes", default="0-19",
+                          help="scene seeds, e.g. 0-19 or 3,5,8 (default: 0-19)")
+    episodes.add_argument("--per-scene", type=_positive, default=5)
+    episodes.add_argument("--seed", type=int, default=0)
+    episodes.add_argument("--out", type=Path, required=True, help="output .json.gz file")
+
     demo = sub.add_parser(
         "demo",
-        help="the main job: all runtimes on both paper profiles",
-        description="Run `simulate` for navida-g1 and streamvln-g1 with every runtime.",
+        help="the main job: a short bench of the paper's runtimes on navida-g1",
+        description=(
+            "A short bench on the embedded world (blocking vs livevln vs the paper's ablations "
+            "and the peers on navida-g1, a handful of val_unseen episodes), printed as tables, "
+            "with the HTML report under --out."
+        ),
     )
-    demo.add_argument("--episodes", type=_positive, default=40)
+    demo.add_argument("--episodes", type=_positive, default=10)
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--workers", type=_positive, default=2)
     demo.add_argument("--out", type=Path, default=Path("runs/demo"),
-                      help="folder for the JSON results (default: runs/demo)")
+                      help="run folder (default: runs/demo)")
     return parser
+
+
+DEMO_RUNTIMES = ("blocking", "blocking-more-rounds", "livevln", "livevln-no-tail",
+                 "livevln-fixed", "lerobot-async", "rtc-freeze", "livevln-ours")
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            out.append(int(part))
+    if not out:
+        raise ConfigError(f"no scene seeds in {text!r}")
+    return out
+
+
+def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
+           episodes: int | None, seed: int, workers: int, out: Path, report_episode: int,
+           command: str) -> int:
+    from rich.console import Console
+    from rich.progress import Progress, TaskID
+
+    from livevln.experiments.bench import BenchConfig, run_bench, write_run
+    from livevln.experiments.report import build_report
+    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.world.episodes import load_episodes
+
+    console = Console(width=None if sys.stdout.isatty() else 180)
+    config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
+                         episodes=episodes, seed=seed, workers=workers)
+    n_eps = len(load_episodes(split)[: episodes])
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("bench", total=len(runtimes) * len(profiles) * n_eps)
+
+        def advance(n: int, task: TaskID = task) -> None:
+            bar.advance(task, n)
+
+        docs, timing = run_bench(config, advance)
+    manifest = {"command": command, "livevln_version": __version__,
+                "config": {"runtimes": list(runtimes), "profiles": list(profiles),
+                           "split": split, "episodes": n_eps, "seed": seed,
+                           "workers": workers}}
+    write_run(out, docs, timing, manifest)
+    for doc in docs.values():
+        for table in tables_for(doc):
+            console.print(to_rich(table))
+    html_path = build_report(out, docs, manifest, episode=min(report_episode, n_eps - 1))
+    console.print(
+        f"{timing['episodes']:.0f} episodes in {timing['wall_s']:.1f} s with {workers} "
+        f"worker(s): {timing['episodes_per_s']:.2f} episodes/s, "
+        f"{timing['episodes_per_s_per_worker']:.2f} per worker")
+    console.print(f"results in {out}/ (JSON per profile, episodes.csv, tables.md); "
+                  f"report: {html_path}")
+    return 0
 
 
 def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
@@ -100,7 +216,7 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.simulate import SimulateConfig, simulate_profile
-    from livevln.experiments.tables import boot_table, calibration_table, continuity_table
+    from livevln.experiments.tables import tables_for, to_rich
 
     console = Console(width=None if sys.stdout.isatty() else 180)
     loaded = [load_profile(p) for p in profiles]
@@ -117,11 +233,8 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
             docs.append(simulate_profile(profile, config, advance))
     elapsed = time.perf_counter() - started
     for doc in docs:
-        console.print(continuity_table(doc))
-        console.print(boot_table(doc))
-        calib = calibration_table(doc)
-        if calib is not None:
-            console.print(calib)
+        for table in tables_for(doc):
+            console.print(to_rich(table))
     n_eps = len(loaded) * len(runtimes) * episodes
     console.print(f"{n_eps} episodes in {elapsed:.2f} s of wall time "
                   f"({1000 * elapsed / n_eps:.2f} ms per episode)")
@@ -141,10 +254,31 @@ def main(argv: Sequence[str] | None = None) -> int:
             profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
             return _simulate(profiles, args.runtimes, args.episodes, args.seed, args.lengths,
                              args.json)
+        if args.command == "bench":
+            profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
+            return _bench(args.runtimes, profiles, args.split, args.episodes, args.seed,
+                          args.workers, args.out, args.report_episode,
+                          "livevln " + " ".join(argv if argv is not None else sys.argv[1:]))
         if args.command == "demo":
-            return _simulate(PAPER_PROFILES, tuple(VARIANTS), args.episodes, args.seed, "short",
-                             args.out / "simulate.json")
-    except ConfigError as exc:
+            return _bench(DEMO_RUNTIMES, ("navida-g1",), "val_unseen", args.episodes, args.seed,
+                          args.workers, args.out, 0, "livevln demo")
+        if args.command == "report":
+            from livevln.experiments.bench import load_run
+            from livevln.experiments.report import build_report
+
+            docs, manifest = load_run(args.run_dir)
+            path = build_report(args.run_dir, docs, manifest, episode=args.episode,
+                                runtimes=args.runtimes)
+            print(f"report rebuilt: {path}")
+            return 0
+        if args.command == "episodes":
+            from livevln.world.episodes import generate_split, save_episodes
+
+            made = generate_split(_seeds(args.scenes), args.per_scene, args.seed)
+            save_episodes(made, args.out)
+            print(f"{len(made)} episodes written to {args.out}")
+            return 0
+    except (LiveVLNError, FileNotFoundError) as exc:
         print(f"livevln: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,3 +15,15 @@ class RemoteProtocolError(LiveVLNError):
 
 class ConfigError(LiveVLNError):
     """A configuration or profile is invalid; the message names the offending field."""
+
+
+class ProfileError(ConfigError):
+    """A profile file is missing, unreadable or has an invalid field (named in the message)."""
+
+
+class EpisodeError(LiveVLNError, ValueError):
+    """An episode file or entry is invalid; the message names the episode and the field."""
+
+
+class SceneCompileError(LiveVLNError, RuntimeError):
+    """MuJoCo refused a generated scene; the message carries its seed."""

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import platform
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
+from livevln import __version__
+from livevln.adapters.timemodel.profile import Profile
+
 REDUCTION_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_pause",
                      "n_pause_after_boot")
+CI_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_pause",
+              "sr", "spl", "ndtw", "ne", "os")
 
 
 def mean_of(values: Sequence[float]) -> float:
@@ -46,3 +53,36 @@ def reductions(means: dict[str, float], baseline: dict[str, float]) -> dict[str,
         if base > 0:
             out[key] = 1.0 - means.get(key, 0.0) / base
     return out
+
+
+def summarize(
+    profile: Profile, settings: dict[str, Any], entries: Mapping[str, Sequence[dict[str, Any]]]
+) -> dict[str, Any]:
+    """The benchmark document of one profile from per-episode entries (each with "metrics").
+
+    ``{"config": {...}, "runtimes": {"<name>": {"episode_mean", "ci95", "outcomes",
+    "reduction_vs_blocking", "episodes"}}}``; reductions only when blocking ran.
+    """
+    runtimes: dict[str, Any] = {}
+    baseline = None
+    if "blocking" in entries:
+        baseline = episode_means([e["metrics"] for e in entries["blocking"]])
+    for name, eps in entries.items():
+        per_episode = [e["metrics"] for e in eps]
+        means = episode_means(per_episode)
+        outcomes: dict[str, int] = {}
+        for e in eps:
+            outcomes[str(e.get("outcome"))] = outcomes.get(str(e.get("outcome")), 0) + 1
+        entry: dict[str, Any] = {
+            "episode_mean": means,
+            "ci95": {k: bootstrap_ci([m[k] for m in per_episode])
+                     for k in CI_METRICS if k in means},
+            "outcomes": outcomes,
+            "episodes": list(eps),
+        }
+        if baseline is not None:
+            entry["reduction_vs_blocking"] = reductions(means, baseline)
+        runtimes[name] = entry
+    config = {"profile": profile.to_dict(), **settings, "livevln_version": __version__,
+              "python": platform.python_version()}
+    return {"config": config, "runtimes": runtimes}

@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import platform
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from livevln import __version__
 from livevln.adapters.timemodel.profile import Profile
-from livevln.experiments.aggregate import bootstrap_ci, episode_means, reductions
-from livevln.experiments.runner import EpisodeResult, episodes_for, run_episode
-
-CI_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_pause")
+from livevln.experiments.aggregate import summarize
+from livevln.experiments.runner import episodes_for, run_episode
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,51 +29,13 @@ def simulate_profile(
     Returns the ``{"config": ..., "runtimes": {...}}`` document of ``livevln simulate --json``.
     """
     episodes = episodes_for(profile, config.episodes, config.seed, config.lengths)
-    results: dict[str, list[EpisodeResult]] = {}
+    entries: dict[str, list[dict[str, Any]]] = {}
     for name in config.runtimes:
-        results[name] = []
+        entries[name] = []
         for episode in episodes:
-            results[name].append(run_episode(name, profile, episode, config.seed))
+            entries[name].append(run_episode(name, profile, episode, config.seed).to_dict())
             if progress is not None:
                 progress(1)
-    return summarize(profile, config, results)
-
-
-def summarize(
-    profile: Profile, config: SimulateConfig, results: Mapping[str, Sequence[EpisodeResult]]
-) -> dict[str, Any]:
-    runtimes: dict[str, Any] = {}
-    baseline = None
-    if "blocking" in results:
-        baseline = episode_means([r.metrics for r in results["blocking"]])
-    for name, eps in results.items():
-        per_episode = [r.metrics for r in eps]
-        means = episode_means(per_episode)
-        entry: dict[str, Any] = {
-            "episode_mean": means,
-            "ci95": {k: bootstrap_ci([m[k] for m in per_episode]) for k in CI_METRICS},
-            "outcomes": _count(r.record.outcome.value if r.record.outcome else "none" for r in eps),
-            "episodes": [r.to_dict() for r in eps],
-        }
-        if baseline is not None:
-            entry["reduction_vs_blocking"] = reductions(means, baseline)
-        runtimes[name] = entry
-    return {
-        "config": {
-            "profile": profile.to_dict(),
-            "runtimes": list(config.runtimes),
-            "episodes": config.episodes,
-            "seed": config.seed,
-            "lengths": config.lengths,
-            "livevln_version": __version__,
-            "python": platform.python_version(),
-        },
-        "runtimes": runtimes,
-    }
-
-
-def _count(items: Any) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for item in items:
-        out[item] = out.get(item, 0) + 1
-    return out
+    settings = {"runtimes": list(config.runtimes), "episodes": config.episodes,
+                "seed": config.seed, "lengths": config.lengths, "scenario": "timing-only"}
+    return summarize(profile, settings, entries)

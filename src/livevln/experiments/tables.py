@@ -1,12 +1,29 @@
-"""Tables in the layout of the paper's Table II (continuity) with our after-bootstrap split."""
+"""Tables in the layouts of the paper (I: task, II: continuity, III: ablation), rich or Markdown."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
-from rich.table import Table
+from livevln.experiments.paper import (
+    CALIBRATED_PROFILES,
+    CALIBRATION_METRICS,
+    PAPER_ABLATION,
+    PAPER_ROWS,
+)
 
-from livevln.experiments.paper import CALIBRATED_PROFILES, CALIBRATION_METRICS, PAPER_ROWS
+
+@dataclass(slots=True)
+class TableData:
+    title: str
+    headers: list[str]
+    rows: list[list[str]] = field(default_factory=list)
+    dim_rows: set[int] = field(default_factory=set)  # reference rows (the paper's numbers)
+
+
+def _fmt(fmt: str, value: Any) -> str:
+    return "-" if value is None else fmt.format(value)
+
 
 TABLE2_COLUMNS = (
     ("n_round", "N_round", "{:.2f}"),
@@ -15,6 +32,7 @@ TABLE2_COLUMNS = (
     ("t_episode", "T_episode s", "{:.2f}"),
     ("eta_wait", "eta_wait", "{:.1%}"),
     ("n_pause", "N_pause", "{:.2f}"),
+    ("stop_within_2m", "stop<=2m", "{:.1%}"),
     ("l_infer", "l_infer", "{:.2f}"),
     ("l_gap", "l_gap", "{:.2f}"),
     ("l_exec", "l_exec", "{:.2f}"),
@@ -32,65 +50,142 @@ BOOT_COLUMNS = (
 )
 
 
-def _fmt(fmt: str, value: Any) -> str:
-    return "-" if value is None else fmt.format(value)
+def _name(doc: dict[str, Any]) -> str:
+    return str(doc["config"]["profile"]["name"])
 
 
-def continuity_table(doc: dict[str, Any]) -> Table:
-    profile = doc["config"]["profile"]["name"]
-    table = Table(title=f"Continuity, profile {profile} ({doc['config']['episodes']} episodes)")
-    table.add_column("runtime")
-    for _, header, _ in TABLE2_COLUMNS:
-        table.add_column(header, justify="right")
-    navigator = CALIBRATED_PROFILES.get(profile)
+def continuity_table(doc: dict[str, Any]) -> TableData:
+    """Table II: one row per runtime, the paper's rows first for the calibrated profiles."""
+    has_task = any("stop_within_2m" in e["episode_mean"] for e in doc["runtimes"].values())
+    columns = [c for c in TABLE2_COLUMNS if has_task or c[0] != "stop_within_2m"]
+    table = TableData(f"Continuity (Table II layout), profile {_name(doc)}, "
+                      f"{doc['config']['episodes']} episodes",
+                      ["runtime", *(h for _, h, _ in columns)])
+    navigator = CALIBRATED_PROFILES.get(_name(doc))
     if navigator is not None:
         for label, row in PAPER_ROWS[navigator].items():
-            table.add_row(
-                f"[dim]paper {navigator} {label}[/dim]",
-                *(f"[dim]{_fmt(f, row.get(k))}[/dim]" for k, _, f in TABLE2_COLUMNS),
-            )
+            table.dim_rows.add(len(table.rows))
+            table.rows.append([f"paper {navigator} {label}",
+                               *(_fmt(f, row.get(k)) for k, _, f in columns)])
     for name, entry in doc["runtimes"].items():
         means = entry["episode_mean"]
-        table.add_row(name, *(_fmt(f, means.get(k)) for k, _, f in TABLE2_COLUMNS))
+        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in columns)])
     return table
 
 
-def boot_table(doc: dict[str, Any]) -> Table:
-    profile = doc["config"]["profile"]["name"]
-    table = Table(title=f"Waiting after the bootstrap round and reductions vs blocking, {profile}")
-    table.add_column("runtime")
-    for _, header, _ in BOOT_COLUMNS:
-        table.add_column(header, justify="right")
-    for header in ("T_wait cut", "after-boot cut", "T_episode cut", "T_wait 95% CI"):
-        table.add_column(header, justify="right")
+def boot_table(doc: dict[str, Any]) -> TableData:
+    """Waiting split into the bootstrap round and the rest, and reductions against blocking."""
+    table = TableData(f"Waiting after the bootstrap round, reductions vs blocking, {_name(doc)}",
+                      ["runtime", *(h for _, h, _ in BOOT_COLUMNS), "T_wait cut",
+                       "after-boot cut", "T_episode cut", "T_wait 95% CI"])
     for name, entry in doc["runtimes"].items():
         means = entry["episode_mean"]
         red = entry.get("reduction_vs_blocking", {})
         lo, hi = entry["ci95"]["t_wait"]
-        table.add_row(
+        table.rows.append([
             name,
             *(_fmt(f, means.get(k)) for k, _, f in BOOT_COLUMNS),
             _fmt("{:.1%}", red.get("t_wait")),
             _fmt("{:.1%}", red.get("t_wait_after_boot")),
             _fmt("{:.1%}", red.get("t_episode")),
             f"[{lo:.2f}, {hi:.2f}]",
-        )
+        ])
     return table
 
 
-def calibration_table(doc: dict[str, Any]) -> Table | None:
+def task_table(doc: dict[str, Any]) -> TableData:
+    """Table I: NE, OS, SR, SPL, nDTW, SDTW with 95% bootstrap intervals (in points)."""
+    table = TableData(f"Task metrics (Table I layout), profile {_name(doc)}, "
+                      f"{doc['config']['episodes']} episodes of {doc['config'].get('split', '')}",
+                      ["runtime", "NE m", "OS", "SR [95% CI]", "SPL [95% CI]", "nDTW [95% CI]",
+                       "SDTW", "path m", "collisions"])
+
+    def ci(entry: dict[str, Any], key: str) -> str:
+        lo, hi = entry["ci95"].get(key, (0.0, 0.0))
+        return f"{100 * entry['episode_mean'][key]:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    for name, entry in doc["runtimes"].items():
+        m = entry["episode_mean"]
+        table.rows.append([name, f"{m['ne']:.2f}", f"{100 * m['os']:.1f}", ci(entry, "sr"),
+                           ci(entry, "spl"), ci(entry, "ndtw"), f"{100 * m['sdtw']:.1f}",
+                           f"{m['path_length']:.2f}", f"{m.get('collisions', 0.0):.1f}"])
+    return table
+
+
+def ablation_table(doc: dict[str, Any]) -> TableData:
+    """Table III: the paper's NaVIDA ablation variants, ours beside the paper's numbers."""
+    table = TableData(f"Ablation (Table III layout), profile {_name(doc)}",
+                      ["variant", "SR", "N_round", "eta_wait", "N_pause",
+                       "paper SR", "paper N_round", "paper eta_wait", "paper N_pause"])
+    for name, paper in PAPER_ABLATION.items():
+        entry = doc["runtimes"].get(name)
+        if entry is None:
+            continue
+        m = entry["episode_mean"]
+        sr = _fmt("{:.1f}", 100 * m["sr"]) if "sr" in m else "-"
+        table.rows.append([name, sr, f"{m['n_round']:.2f}", f"{m['eta_wait']:.1%}",
+                           f"{m['n_pause']:.2f}", f"{paper['sr']:.1f}", f"{paper['n_round']:.2f}",
+                           f"{paper['eta_wait']:.1%}", f"{paper['n_pause']:.2f}"])
+    return table
+
+
+def calibration_table(doc: dict[str, Any]) -> TableData | None:
     """Blocking against the paper's native row, for the calibrated profiles."""
-    profile = doc["config"]["profile"]["name"]
-    navigator = CALIBRATED_PROFILES.get(profile)
+    navigator = CALIBRATED_PROFILES.get(_name(doc))
     if navigator is None or "blocking" not in doc["runtimes"]:
         return None
     paper = PAPER_ROWS[navigator]["native"]
     ours = doc["runtimes"]["blocking"]["episode_mean"]
-    table = Table(title=f"Calibration: blocking on {profile} vs paper native {navigator}")
-    for header in ("metric", "paper", "ours", "deviation"):
-        table.add_column(header, justify="right")
+    table = TableData(f"Calibration: blocking on {_name(doc)} vs paper native {navigator}",
+                      ["metric", "paper", "ours", "deviation"])
     for key in CALIBRATION_METRICS:
         dev = ours[key] / paper[key] - 1.0
-        colour = "green" if abs(dev) <= 0.10 else "red"
-        table.add_row(key, f"{paper[key]:.3f}", f"{ours[key]:.3f}", f"[{colour}]{dev:+.1%}[/]")
+        table.rows.append([key, f"{paper[key]:.3f}", f"{ours[key]:.3f}", f"{dev:+.1%}"])
     return table
+
+
+def to_rich(data: TableData) -> Any:
+    from rich.table import Table
+
+    table = Table(title=data.title)
+    for i, header in enumerate(data.headers):
+        table.add_column(header, justify="left" if i == 0 else "right")
+    for i, row in enumerate(data.rows):
+        table.add_row(*(f"[dim]{c}[/dim]" if i in data.dim_rows else c for c in row))
+    return table
+
+
+def to_markdown(data: TableData) -> str:
+    lines = [f"### {data.title}", "", "| " + " | ".join(data.headers) + " |",
+             "|" + "|".join("---" for _ in data.headers) + "|"]
+    for i, row in enumerate(data.rows):
+        cells = [f"*{c}*" if i in data.dim_rows else c for c in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_html(data: TableData) -> str:
+    import html
+
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in data.headers)
+    body = []
+    for i, row in enumerate(data.rows):
+        cls = ' class="paper"' if i in data.dim_rows else ""
+        body.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
+    return (f"<h3>{html.escape(data.title)}</h3>\n<table><thead><tr>{head}</tr></thead>"
+            f"<tbody>{''.join(body)}</tbody></table>\n")
+
+
+def tables_for(doc: dict[str, Any]) -> list[TableData]:
+    """Every table that applies to one profile's document, in reading order."""
+    out: list[TableData] = []
+    if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()):
+        out.append(task_table(doc))
+    out += [continuity_table(doc), boot_table(doc)]
+    if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()) and any(
+            name in doc["runtimes"] for name in PAPER_ABLATION if name != "blocking"):
+        out.append(ablation_table(doc))
+    calib = calibration_table(doc)
+    if calib is not None and doc["config"].get("scenario") == "timing-only":
+        out.append(calib)
+    return out

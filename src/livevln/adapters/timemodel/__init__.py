@@ -3,12 +3,12 @@
 from livevln.adapters.timemodel.profile import (
     Distribution,
     Profile,
-    ProfileError,
     ProfileTiming,
     builtin_profiles,
     load_profile,
     parse_profile,
 )
+from livevln.core.errors import ProfileError
 
 __all__ = [
     "Distribution",

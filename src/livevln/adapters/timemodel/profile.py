@@ -11,16 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from livevln.core.config import DurationPrior
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ProfileError
 from livevln.core.units import ActionUnit, Kind
 from livevln.core.variants import PRESETS
 
 DISTRIBUTIONS = ("constant", "normal", "lognormal", "pareto")
 PROFILE_VERSION = 1
-
-
-class ProfileError(ConfigError):
-    """A profile file is missing, unreadable or has an invalid field (named in the message)."""
 
 
 @dataclass(frozen=True, slots=True)

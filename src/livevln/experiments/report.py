@@ -1,0 +1,102 @@
+"""Reports from a bench run folder: Markdown tables, figures and one HTML page."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any
+
+from livevln.experiments.tables import tables_for, to_html, to_markdown
+
+STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 1400px; }
+table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 13px; }
+th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
+th:first-child, td:first-child { text-align: left; }
+tr.paper td { color: #888; font-style: italic; }
+img { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
+code { background: #f4f4f4; padding: 1px 4px; }
+"""
+
+
+def write_tables(run_dir: Path, docs: dict[str, dict[str, Any]]) -> Path:
+    parts = ["# livevln bench tables", ""]
+    for doc in docs.values():
+        parts += [to_markdown(t) for t in tables_for(doc)]
+    path = run_dir / "tables.md"
+    path.write_text("\n".join(parts))
+    return path
+
+
+def _episode(doc: dict[str, Any], runtime: str, index: int) -> dict[str, Any] | None:
+    entry = doc["runtimes"].get(runtime)
+    if entry is None:
+        return None
+    for ep in entry["episodes"]:
+        if ep["episode"] == index:
+            return dict(ep)
+    return None
+
+
+def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[str, Any],
+                 episode: int = 0, runtimes: tuple[str, ...] | None = None) -> Path:
+    """Write tables.md, img/*.png and report.html into ``run_dir``; returns the HTML path."""
+    from livevln.experiments.plots import timeline, waiting_bars
+
+    img = run_dir / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    write_tables(run_dir, docs)
+    first = next(iter(docs.values()))
+    names = runtimes or tuple(n for n in ("blocking", "livevln", "livevln-ours")
+                              if n in first["runtimes"]) or tuple(first["runtimes"])[:3]
+    sections: list[str] = []
+    bars = {p: {r: e["episode_mean"]["eta_wait"] for r, e in doc["runtimes"].items()}
+            for p, doc in docs.items()}
+    waiting_bars(bars, img / "waiting_ratio.png")
+    for profile, doc in docs.items():
+        chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
+        figs = []
+        if chosen:
+            tl = timeline(chosen, img / f"timeline_{profile}_ep{episode}.png")
+            figs.append(("Per-round timeline, episode "
+                         f"{chosen[0][1].get('episode_id', episode)}", tl))
+            if "trajectory" in chosen[0][1]:
+                figs.append(("Trajectories", _trajectory_plot(doc, chosen, img, profile,
+                                                              episode)))
+        tables = "".join(to_html(t) for t in tables_for(doc))
+        pictures = "".join(
+            f"<h3>{html.escape(title)}</h3><img src='img/{p.name}' alt='{html.escape(title)}'>"
+            for title, p in figs)
+        sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{pictures}")
+    timing = manifest.get("timing", {})
+    facts = ", ".join(f"{k} {v:.3g}" for k, v in timing.items())
+    page = f"""<!doctype html><html><head><meta charset="utf-8">
+<title>livevln bench</title><style>{STYLE}</style></head><body>
+<h1>livevln bench</h1>
+<p>Command: <code>{html.escape(manifest.get("command", ""))}</code><br>
+livevln {html.escape(str(manifest.get("livevln_version", "")))}; {html.escape(facts)}</p>
+<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" alt="waiting ratio per runtime">
+{"".join(sections)}
+</body></html>
+"""
+    path = run_dir / "report.html"
+    path.write_text(page)
+    return path
+
+
+def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]], img: Path,
+                     profile: str, episode: int) -> Path:
+    from livevln.experiments.plots import trajectories
+    from livevln.world.episodes import load_episodes
+    from livevln.world.sim import World
+
+    split = doc["config"].get("split", "val_unseen")
+    episodes = load_episodes(split)
+    ep = episodes[episode]
+    world = World.from_seed(ep.scene_seed, width=64, height=48)
+    try:
+        return trajectories(world.scene, world.grid, ep.reference_path, ep.goal,
+                            {name: e["trajectory"] for name, e in chosen},
+                            img / f"trajectory_{profile}_ep{episode}.png", ep.instruction)
+    finally:
+        world.close()

@@ -1,0 +1,115 @@
+"""Runs one world episode of a runtime: MuJoCo apartment, oracle navigator, simulated robot."""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+from livevln.adapters.navigators.oracle import OracleConfig, OracleNavigator, perceived_goal
+from livevln.adapters.robots.sim import SimRobot
+from livevln.adapters.timemodel.profile import Profile
+from livevln.core.events import Outcome
+from livevln.core.metrics import continuity_metrics
+from livevln.core.runtime import Runtime
+from livevln.core.variants import PRESETS, make_config
+from livevln.drivers.virtual import VirtualDriver
+from livevln.world.episodes import Episode, check_start
+from livevln.world.metrics import navigation_metrics
+from livevln.world.navmesh import GeodesicField, geodesic_field
+from livevln.world.sim import Noise, World
+
+
+@dataclass(frozen=True, slots=True)
+class WorldConfig:
+    """Noise knobs of the world and the oracle (on by default: stale plans cost success)."""
+
+    oracle: OracleConfig = field(default_factory=OracleConfig)
+    actuation: Noise = field(default_factory=Noise)
+    render: bool = False
+    width: int = 640
+    height: int = 480
+
+
+class WorldCache:
+    """Keeps the last few compiled scenes and goal fields: scenes repeat across episodes."""
+
+    def __init__(self, config: WorldConfig, size: int = 4) -> None:
+        self.config = config
+        self.size = size
+        self._worlds: OrderedDict[int, World] = OrderedDict()
+        self._fields: dict[tuple[str, int], tuple[GeodesicField, ...]] = {}
+
+    def world(self, episode: Episode) -> World:
+        seed = episode.scene_seed
+        if seed not in self._worlds:
+            self._worlds[seed] = World.from_seed(
+                seed, width=self.config.width, height=self.config.height,
+                noise=self.config.actuation)
+            while len(self._worlds) > self.size:
+                _, old = self._worlds.popitem(last=False)
+                old.close()
+        self._worlds.move_to_end(seed)
+        return self._worlds[seed]
+
+    def fields(self, episode: Episode, seed: int) -> tuple[GeodesicField, ...]:
+        """The true goal's shortest-distance field (task metrics), and the oracle's fields
+        to the goal it perceives: shortest distance (when to stop) and clearance (planning)."""
+        key = (episode.episode_id, seed)
+        if key not in self._fields:
+            if len(self._fields) > 64:
+                self._fields.clear()
+            world = self.world(episode)
+            true = geodesic_field(world.grid, episode.goal)
+            goal = perceived_goal(world, true, self.config.oracle.goal_noise_m, seed)
+            self._fields[key] = (
+                true,
+                geodesic_field(world.grid, goal),
+                geodesic_field(world.grid, goal, keep_clear_m=0.35),
+            )
+        return self._fields[key]
+
+
+def run_world_episode(
+    runtime_name: str,
+    profile: Profile,
+    episode: Episode,
+    index: int,
+    seed: int,
+    cache: WorldCache,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """One episode; returns its metrics (continuity and task), rounds, units and trajectory."""
+    world = cache.world(episode)
+    check_start(episode, world)
+    episode_seed = seed * 100_003 + index
+    field, belief, plan = cache.fields(episode, episode_seed)
+    world.reseed(episode_seed)
+    preset = PRESETS[profile.navigator]
+    runtime = Runtime(make_config(runtime_name, preset, profile.duration_prior(), **overrides))
+    navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
+                                seed=episode_seed, plan=plan)
+    robot = SimRobot(world, episode, render=cache.config.render)
+    driver = VirtualDriver(runtime, navigator, robot, profile.for_episode(seed, index),
+                           instruction=episode.instruction)
+    record = driver.run()
+    metrics = continuity_metrics(record)
+    metrics.update(navigation_metrics(
+        robot.trajectory, episode.reference_path, field,
+        stopped=record.outcome is Outcome.STOPPED, success_distance=episode.goal_radius))
+    metrics["collisions"] = float(world.collisions)
+    return {
+        "episode": index,
+        "episode_id": episode.episode_id,
+        "outcome": record.outcome.value if record.outcome else None,
+        "metrics": metrics,
+        "rounds": [r.to_dict() for r in record.rounds],
+        "units": [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
+                   u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
+        "trajectory": [[round(x, 3), round(y, 3)] for x, y in robot.trajectory],
+    }
+
+
+def finite(value: float) -> float:
+    return value if math.isfinite(value) else 0.0

@@ -1,0 +1,1 @@
+"""The embedded world: MuJoCo apartments, occupancy and geodesics, episodes, navigation metrics."""
