@@ -4,9 +4,19 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint typecheck unit clean
+# Headless OpenGL for MuJoCo's renderer (EGL with Mesa's software driver), from Debian.
+GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1
 
-$(STAMP): pyproject.toml
+.PHONY: demo test lint typecheck unit clean gl-libs
+
+gl-libs:
+	@if command -v dpkg >/dev/null 2>&1 && ! dpkg -s $(GL_PACKAGES) >/dev/null 2>&1; then \
+		echo "installing headless GL libraries: $(GL_PACKAGES)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+			--no-install-recommends $(GL_PACKAGES); \
+	fi
+
+$(STAMP): pyproject.toml | gl-libs
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,sim,report]'
 	@touch $(STAMP)
@@ -17,7 +27,7 @@ demo: $(STAMP)
 test: $(STAMP) lint typecheck unit
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests benchmarks
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

@@ -134,6 +134,17 @@ def build_parser() -> argparse.ArgumentParser:
     episodes.add_argument("--seed", type=int, default=0)
     episodes.add_argument("--out", type=Path, required=True, help="output .json.gz file")
 
+    render = sub.add_parser(
+        "render",
+        help="save what the robot sees at an episode's start: RGB and depth PNGs",
+        description="Render the start view of one episode (RGB, and depth scaled 0-5 m).",
+    )
+    render.add_argument("--split", default="val_unseen")
+    render.add_argument("--episode", type=int, default=0)
+    render.add_argument("--width", type=_positive, default=640)
+    render.add_argument("--height", type=_positive, default=480)
+    render.add_argument("--out", type=Path, default=Path("runs/frames"))
+
     demo = sub.add_parser(
         "demo",
         help="the main job: a short bench of the paper's runtimes on navida-g1",
@@ -167,6 +178,33 @@ def _seeds(text: str) -> list[int]:
     if not out:
         raise ConfigError(f"no scene seeds in {text!r}")
     return out
+
+
+def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
+    import numpy as np
+    from PIL import Image
+
+    from livevln.world.episodes import load_episodes
+    from livevln.world.sim import World
+
+    episodes = load_episodes(split)
+    if not 0 <= index < len(episodes):
+        raise ConfigError(f"--episode must be in 0..{len(episodes) - 1}, got {index}")
+    episode = episodes[index]
+    world = World.from_seed(episode.scene_seed, width=width, height=height)
+    try:
+        rgb, depth = world.render(episode.start)
+    finally:
+        world.close()
+    out.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb).save(out / "rgb.png")
+    assert depth is not None
+    scaled = np.clip(depth / 5.0, 0.0, 1.0)
+    Image.fromarray((255 * (1.0 - scaled)).astype(np.uint8)).save(out / "depth.png")
+    np.save(out / "depth_m.npy", depth)
+    print(f"{episode.episode_id}: {episode.instruction}")
+    print(f"wrote {out}/rgb.png, {out}/depth.png (near = bright, 5 m = black), depth_m.npy")
+    return 0
 
 
 def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
@@ -271,6 +309,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 runtimes=args.runtimes)
             print(f"report rebuilt: {path}")
             return 0
+        if args.command == "render":
+            return _render(args.split, args.episode, args.width, args.height, args.out)
         if args.command == "episodes":
             from livevln.world.episodes import generate_split, save_episodes
 

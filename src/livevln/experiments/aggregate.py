@@ -40,6 +40,18 @@ def bootstrap_ci(
     return (float(lo), float(hi))
 
 
+def paired_difference_ci(values: Sequence[float], baseline: Sequence[float], *,
+                         n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of (value - baseline) over the same episodes, with its 95% bootstrap interval."""
+    diffs = [(v if math.isfinite(v) else 0.0) - (b if math.isfinite(b) else 0.0)
+             for v, b in zip(values, baseline, strict=True)]
+    lo, hi = bootstrap_ci(diffs, n_boot=n_boot, seed=seed)
+    return (mean_of(diffs), lo, hi)
+
+
+PAIRED_METRICS = ("sr", "spl", "ndtw", "t_episode", "t_wait")
+
+
 def episode_means(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:
     keys = per_episode[0].keys() if per_episode else ()
     return {k: mean_of([m[k] for m in per_episode]) for k in keys}
@@ -82,6 +94,12 @@ def summarize(
         }
         if baseline is not None:
             entry["reduction_vs_blocking"] = reductions(means, baseline)
+            base_eps = [e["metrics"] for e in entries["blocking"]]
+            if len(base_eps) == len(per_episode):
+                entry["paired_vs_blocking"] = {
+                    k: paired_difference_ci([m[k] for m in per_episode],
+                                            [m[k] for m in base_eps])
+                    for k in PAIRED_METRICS if k in means}
         runtimes[name] = entry
     config = {"profile": profile.to_dict(), **settings, "livevln_version": __version__,
               "python": platform.python_version()}

@@ -98,22 +98,32 @@ def task_table(doc: dict[str, Any]) -> TableData:
     table = TableData(f"Task metrics (Table I layout), profile {_name(doc)}, "
                       f"{doc['config']['episodes']} episodes of {doc['config'].get('split', '')}",
                       ["runtime", "NE m", "OS", "SR [95% CI]", "SPL [95% CI]", "nDTW [95% CI]",
-                       "SDTW", "path m", "collisions"])
+                       "SDTW", "path m", "collisions", "dSR vs blocking", "dSPL", "dnDTW"])
 
     def ci(entry: dict[str, Any], key: str) -> str:
         lo, hi = entry["ci95"].get(key, (0.0, 0.0))
         return f"{100 * entry['episode_mean'][key]:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
+    def paired(entry: dict[str, Any], key: str) -> str:
+        diff = entry.get("paired_vs_blocking", {}).get(key)
+        if diff is None:
+            return "-"
+        mean, lo, hi = diff
+        return f"{100 * mean:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
     for name, entry in doc["runtimes"].items():
         m = entry["episode_mean"]
         table.rows.append([name, f"{m['ne']:.2f}", f"{100 * m['os']:.1f}", ci(entry, "sr"),
                            ci(entry, "spl"), ci(entry, "ndtw"), f"{100 * m['sdtw']:.1f}",
-                           f"{m['path_length']:.2f}", f"{m.get('collisions', 0.0):.1f}"])
+                           f"{m['path_length']:.2f}", f"{m.get('collisions', 0.0):.1f}",
+                           paired(entry, "sr"), paired(entry, "spl"), paired(entry, "ndtw")])
     return table
 
 
 def ablation_table(doc: dict[str, Any]) -> TableData:
-    """Table III: the paper's NaVIDA ablation variants, ours beside the paper's numbers."""
+    """Table III: the paper's NaVIDA ablation variants, ours beside the paper's numbers (the
+    paper's columns only for a NaVIDA profile: its ablation is NaVIDA's)."""
+    navida = doc["config"]["profile"].get("navigator") == "navida"
     table = TableData(f"Ablation (Table III layout), profile {_name(doc)}",
                       ["variant", "SR", "N_round", "eta_wait", "N_pause",
                        "paper SR", "paper N_round", "paper eta_wait", "paper N_pause"])
@@ -123,9 +133,10 @@ def ablation_table(doc: dict[str, Any]) -> TableData:
             continue
         m = entry["episode_mean"]
         sr = _fmt("{:.1f}", 100 * m["sr"]) if "sr" in m else "-"
+        ref = ([f"{paper['sr']:.1f}", f"{paper['n_round']:.2f}", f"{paper['eta_wait']:.1%}",
+                f"{paper['n_pause']:.2f}"] if navida else ["-"] * 4)
         table.rows.append([name, sr, f"{m['n_round']:.2f}", f"{m['eta_wait']:.1%}",
-                           f"{m['n_pause']:.2f}", f"{paper['sr']:.1f}", f"{paper['n_round']:.2f}",
-                           f"{paper['eta_wait']:.1%}", f"{paper['n_pause']:.2f}"])
+                           f"{m['n_pause']:.2f}", *ref])
     return table
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import random
 from dataclasses import dataclass
 from typing import Any
@@ -45,17 +44,12 @@ class Noise:
     drift_deg: float = 1.5  # heading error accumulated per forward step
 
 
-def _setup_gl() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
-
 class World:
     """One apartment with one agent. Moves are exact units with collision checks on the grid."""
 
     def __init__(self, scene: Scene, *, width: int = 640, height: int = 480,
                  steps: StepSizes | None = None, noise: Noise | None = None, seed: int = 0
                  ) -> None:
-        _setup_gl()
         import mujoco
 
         self.scene = scene

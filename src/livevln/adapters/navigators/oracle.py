@@ -70,7 +70,8 @@ class OracleNavigator:
         iy, ix = grid.index(pose.x, pose.y)
         ny, nx = grid.shape
         for r in range(1, 20):
-            cells = [(jy, jx) for jy in range(iy - r, iy + r + 1) for jx in range(ix - r, ix + r + 1)
+            cells = [(jy, jx)
+                     for jy in range(iy - r, iy + r + 1) for jx in range(ix - r, ix + r + 1)
                      if 0 <= jy < ny and 0 <= jx < nx and grid.free[jy, jx]]
             if cells:
                 jy, jx = min(cells, key=lambda c: (c[0] - iy) ** 2 + (c[1] - ix) ** 2)
