@@ -53,3 +53,10 @@ def test_robot_side_imports_without_heavy_packages() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_world_imports_only_the_core_and_itself() -> None:
+    for path in (SRC / "world").glob("*.py"):
+        for name in _imports(path):
+            if name.startswith("livevln."):
+                assert name.startswith(("livevln.core", "livevln.world")), f"{path.name}: {name}"

@@ -108,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="worker processes (default: 1)")
     bench.add_argument("--out", type=Path, default=Path("runs/bench"),
                        help="run folder (default: runs/bench)")
+    bench.add_argument("--noise-scale", type=float, default=1.0, metavar="F",
+                       help="multiply every noise (pose estimate, goal grounding, actuation) by "
+                            "F; 0 is a noiseless oracle (default: 1)")
     bench.add_argument("--report-episode", type=int, default=0, metavar="N",
                        help="episode shown in the report's timeline and trajectory (default: 0)")
 
@@ -209,18 +212,22 @@ def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
 
 def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
            episodes: int | None, seed: int, workers: int, out: Path, report_episode: int,
-           command: str) -> int:
+           command: str, noise_scale: float = 1.0) -> int:
     from rich.console import Console
     from rich.progress import Progress, TaskID
 
     from livevln.experiments.bench import BenchConfig, run_bench, write_run
     from livevln.experiments.report import build_report
     from livevln.experiments.tables import tables_for, to_rich
+    from livevln.experiments.world_runner import scaled_noise
     from livevln.world.episodes import load_episodes
 
+    if noise_scale < 0:
+        raise ConfigError(f"--noise-scale must be >= 0, got {noise_scale}")
     console = Console(width=None if sys.stdout.isatty() else 180)
     config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
-                         episodes=episodes, seed=seed, workers=workers)
+                         episodes=episodes, seed=seed, workers=workers,
+                         world=scaled_noise(noise_scale))
     n_eps = len(load_episodes(split)[: episodes])
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("bench", total=len(runtimes) * len(profiles) * n_eps)
@@ -232,7 +239,7 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
     manifest = {"command": command, "livevln_version": __version__,
                 "config": {"runtimes": list(runtimes), "profiles": list(profiles),
                            "split": split, "episodes": n_eps, "seed": seed,
-                           "workers": workers}}
+                           "workers": workers, "noise_scale": noise_scale}}
     write_run(out, docs, timing, manifest)
     for doc in docs.values():
         for table in tables_for(doc):
@@ -296,7 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
             return _bench(args.runtimes, profiles, args.split, args.episodes, args.seed,
                           args.workers, args.out, args.report_episode,
-                          "livevln " + " ".join(argv if argv is not None else sys.argv[1:]))
+                          "livevln " + " ".join(argv if argv is not None else sys.argv[1:]),
+                          args.noise_scale)
         if args.command == "demo":
             return _bench(DEMO_RUNTIMES, ("navida-g1",), "val_unseen", args.episodes, args.seed,
                           args.workers, args.out, 0, "livevln demo")

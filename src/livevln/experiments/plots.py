@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -88,7 +89,7 @@ def trajectories(scene: Any, grid: Any, reference: Sequence[tuple[float, float]]
     ax.add_patch(plt.Circle(goal, 3.0, fill=False, linestyle=":", color="goldenrod"))
     ax.set_aspect("equal")
     ax.legend(fontsize=7, loc="best")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 80), fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -101,7 +102,7 @@ def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
     plt = _pyplot()
     profiles = list(values)
     runtimes = list(next(iter(values.values())))
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(runtimes) * len(profiles)), 4))
+    fig, ax = plt.subplots(figsize=(min(12, max(6, 0.6 * len(runtimes) * len(profiles))), 4))
     width = 0.8 / len(profiles)
     for j, prof in enumerate(profiles):
         xs = [i + j * width for i in range(len(runtimes))]

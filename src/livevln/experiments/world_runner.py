@@ -32,6 +32,19 @@ class WorldConfig:
     height: int = 480
 
 
+def scaled_noise(scale: float) -> WorldConfig:
+    """The default world with every noise (perception, grounding, actuation) times ``scale``."""
+    base = WorldConfig()
+    o, a = base.oracle, base.actuation
+    return WorldConfig(
+        oracle=OracleConfig(pose_noise_m=o.pose_noise_m * scale,
+                            yaw_noise_deg=o.yaw_noise_deg * scale,
+                            goal_noise_m=o.goal_noise_m * scale, noise_time_s=o.noise_time_s,
+                            stop_radius_m=o.stop_radius_m, lookahead_m=o.lookahead_m),
+        actuation=Noise(a.forward_rel * scale, a.turn_deg * scale, a.drift_deg * scale),
+    )
+
+
 class WorldCache:
     """Keeps the last few compiled scenes and goal fields: scenes repeat across episodes."""
 
