@@ -1,0 +1,1 @@
+"""Transport: the versioned WebSocket + msgpack protocol, its server and its client."""

@@ -1,0 +1,240 @@
+"""Real-time driver: the same core on a monotonic clock, an execution and an inference thread."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from livevln.core.events import (
+    Abort,
+    End,
+    Execute,
+    Halt,
+    ReplyFailed,
+    ReplyReceived,
+    RequestSent,
+    Sense,
+    Start,
+    UnitDone,
+)
+from livevln.core.records import EpisodeRecord
+from livevln.core.runtime import Runtime
+from livevln.drivers.eventlog import EventLog
+from livevln.ports.navigator import Navigator, NavRequest, Observation
+from livevln.ports.robot import Robot
+
+
+@dataclass(frozen=True, slots=True)
+class _Done:
+    seq: int
+    t: float
+    error: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Sent:
+    round: int
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Replied:
+    round: int
+    units: tuple[Any, ...]
+    readable: bool
+    text: str
+    t: float
+    timing: dict[str, float]
+
+
+_STOP = object()
+
+
+class RealtimeDriver:
+    """Runs one episode in real time.
+
+    The core lives on the calling thread; an execution thread runs ``robot.execute`` (blocking,
+    one unit at a time) and an inference thread senses, sends and waits for the navigator. Every
+    timestamp is taken where it happens and divided by ``time_scale``, so the core and its
+    metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
+    Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
+    """
+
+    def __init__(
+        self,
+        runtime: Runtime,
+        navigator: Navigator,
+        robot: Robot,
+        *,
+        time_scale: float = 1.0,
+        instruction: str = "",
+        log: EventLog | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        on_reply_timing: Callable[[int, dict[str, float]], None] | None = None,
+    ) -> None:
+        if time_scale <= 0:
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        self.runtime = runtime
+        self.navigator = navigator
+        self.robot = robot
+        self.time_scale = time_scale
+        self.instruction = instruction
+        self.log = log
+        self.clock = clock
+        self.on_reply_timing = on_reply_timing
+        self.reply_timing: dict[int, dict[str, float]] = {}
+        self._events: queue.Queue[Any] = queue.Queue()
+        self._exec_q: queue.Queue[Any] = queue.Queue()
+        self._sense_q: queue.Queue[Any] = queue.Queue()
+        self._t0 = 0.0
+        self._last = 0.0
+        self._steps_done = 0
+        self._steps_at_sense = 0
+        self._ended = False
+
+    def now(self) -> float:
+        return (self.clock() - self._t0) / self.time_scale
+
+    # ---- worker threads ------------------------------------------------------------------
+
+    def _execution(self) -> None:
+        while True:
+            item = self._exec_q.get()
+            if item is _STOP:
+                return
+            seq, unit = item
+            try:
+                self.robot.execute(unit)
+            except Exception as exc:  # a robot fault ends the episode, it does not hang it
+                self._events.put(_Done(seq, self.now(), f"{type(exc).__name__}: {exc}"))
+                continue
+            self._events.put(_Done(seq, self.now()))
+
+    def _inference(self) -> None:
+        while True:
+            item = self._sense_q.get()
+            if item is _STOP:
+                return
+            command, steps = item
+            frame = self.robot.sense()
+            t_obs = self.now()
+            request = NavRequest(
+                round=command.round,
+                observation=Observation(command.round, t_obs, frame, steps),
+                pending=command.pending,
+                progress=command.progress,
+                instruction=self.instruction,
+            )
+            self._events.put(_Sent(command.round, self.now()))
+            try:
+                reply = self.navigator.infer(request)
+            except Exception as exc:  # the port must not raise; if it does, it is a miss
+                self._events.put(_Replied(command.round, (), False,
+                                          f"{type(exc).__name__}: {exc}", self.now(), {}))
+                continue
+            self._events.put(_Replied(reply.round, reply.units, reply.readable, reply.text,
+                                      self.now(), dict(reply.timing)))
+
+    # ---- the core's thread ---------------------------------------------------------------
+
+    def run(self) -> EpisodeRecord:
+        self.navigator.reset()
+        self.robot.reset()
+        threads = [threading.Thread(target=self._execution, name="livevln-exec", daemon=True),
+                   threading.Thread(target=self._inference, name="livevln-infer", daemon=True)]
+        for thread in threads:
+            thread.start()
+        self._t0 = self.clock()
+        try:
+            self._feed(Start(), 0.0)
+            while not self._ended:
+                deadline = self.runtime.next_deadline()
+                timeout = None if deadline is None else max(0.0, deadline - self.now())
+                try:
+                    item = self._events.get(timeout=None if timeout is None
+                                            else timeout * self.time_scale)
+                except queue.Empty:
+                    self._dispatch(self.runtime.poll(self._stamp(self.now())))
+                    continue
+                self._on_item(item)
+        except KeyboardInterrupt:
+            self.robot.halt()  # first, before anything else
+            self._abort("interrupted by the operator")
+            raise
+        except Exception as exc:
+            self.robot.halt()
+            self._abort(f"driver error: {type(exc).__name__}: {exc}")
+            raise
+        finally:
+            self.robot.halt()
+            self._exec_q.put(_STOP)
+            self._sense_q.put(_STOP)
+            if self.log is not None:
+                self.log.rounds(self.runtime.record, final=True)
+        return self.runtime.record
+
+    def _abort(self, reason: str) -> None:
+        if not self._ended:
+            self._feed(Abort(reason), self.now())
+
+    def _stamp(self, t: float) -> float:
+        # Events reach the core in arrival order; keep its clock monotonic.
+        self._last = max(self._last, t)
+        return self._last
+
+    def _feed(self, event: Any, t: float) -> None:
+        now = self._stamp(t)
+        if self.log is not None:
+            self.log.event(now, type(event).__name__,
+                           **{k: getattr(event, k) for k in ("round", "seq", "reason")
+                              if hasattr(event, k)})
+        self.runtime.handle(event, now)
+        self._dispatch(self.runtime.poll(now))
+
+    def _on_item(self, item: Any) -> None:
+        if isinstance(item, _Done):
+            if self.runtime.executing != item.seq:
+                return  # cut short by the end of the episode
+            if item.error is not None:
+                self._feed(Abort(f"robot fault: {item.error}"), item.t)
+                return
+            unit = self.runtime.record.units[item.seq]
+            self._steps_done += unit.unit.steps
+            self._feed(UnitDone(item.seq), item.t)
+            if self.log is not None:
+                self.log.unit(unit)
+                self.log.rounds(self.runtime.record)
+        elif isinstance(item, _Sent):
+            if self.runtime.in_flight == item.round:
+                self._feed(RequestSent(item.round), item.t)
+        elif isinstance(item, _Replied):
+            self.reply_timing[item.round] = item.timing
+            if self.on_reply_timing is not None:
+                self.on_reply_timing(item.round, item.timing)
+            if self.runtime.in_flight != item.round:
+                self._feed(ReplyReceived(item.round, item.units), item.t)  # counted as stale
+            elif item.readable and item.units:
+                self._feed(ReplyReceived(item.round, item.units), item.t)
+            else:
+                self._feed(ReplyFailed(item.round, item.text or "empty answer"), item.t)
+
+    def _dispatch(self, commands: list[Any]) -> None:
+        now = self.now()
+        for command in commands:
+            if self.log is not None:
+                self.log.command(now, command)
+            if isinstance(command, Sense):
+                steps = self._steps_done - self._steps_at_sense
+                self._steps_at_sense = self._steps_done
+                self._sense_q.put((command, steps))
+            elif isinstance(command, Execute):
+                self._exec_q.put((command.seq, command.unit))
+            elif isinstance(command, Halt):
+                self.robot.halt()
+            elif isinstance(command, End):
+                self.robot.halt()
+                self._ended = True
