@@ -137,6 +137,73 @@ def build_parser() -> argparse.ArgumentParser:
     episodes.add_argument("--seed", type=int, default=0)
     episodes.add_argument("--out", type=Path, required=True, help="output .json.gz file")
 
+    srv = sub.add_parser(
+        "serve",
+        help="host a navigator behind a WebSocket server (msgpack frames)",
+        description=(
+            "Serve a navigator to robot clients: versioned handshake, one navigator state per "
+            "session, inference in worker threads, server timing in every reply, GET /healthz, "
+            "graceful shutdown on SIGINT/SIGTERM. Binds 127.0.0.1 unless told otherwise."
+        ),
+    )
+    srv.add_argument("--navigator", default="oracle", help="servable navigator (default: oracle)")
+    srv.add_argument("--preset", default="navida", choices=("navida", "streamvln"),
+                     help="unit grammar and horizon the navigator answers in (default: navida)")
+    srv.add_argument("--host", default="127.0.0.1")
+    srv.add_argument("--port", type=int, default=8765)
+    srv.add_argument("--token", default="", help="require this token in every client's hello")
+    srv.add_argument("--profile", default=None,
+                     help="simulate the model time of this profile (network + inference)")
+    srv.add_argument("--time-scale", type=float, default=1.0,
+                     help="multiply simulated times by this (default: 1)")
+    srv.add_argument("--max-frame-bytes", type=_positive, default=4 * 1024 * 1024)
+    srv.add_argument("--workers", type=_positive, default=4,
+                     help="inference worker threads (default: 4)")
+
+    run = sub.add_parser(
+        "run",
+        help="the robot client: run episodes in real time against a navigator server",
+        description=(
+            "Drive the simulated MuJoCo robot in real time (units take their profile duration) "
+            "with a runtime, against `livevln serve`. Writes a JSONL event log per episode, "
+            "the bench-schema JSON and tables into --out; `livevln report` reads them. Exits 1 "
+            "when an episode ended in error (server lost for good), 130 on Ctrl-C (robot "
+            "halted first)."
+        ),
+        epilog=_runtimes_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run.add_argument("--server", required=True, help="ws://host:port of `livevln serve`")
+    run.add_argument("--robot", choices=("sim",), default="sim",
+                     help="sim: the embedded MuJoCo robot in real time")
+    run.add_argument("--runtime", "--runtimes", dest="runtimes", type=_runtime_list,
+                     default=("livevln",), help="runtime(s), comma-separated (default: livevln)")
+    run.add_argument("--profile", default="navida-g1",
+                     help="unit durations and sensing time of the robot (default: navida-g1)")
+    run.add_argument("--split", default="val_unseen")
+    run.add_argument("--episodes", type=_positive, default=3)
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--time-scale", type=float, default=1.0,
+                     help="shorten every duration by this factor (default: 1, real speed)")
+    run.add_argument("--token", default="")
+    run.add_argument("--out", type=Path, default=Path("runs/run"))
+
+    loop = sub.add_parser(
+        "loopback",
+        help="start a server and a client on this machine and compare with virtual time",
+        description=(
+            "Start `livevln serve` in a child process on a free loopback port, run the client "
+            "in real time for the runtimes and episodes, then run the same episodes and seeds "
+            "in virtual time and print both side by side."
+        ),
+    )
+    loop.add_argument("--runtimes", type=_runtime_list, default=("blocking", "livevln"))
+    loop.add_argument("--profile", default="navida-g1")
+    loop.add_argument("--episodes", type=_positive, default=3)
+    loop.add_argument("--seed", type=int, default=0)
+    loop.add_argument("--time-scale", type=float, default=0.2)
+    loop.add_argument("--out", type=Path, default=Path("runs/loopback"))
+
     render = sub.add_parser(
         "render",
         help="save what the robot sees at an episode's start: RGB and depth PNGs",
@@ -317,6 +384,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 runtimes=args.runtimes)
             print(f"report rebuilt: {path}")
             return 0
+        if args.command in ("serve", "run", "loopback"):
+            from livevln.cli import deploy
+
+            command = "livevln " + " ".join(argv if argv is not None else sys.argv[1:])
+            if getattr(args, "time_scale", 1.0) <= 0:
+                raise ConfigError(f"--time-scale must be > 0, got {args.time_scale}")
+            if args.command == "serve":
+                return deploy.serve(args.navigator, args.preset, args.host, args.port,
+                                    args.token, args.profile, args.time_scale,
+                                    args.max_frame_bytes, args.workers)
+            if args.command == "run":
+                return deploy.run(args.server, args.runtimes, args.profile, args.split,
+                                  args.episodes, args.seed, args.time_scale, args.token,
+                                  args.out, command)
+            return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,
+                                   args.time_scale, args.out, command)
         if args.command == "render":
             return _render(args.split, args.episode, args.width, args.height, args.out)
         if args.command == "episodes":

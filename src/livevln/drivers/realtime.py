@@ -75,6 +75,7 @@ class RealtimeDriver:
         log: EventLog | None = None,
         clock: Callable[[], float] = time.monotonic,
         on_reply_timing: Callable[[int, dict[str, float]], None] | None = None,
+        join_timeout_s: float = 30.0,
     ) -> None:
         if time_scale <= 0:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
@@ -86,6 +87,7 @@ class RealtimeDriver:
         self.log = log
         self.clock = clock
         self.on_reply_timing = on_reply_timing
+        self.join_timeout_s = join_timeout_s
         self.reply_timing: dict[int, dict[str, float]] = {}
         self._events: queue.Queue[Any] = queue.Queue()
         self._exec_q: queue.Queue[Any] = queue.Queue()
@@ -173,6 +175,10 @@ class RealtimeDriver:
             self.robot.halt()
             self._exec_q.put(_STOP)
             self._sense_q.put(_STOP)
+            # A request still in flight finishes (or meets its deadline) before the navigator
+            # is used again for the next episode; its reply is dropped.
+            for thread in threads:
+                thread.join(timeout=self.join_timeout_s)
             if self.log is not None:
                 self.log.rounds(self.runtime.record, final=True)
         return self.runtime.record

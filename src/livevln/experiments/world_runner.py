@@ -84,6 +84,11 @@ class WorldCache:
         return self._fields[key]
 
 
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of a run seeded ``seed`` (noise and oracle streams)."""
+    return seed * 100_003 + index
+
+
 def run_world_episode(
     runtime_name: str,
     profile: Profile,
@@ -96,13 +101,13 @@ def run_world_episode(
     """One episode; returns its metrics (continuity and task), rounds, units and trajectory."""
     world = cache.world(episode)
     check_start(episode, world)
-    episode_seed = seed * 100_003 + index
-    field, belief, plan = cache.fields(episode, episode_seed)
-    world.reseed(episode_seed)
+    noise_seed = episode_seed(seed, index)
+    field, belief, plan = cache.fields(episode, noise_seed)
+    world.reseed(noise_seed)
     preset = PRESETS[profile.navigator]
     runtime = Runtime(make_config(runtime_name, preset, profile.duration_prior(), **overrides))
     navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
-                                seed=episode_seed, plan=plan)
+                                seed=noise_seed, plan=plan)
     robot = SimRobot(world, episode, render=cache.config.render)
     driver = VirtualDriver(runtime, navigator, robot, profile.for_episode(seed, index),
                            instruction=episode.instruction)

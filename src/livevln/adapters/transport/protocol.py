@@ -41,7 +41,8 @@ class Reset:
 
     instruction: str = ""
     episode: dict[str, Any] = field(default_factory=dict)  # a VLN-CE episode entry, or {}
-    seed: int = 0
+    seed: int = 0  # the run's seed
+    index: int = 0  # the episode's index in the run: (seed, index) seeds every noise stream
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +71,13 @@ class Welcome:
 
 
 @dataclass(frozen=True, slots=True)
+class Ready:
+    """The session's navigator is built for the episode of the last reset."""
+
+    session: str
+
+
+@dataclass(frozen=True, slots=True)
 class Reply:
     round: int
     units: list[list[Any]]
@@ -87,11 +95,11 @@ class Error:
     round: int | None = None
 
 
-Message = Hello | Reset | Infer | Welcome | Reply | Error
+Message = Hello | Reset | Infer | Welcome | Ready | Reply | Error
 
 TYPES: dict[str, type] = {
     "hello": Hello, "reset": Reset, "infer": Infer,
-    "welcome": Welcome, "reply": Reply, "error": Error,
+    "welcome": Welcome, "ready": Ready, "reply": Reply, "error": Error,
 }
 NAMES = {cls: name for name, cls in TYPES.items()}
 

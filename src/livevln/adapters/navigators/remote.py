@@ -1,0 +1,210 @@
+"""The Navigator port over the network: a client of ``livevln serve``, with deadlines, retries."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.sync.client import ClientConnection, connect
+
+from livevln.adapters.transport.protocol import (
+    MAX_FRAME_BYTES,
+    Error,
+    Hello,
+    Infer,
+    Ready,
+    Reply,
+    Reset,
+    Welcome,
+    decode,
+    encode,
+    units_from_wire,
+    units_to_wire,
+)
+from livevln.core.errors import LiveVLNError, RemoteProtocolError
+from livevln.ports.navigator import NavReply, NavRequest
+
+log = logging.getLogger("livevln.client")
+
+
+class ServerError(LiveVLNError):
+    """The server refused us for good (bad token, wrong protocol, bad episode)."""
+
+
+@dataclass(frozen=True, slots=True)
+class RemoteConfig:
+    url: str
+    token: str = ""
+    request_timeout_s: float = 5.0  # deadline of one inference call, in wall seconds
+    connect_timeout_s: float = 3.0
+    backoff_s: float = 0.2  # first reconnect delay, doubled up to backoff_max_s
+    backoff_max_s: float = 2.0
+
+
+class RemoteNavigator:
+    """Talks to a navigator server. ``infer`` never raises: a lost server, a timeout or an
+    error reply comes back as an unreadable reply, which the runtime treats as a miss; the
+    next call reconnects (with backoff) and replays the episode's reset."""
+
+    def __init__(self, config: RemoteConfig) -> None:
+        self.config = config
+        self._ws: ClientConnection | None = None
+        self.welcome: Welcome | None = None
+        self._reset: Reset | None = None
+        self._next_attempt = 0.0
+        self._backoff = config.backoff_s
+        self.reconnects = 0
+        self.failures: list[str] = []
+        self._lock = threading.RLock()  # one call on the socket at a time
+
+    # ---- connection ----------------------------------------------------------------------
+
+    def connect(self) -> Welcome:
+        """Open the session (raises ServerError when refused, OSError when unreachable)."""
+        self.close()
+        try:
+            ws = connect(self.config.url, open_timeout=self.config.connect_timeout_s,
+                         max_size=4 * MAX_FRAME_BYTES, compression=None)
+        except (InvalidURI, InvalidHandshake) as exc:
+            raise ServerError(f"cannot open {self.config.url}: {exc}") from None
+        try:
+            ws.send(encode(Hello(token=self.config.token)))
+            answer = decode(self._recv(ws, self.config.connect_timeout_s))
+        except (ConnectionClosed, TimeoutError, RemoteProtocolError) as exc:
+            ws.close()
+            raise ServerError(f"handshake with {self.config.url} failed: {exc}") from None
+        if isinstance(answer, Error):
+            ws.close()
+            raise ServerError(f"server refused the session: {answer.code}: {answer.message}")
+        if not isinstance(answer, Welcome):
+            ws.close()
+            raise ServerError(f"expected welcome, got {type(answer).__name__}")
+        self._ws, self.welcome = ws, answer
+        self._backoff = self.config.backoff_s
+        return answer
+
+    @staticmethod
+    def _recv(ws: ClientConnection, timeout: float) -> bytes:
+        data = ws.recv(timeout=timeout)
+        if isinstance(data, str):
+            raise RemoteProtocolError("server sent a text frame")
+        return data
+
+    def close(self) -> None:
+        if self._ws is not None:
+            with contextlib.suppress(Exception):  # a dead socket fails to close in many ways
+                self._ws.close()
+            self._ws = None
+
+    def start_episode(self, reset: Reset) -> None:
+        """Tell the server which episode comes next (kept, and replayed after a reconnect)."""
+        with self._lock:
+            self._reset = reset
+            if self._ws is None:
+                self.connect()
+            self._send_reset()
+
+    def _send_reset(self) -> None:
+        assert self._ws is not None and self._reset is not None
+        self._ws.send(encode(self._reset))
+        deadline = time.monotonic() + max(self.config.request_timeout_s, 10.0)
+        while True:
+            answer = decode(self._recv(self._ws, max(0.01, deadline - time.monotonic())))
+            if isinstance(answer, Ready):
+                return
+            if isinstance(answer, Error):
+                raise ServerError(f"server refused the episode: {answer.code}: {answer.message}")
+
+    def _ensure(self, deadline: float) -> bool:
+        if self._ws is not None:
+            return True
+        now = time.monotonic()
+        if now < self._next_attempt:
+            return False
+        try:
+            self.connect()
+            if self._reset is not None:
+                self._send_reset()
+            self.reconnects += 1
+            return True
+        except (OSError, ServerError, TimeoutError, ConnectionClosed) as exc:
+            self.close()
+            self.failures.append(f"reconnect: {exc}")
+            self._next_attempt = now + self._backoff
+            self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
+            return False
+
+    # ---- the Navigator port --------------------------------------------------------------
+
+    def reset(self) -> None:
+        pass  # the episode was announced by start_episode
+
+    def infer(self, request: NavRequest) -> NavReply:
+        with self._lock:
+            return self._infer(request)
+
+    def _infer(self, request: NavRequest) -> NavReply:
+        started = time.monotonic()
+        deadline = started + self.config.request_timeout_s
+        if not self._ensure(deadline):
+            return self._failed(request, "server unreachable")
+        assert self._ws is not None
+        message = Infer(round=request.round, t=request.observation.t,
+                        frame=frame_to_wire(request.observation.frame),
+                        pending=units_to_wire(request.pending), progress=request.progress,
+                        steps_since_last=request.observation.steps_since_last,
+                        instruction=request.instruction)
+        try:
+            self._ws.send(encode(message))
+            sent = time.monotonic()
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                answer = decode(self._recv(self._ws, left))
+                if isinstance(answer, Reply) and answer.round == request.round:
+                    received = time.monotonic()
+                    timing = dict(answer.timing)
+                    timing["client_s"] = received - started
+                    timing["transport_s"] = (received - sent) - timing.get("server_s", 0.0)
+                    return NavReply(request.round, units_from_wire(answer.units),
+                                    answer.readable, answer.text, timing)
+                if isinstance(answer, Error) and answer.round in (None, request.round):
+                    return self._failed(request, f"server error {answer.code}: {answer.message}")
+                # A reply for an older round arrived late: never applied to this one.
+        except TimeoutError:
+            # The reply may still come: carrying its round id, it is skipped when it does.
+            return self._failed(request, "deadline passed")
+        except (ConnectionClosed, OSError) as exc:
+            self.close()
+            return self._failed(request, f"connection lost: {type(exc).__name__}")
+        except RemoteProtocolError as exc:
+            return self._failed(request, f"bad reply: {exc}")
+
+    def _failed(self, request: NavRequest, why: str) -> NavReply:
+        self.failures.append(why)
+        return NavReply(request.round, (), readable=False, text=why)
+
+
+def frame_to_wire(frame: Any) -> dict[str, Any]:
+    """The robot's frame as a wire map: a pose as [x, y, yaw], an RGB array as JPEG."""
+    from livevln.adapters.transport.codec import jpeg_encode
+
+    if isinstance(frame, dict):
+        out: dict[str, Any] = {}
+        for key, value in frame.items():
+            if key == "pose" and hasattr(value, "yaw"):
+                out["pose"] = [value.x, value.y, value.yaw]
+            elif key == "rgb" and value is not None:
+                out["rgb_jpeg"] = jpeg_encode(value)
+            elif key == "depth":
+                continue  # depth stays on the robot unless a navigator asks for it
+            else:
+                out[key] = value
+        return out
+    return {"value": frame}

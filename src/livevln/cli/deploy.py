@@ -1,0 +1,185 @@
+"""The deployment commands: ``serve``, ``run`` and ``loopback`` (server and client on one host)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from livevln import __version__
+from livevln.core.errors import ConfigError
+
+
+def serve(navigator: str, preset: str, host: str, port: int, token: str,
+          profile: str | None, time_scale: float, max_frame_bytes: int, workers: int) -> int:
+    import asyncio
+
+    from livevln.adapters.navigators.served import SERVED, build_factory
+    from livevln.adapters.timemodel.profile import load_profile
+    from livevln.adapters.transport.protocol import Infer, Reset
+    from livevln.adapters.transport.server import NavigatorServer, ServerConfig
+
+    if navigator not in SERVED:
+        raise ConfigError(f"unknown navigator {navigator!r}; servable: {', '.join(SERVED)}")
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"livevln serve: listening on {host}: every host that reaches it can drive "
+              "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
+    nav_preset, factory = build_factory(navigator, preset)
+    delay = None
+    if profile is not None:
+        loaded = load_profile(profile)
+
+        def delay(reset: Reset) -> Callable[[Infer, int], float]:
+            timing = loaded.for_episode(reset.seed, reset.index)
+
+            def seconds(message: Infer, n_units: int) -> float:
+                return time_scale * timing.inference_s(
+                    frames=message.steps_since_last + 1, units=n_units, t=message.t)
+
+            return seconds
+
+    server = NavigatorServer(ServerConfig(navigator, nav_preset, factory, host=host, port=port,
+                                          token=token, max_frame_bytes=max_frame_bytes,
+                                          workers=workers, delay=delay))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    asyncio.run(server.serve())
+    print("livevln serve: stopped", file=sys.stderr)
+    return 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_healthy(port: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.1)
+    raise ConfigError(f"the server on port {port} did not become healthy in {timeout_s:.0f} s")
+
+
+def start_server_process(profile: str, time_scale: float, port: int | None = None,
+                         token: str = "", preset: str = "navida") -> tuple[subprocess.Popen[bytes],
+                                                                           int]:
+    port = port or _free_port()
+    cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator", "oracle",
+           "--preset", preset, "--port", str(port), "--profile", profile,
+           "--time-scale", str(time_scale)]
+    if token:
+        cmd += ["--token", token]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        wait_healthy(port)
+    except ConfigError:
+        proc.kill()
+        raise
+    return proc, port
+
+
+def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
+        seed: int, time_scale: float, token: str, out: Path, command: str) -> int:
+    from rich.console import Console
+
+    from livevln.adapters.timemodel.profile import load_profile
+    from livevln.experiments.deploy import RunConfig, run_realtime
+    from livevln.experiments.report import write_tables
+    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.world.episodes import load_episodes
+
+    profile = load_profile(profile_name)
+    chosen = tuple(load_episodes(split)[:episodes])
+    config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
+                       seed=seed, time_scale=time_scale, token=token, out=out)
+    console = Console(width=None if sys.stdout.isatty() else 180)
+    doc = run_realtime(config)
+    _write_manifest(out, {profile.name: doc}, command, split, seed)
+    write_tables(out, {profile.name: doc})
+    for table in tables_for(doc):
+        console.print(to_rich(table))
+    failed = [e for entry in doc["runtimes"].values() for e in entry["episodes"]
+              if e["outcome"] == "error"]
+    for e in failed:
+        console.print(f"[red]episode {e['episode_id']} ended in error: {e['reason']}[/red]")
+    console.print(f"results and JSONL event logs in {out}/")
+    return 1 if failed else 0
+
+
+def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").write_text(json.dumps({
+        "command": command, "livevln_version": __version__, "profiles": list(docs),
+        "config": {"split": split, "seed": seed}}, indent=1))
+
+
+COMPARE = ("n_round", "t_execution", "t_wait", "t_episode", "eta_wait", "n_pause", "l_gap",
+           "sr", "spl")
+
+
+def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: int,
+             time_scale: float, out: Path, command: str) -> int:
+    """Start a server process and a client on loopback, then compare with virtual time."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from livevln.adapters.timemodel.profile import load_profile
+    from livevln.experiments.bench import BenchConfig, run_bench
+
+    console = Console(width=None if sys.stdout.isatty() else 180)
+    profile = load_profile(profile_name)
+    proc, port = start_server_process(profile_name, time_scale, preset=profile.navigator)
+    console.print(f"server pid {proc.pid} on ws://127.0.0.1:{port} (healthy)")
+    started = time.perf_counter()
+    try:
+        code = run(f"ws://127.0.0.1:{port}", runtimes, profile_name, "val_unseen", episodes,
+                   seed, time_scale, "", out, command)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    wall = time.perf_counter() - started
+    realtime = json.loads((out / f"{profile.name}.json").read_text())
+    docs, _ = run_bench(BenchConfig(runtimes=runtimes, profiles=(profile_name,),
+                                    split="val_unseen", episodes=episodes, seed=seed))
+    virtual = docs[profile.name]
+    table = Table(title=f"Real time (x{time_scale}, {wall:.0f} s of wall time) vs virtual time, "
+                        f"{profile.name}, {episodes} episodes")
+    for header in ("runtime", "metric", "real time", "virtual", "difference"):
+        table.add_column(header, justify="left" if header in ("runtime", "metric") else "right")
+    worst = 0.0
+    for name in runtimes:
+        rt = realtime["runtimes"][name]["episode_mean"]
+        vt = virtual["runtimes"][name]["episode_mean"]
+        for key in COMPARE:
+            a, b = rt[key], vt[key]
+            rel = (a - b) / b if abs(b) > 1e-9 else 0.0
+            if key in ("n_round", "t_execution", "t_episode") or (key == "t_wait"
+                                                                  and name == "blocking"):
+                worst = max(worst, abs(rel))
+            table.add_row(name, key, f"{a:.3f}", f"{b:.3f}", f"{rel:+.1%}")
+    console.print(table)
+    console.print(f"largest relative difference on rounds, execution, episode time and "
+                  f"blocking's waiting: {worst:.1%}")
+    (out / "comparison.json").write_text(json.dumps({"realtime": realtime["runtimes"] and {
+        n: realtime["runtimes"][n]["episode_mean"] for n in runtimes},
+        "virtual": {n: virtual["runtimes"][n]["episode_mean"] for n in runtimes},
+        "worst_relative": worst, "wall_s": wall}, indent=1))
+    return code
+

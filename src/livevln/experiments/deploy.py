@@ -1,0 +1,111 @@
+"""Real-time episodes against a navigator server: the robot client of ``livevln run``."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
+from livevln.adapters.robots.sim import SimRobot
+from livevln.adapters.robots.timed import TimedRobot
+from livevln.adapters.timemodel.profile import Profile
+from livevln.adapters.transport.protocol import Reset
+from livevln.core.events import Outcome
+from livevln.core.metrics import continuity_metrics
+from livevln.core.runtime import Runtime
+from livevln.core.variants import PRESETS, make_config
+from livevln.drivers.eventlog import EventLog
+from livevln.drivers.realtime import RealtimeDriver
+from livevln.experiments.aggregate import summarize
+from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
+from livevln.world.episodes import Episode, check_start, to_vlnce
+from livevln.world.metrics import navigation_metrics
+
+
+@dataclass(frozen=True, slots=True)
+class RunConfig:
+    server: str
+    runtimes: tuple[str, ...]
+    profile: Profile
+    episodes: tuple[Episode, ...]
+    seed: int = 0
+    time_scale: float = 1.0
+    token: str = ""
+    out: Path = Path("runs/run")
+    request_timeout_s: float = 5.0
+
+
+def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
+                         navigator: RemoteNavigator, cache: WorldCache) -> dict[str, Any]:
+    world = cache.world(episode)
+    check_start(episode, world)
+    noise_seed = episode_seed(config.seed, index)
+    true_field, _, _ = cache.fields(episode, noise_seed)
+    world.reseed(noise_seed)
+    navigator.start_episode(Reset(instruction=episode.instruction,
+                                  episode=to_vlnce([episode])["episodes"][0], seed=config.seed,
+                                  index=index))
+    preset = PRESETS[config.profile.navigator]
+    runtime = Runtime(make_config(runtime_name, preset, config.profile.duration_prior()))
+    sim = SimRobot(world, episode)
+    robot = TimedRobot(sim, config.profile.for_episode(config.seed, index), config.time_scale)
+    log_path = config.out / "logs" / f"{config.profile.name}_{runtime_name}_ep{index}.jsonl"
+    log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
+                              "episode": index, "episode_id": episode.episode_id,
+                              "time_scale": config.time_scale, "server": config.server})
+    driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
+                            instruction=episode.instruction, log=log)
+    started = time.perf_counter()
+    try:
+        record = driver.run()
+    finally:
+        wall = time.perf_counter() - started
+    metrics = continuity_metrics(record)
+    metrics.update(navigation_metrics(sim.trajectory, episode.reference_path, true_field,
+                                      stopped=record.outcome is Outcome.STOPPED,
+                                      success_distance=episode.goal_radius))
+    metrics["collisions"] = float(world.collisions)
+    timing = driver.reply_timing
+    entry = {
+        "episode": index,
+        "episode_id": episode.episode_id,
+        "outcome": record.outcome.value if record.outcome else None,
+        "reason": record.reason,
+        "metrics": metrics,
+        "rounds": [r.to_dict() for r in record.rounds],
+        "units": [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
+                   u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
+        "trajectory": [[round(x, 3), round(y, 3)] for x, y in sim.trajectory],
+        "server_timing": {str(k): v for k, v in timing.items()},
+        "wall_s": wall,
+        "reconnects": navigator.reconnects,
+    }
+    log.close(record, {"t_end": record.t_end, "outcome": entry["outcome"],
+                       "reason": record.reason, "t_wait": record.t_wait, "metrics": metrics})
+    return entry
+
+
+def run_realtime(config: RunConfig) -> dict[str, Any]:
+    """Every runtime on every episode in real time; returns the bench-schema document."""
+    navigator = RemoteNavigator(RemoteConfig(config.server, token=config.token,
+                                             request_timeout_s=config.request_timeout_s))
+    navigator.connect()
+    cache = WorldCache(WorldConfig())
+    entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
+    try:
+        for name in config.runtimes:
+            for index, episode in enumerate(config.episodes):
+                entries[name].append(
+                    run_realtime_episode(config, name, index, episode, navigator, cache))
+    finally:
+        navigator.close()
+    settings = {"runtimes": list(config.runtimes), "episodes": len(config.episodes),
+                "seed": config.seed, "split": "val_unseen", "scenario": "realtime",
+                "time_scale": config.time_scale, "server": config.server}
+    doc = summarize(config.profile, settings, entries)
+    config.out.mkdir(parents=True, exist_ok=True)
+    (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))
+    return doc
