@@ -382,6 +382,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             docs, manifest = load_run(args.run_dir)
             path = build_report(args.run_dir, docs, manifest, episode=args.episode,
                                 runtimes=args.runtimes)
+            for note in manifest.get("notes", []):
+                print(f"note: {note}")
             print(f"report rebuilt: {path}")
             return 0
         if args.command in ("serve", "run", "loopback"):

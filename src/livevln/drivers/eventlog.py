@@ -29,17 +29,17 @@ class EventLog:
         self.path = path
         self._fh: IO[str] = path.open("a", encoding="utf-8")
         self._written_rounds: set[int] = set()
-        self.write({"kind": "episode", **(meta or {})})
+        self.write({"line": "episode", **(meta or {})})
 
     def write(self, line: dict[str, Any]) -> None:
         self._fh.write(json.dumps({k: _clean(v) for k, v in line.items()}) + "\n")
         self._fh.flush()
 
     def event(self, t: float, name: str, **fields: Any) -> None:
-        self.write({"kind": "event", "t": t, "event": name, **fields})
+        self.write({"line": "event", "t": t, "event": name, **fields})
 
     def command(self, t: float, command: Any) -> None:
-        line: dict[str, Any] = {"kind": "command", "t": t, "command": type(command).__name__}
+        line: dict[str, Any] = {"line": "command", "t": t, "command": type(command).__name__}
         if isinstance(command, Sense):
             line.update(round=command.round, pending=[str(u) for u in command.pending],
                         progress=command.progress)
@@ -53,7 +53,7 @@ class EventLog:
         self.write(line)
 
     def unit(self, record: UnitRecord) -> None:
-        self.write({"kind": "unit", **record.to_dict()})
+        self.write({"line": "unit", **record.to_dict()})
 
     def rounds(self, record: EpisodeRecord, final: bool = False) -> None:
         """Log every round that is complete (its last unit done), or all of them at the end."""
@@ -63,7 +63,7 @@ class EventLog:
             newest = record.rounds[-1].round
             complete = r.t_done is not None and r.round < newest
             if final or complete or r.failed is not None:
-                self.write({"kind": "round", **r.to_dict()})
+                self.write({"line": "round", **r.to_dict()})
                 self._written_rounds.add(r.round)
 
     def close(self, record: EpisodeRecord | None = None, summary: dict[str, Any] | None = None
@@ -71,7 +71,7 @@ class EventLog:
         if record is not None:
             self.rounds(record, final=True)
         if summary is not None:
-            self.write({"kind": "summary", **summary})
+            self.write({"line": "summary", **summary})
         self._fh.close()
 
 
@@ -95,7 +95,7 @@ def read_log(path: Path) -> LogContents:
             except json.JSONDecodeError:
                 contents.truncated = True
                 break
-            kind = item.pop("kind", None)
+            kind = item.pop("line", None)
             if kind == "episode":
                 contents.meta = item
             elif kind == "round":

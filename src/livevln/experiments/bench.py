@@ -129,14 +129,57 @@ def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, floa
 
 
 def load_run(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
-    """The documents and manifest a bench wrote into ``run_dir``."""
+    """The documents and manifest a bench or a real-time run wrote into ``run_dir``; a run
+    killed before writing them is rebuilt from its JSONL event logs."""
     manifest_path = run_dir / "manifest.json"
+    if not manifest_path.is_file() and (run_dir / "logs").is_dir():
+        return docs_from_logs(run_dir)
     if not manifest_path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a bench run folder (no manifest.json)")
     manifest = json.loads(manifest_path.read_text())
     docs = {}
     for name in manifest["profiles"]:
         docs[name] = json.loads((run_dir / f"{name}.json").read_text())
+    return docs, manifest
+
+
+def docs_from_logs(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """Rebuild per-profile documents from event logs, up to each log's last complete line."""
+    from livevln.core.metrics import continuity_metrics
+    from livevln.drivers.eventlog import read_log, record_from_log
+
+    grouped: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    notes: list[str] = []
+    for path in sorted((run_dir / "logs").glob("*.jsonl")):
+        contents = read_log(path)
+        record = record_from_log(contents)
+        meta = contents.meta
+        profile = str(meta.get("profile", "navida-g1"))
+        runtime = str(meta.get("runtime", "?"))
+        entry = {
+            "episode": int(meta.get("episode", 0)),
+            "episode_id": meta.get("episode_id", path.stem),
+            "outcome": record.outcome.value if record.outcome else None,
+            "reason": record.reason,
+            "metrics": (contents.summary or {}).get("metrics") or continuity_metrics(record),
+            "rounds": [r.to_dict() for r in record.rounds],
+            "units": [[u.t_issue, u.t_done if u.t_done is not None else u.t_issue,
+                       u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
+        }
+        if contents.summary is None:
+            notes.append(f"{path.name}: incomplete, read up to round "
+                         f"{record.rounds[-1].round if record.rounds else '-'}")
+        grouped.setdefault(profile, {}).setdefault(runtime, []).append(entry)
+    docs = {}
+    for profile_name, entries in grouped.items():
+        for eps in entries.values():
+            eps.sort(key=lambda e: e["episode"])
+        settings = {"runtimes": list(entries), "episodes": max(len(v) for v in entries.values()),
+                    "scenario": "realtime (from logs)", "split": "val_unseen"}
+        docs[profile_name] = summarize(load_profile(profile_name), settings, entries)
+    if not docs:
+        raise FileNotFoundError(f"{run_dir}/logs holds no event logs")
+    manifest = {"command": "(rebuilt from event logs)", "profiles": list(docs), "notes": notes}
     return docs, manifest
 
 

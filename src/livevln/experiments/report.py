@@ -75,6 +75,7 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
 <h1>livevln bench</h1>
 <p>Command: <code>{html.escape(manifest.get("command", ""))}</code><br>
 livevln {html.escape(str(manifest.get("livevln_version", "")))}; {html.escape(facts)}</p>
+{"".join(f"<p><b>note:</b> {html.escape(n)}</p>" for n in manifest.get("notes", []))}
 <h2>Waiting ratio</h2><img src="img/waiting_ratio.png" alt="waiting ratio per runtime">
 {"".join(sections)}
 </body></html>

@@ -56,7 +56,7 @@ class RemoteNavigator:
         self._ws: ClientConnection | None = None
         self.welcome: Welcome | None = None
         self._reset: Reset | None = None
-        self._next_attempt = 0.0
+        self._next_attempt = 0.0  # earliest time of the next reconnect attempt
         self._backoff = config.backoff_s
         self.reconnects = 0
         self.failures: list[str] = []
@@ -68,8 +68,9 @@ class RemoteNavigator:
         """Open the session (raises ServerError when refused, OSError when unreachable)."""
         self.close()
         try:
+            # A long-lived connection: enter the context ourselves (close() leaves it).
             ws = connect(self.config.url, open_timeout=self.config.connect_timeout_s,
-                         max_size=4 * MAX_FRAME_BYTES, compression=None)
+                         max_size=4 * MAX_FRAME_BYTES, compression=None).__enter__()
         except (InvalidURI, InvalidHandshake) as exc:
             raise ServerError(f"cannot open {self.config.url}: {exc}") from None
         try:
@@ -121,23 +122,29 @@ class RemoteNavigator:
                 raise ServerError(f"server refused the episode: {answer.code}: {answer.message}")
 
     def _ensure(self, deadline: float) -> bool:
-        if self._ws is not None:
-            return True
-        now = time.monotonic()
-        if now < self._next_attempt:
-            return False
-        try:
-            self.connect()
-            if self._reset is not None:
-                self._send_reset()
-            self.reconnects += 1
-            return True
-        except (OSError, ServerError, TimeoutError, ConnectionClosed) as exc:
-            self.close()
-            self.failures.append(f"reconnect: {exc}")
-            self._next_attempt = now + self._backoff
-            self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
-            return False
+        """Reconnect (replaying the episode's reset) with exponential backoff until the
+        call's deadline; False when the server stayed unreachable."""
+        while self._ws is None:
+            now = time.monotonic()
+            if now < self._next_attempt:
+                if self._next_attempt >= deadline:
+                    return False
+                time.sleep(self._next_attempt - now)
+            try:
+                self.connect()
+                if self._reset is not None:
+                    self._send_reset()
+                self.reconnects += 1
+                log.warning("reconnected to %s", self.config.url)
+            except (OSError, ServerError, TimeoutError, ConnectionClosed,
+                    RemoteProtocolError) as exc:
+                self.close()
+                self.failures.append(f"reconnect: {type(exc).__name__}: {exc}")
+                self._next_attempt = time.monotonic() + self._backoff
+                self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
+                if time.monotonic() >= deadline:
+                    return False
+        return True
 
     # ---- the Navigator port --------------------------------------------------------------
 

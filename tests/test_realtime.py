@@ -1,0 +1,154 @@
+"""The real-time driver: the same core, the same decisions as virtual time, a halted robot."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from livevln.adapters.navigators.delayed import DelayedNavigator
+from livevln.adapters.navigators.route import RouteNavigator
+from livevln.adapters.robots.route import RouteRobot
+from livevln.adapters.robots.timed import TimedRobot
+from livevln.adapters.timemodel import load_profile
+from livevln.adapters.timemodel.profile import Distribution
+from livevln.core import Runtime, make_config
+from livevln.core.events import Execute, Outcome, Sense
+from livevln.core.metrics import continuity_metrics
+from livevln.core.variants import PRESETS
+from livevln.drivers.eventlog import EventLog, read_log, record_from_log
+from livevln.drivers.realtime import RealtimeDriver
+from livevln.drivers.virtual import VirtualDriver
+from livevln.experiments.routes import generate_route
+
+SCALE = 0.05  # a ~30 s episode in ~1.5 s
+
+
+def _steady(name: str = "navida-g1"):
+    """A profile with constant times, so that both drivers must take the same decisions."""
+    base = load_profile(name)
+    const = Distribution("constant", 0.0)
+    return dataclasses.replace(base, sense=Distribution("constant", 0.1), network=const,
+                               inference=Distribution("constant", 0.4), per_frame_s=0.1,
+                               relative_noise=0.0)
+
+
+def _decisions(commands: list[object]) -> list[tuple[object, ...]]:
+    out: list[tuple[object, ...]] = []
+    for c in commands:
+        if isinstance(c, Execute):
+            out.append(("execute", c.seq, c.unit, c.role))
+        elif isinstance(c, Sense):
+            out.append(("sense", c.round, c.pending))
+    return out
+
+
+class Recording:
+    """Wraps a runtime's poll to keep the commands it returned (what the driver acted on)."""
+
+    def __init__(self, runtime: Runtime) -> None:
+        self.runtime, self.commands = runtime, []
+        original = runtime.poll
+
+        def poll(now: float) -> list[object]:
+            out = original(now)
+            self.commands.extend(out)
+            return out
+
+        runtime.poll = poll  # type: ignore[method-assign]
+
+
+@pytest.mark.parametrize("variant", ["blocking", "livevln"])
+def test_both_drivers_take_the_same_decisions_on_a_scripted_input(variant: str) -> None:
+    profile = _steady()
+    episode = generate_route(0, 1, PRESETS["navida"])
+    virtual = Recording(Runtime(make_config(variant, "navida", profile.duration_prior())))
+    VirtualDriver(virtual.runtime, RouteNavigator(episode.units, 3), RouteRobot(),
+                  profile.for_episode(0, 1)).run()
+    real = Recording(Runtime(make_config(variant, "navida", profile.duration_prior())))
+    robot = RouteRobot()
+    RealtimeDriver(real.runtime,
+                   DelayedNavigator(RouteNavigator(episode.units, 3), profile.for_episode(0, 1),
+                                    SCALE),
+                   TimedRobot(robot, profile.for_episode(0, 1), SCALE), time_scale=SCALE).run()
+    assert _decisions(real.commands) == _decisions(virtual.commands)
+    assert robot.executed == [p for p in episode.primitives if not p.is_stop]
+    rm, vm = continuity_metrics(real.runtime.record), continuity_metrics(virtual.runtime.record)
+    # Same decisions; the clock only adds thread wake-up delays (loose: a loaded 2-core box).
+    assert rm["t_episode"] == pytest.approx(vm["t_episode"], rel=0.1)
+    assert rm["t_episode"] == pytest.approx(rm["t_execution"] + rm["t_wait"], abs=1e-6)
+
+
+def test_event_log_is_complete_and_a_cut_log_still_reads(tmp_path) -> None:
+    profile = _steady()
+    episode = generate_route(0, 2, PRESETS["navida"])
+    log = EventLog(tmp_path / "ep.jsonl", {"runtime": "livevln", "profile": profile.name})
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    driver = RealtimeDriver(runtime, DelayedNavigator(RouteNavigator(episode.units, 3),
+                                                      profile.for_episode(0, 2), SCALE),
+                            TimedRobot(RouteRobot(), profile.for_episode(0, 2), SCALE),
+                            time_scale=SCALE, log=log)
+    record = driver.run()
+    log.close(record, {"t_end": record.t_end, "outcome": record.outcome.value,
+                       "t_wait": record.t_wait})
+    contents = read_log(tmp_path / "ep.jsonl")
+    assert [r["round"] for r in contents.rounds] == [r.round for r in record.rounds]
+    assert len(contents.units) == len([u for u in record.units if not u.unit.is_stop])
+    assert contents.summary is not None and not contents.truncated
+    # Cut the file in the middle of a line, as a killed process would leave it.
+    lines = (tmp_path / "ep.jsonl").read_text().splitlines(keepends=True)
+    keep = len(lines) // 2
+    half_line = lines[keep][: len(lines[keep]) // 2]
+    (tmp_path / "cut.jsonl").write_text("".join(lines[:keep]) + half_line)
+    cut = read_log(tmp_path / "cut.jsonl")
+    assert cut.truncated and cut.summary is None
+    rebuilt = record_from_log(cut)
+    assert rebuilt.outcome is Outcome.ERROR and 0 < len(rebuilt.rounds) < len(record.rounds)
+    m = continuity_metrics(rebuilt)
+    assert m["t_episode"] == pytest.approx(m["t_execution"] + m["t_wait"], abs=1e-6)
+
+
+class ExplodingRobot(RouteRobot):
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def execute(self, unit) -> None:  # type: ignore[no-untyped-def]
+        self.calls += 1
+        if self.calls == 3:
+            raise OSError("motor driver fault")
+        super().execute(unit)
+
+
+def test_a_robot_fault_ends_the_episode_with_the_robot_halted() -> None:
+    profile = _steady()
+    episode = generate_route(0, 3, PRESETS["navida"])
+    robot = TimedRobot(ExplodingRobot(), profile.for_episode(0, 3), SCALE)
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    record = RealtimeDriver(runtime, RouteNavigator(episode.units, 3), robot,
+                            time_scale=SCALE).run()
+    assert record.outcome is Outcome.ERROR and "motor driver fault" in record.reason
+    assert robot.halts >= 1 and not robot.moving
+
+
+def test_an_interrupt_halts_the_robot_first() -> None:
+    profile = _steady()
+    episode = generate_route(0, 4, PRESETS["navida"], "r2r")
+    inner = RouteRobot()
+    robot = TimedRobot(inner, profile.for_episode(0, 4), SCALE)
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    driver = RealtimeDriver(runtime, RouteNavigator(episode.units, 3), robot, time_scale=SCALE)
+    main = threading.main_thread()
+    assert threading.current_thread() is main
+    import _thread
+
+    timer = threading.Timer(0.5, _thread.interrupt_main)
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        driver.run()
+    assert runtime.record.outcome is Outcome.ERROR
+    assert "interrupted" in runtime.record.reason
+    time.sleep(0.05)
+    assert not robot.moving and robot.halts >= 1
