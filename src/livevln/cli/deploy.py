@@ -93,7 +93,8 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 
 
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
-        seed: int, time_scale: float, token: str, out: Path, command: str) -> int:
+        seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
+        robot_url: str = "") -> int:
     from rich.console import Console
 
     from livevln.adapters.timemodel.profile import load_profile
@@ -105,7 +106,8 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     profile = load_profile(profile_name)
     chosen = tuple(load_episodes(split)[:episodes])
     config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
-                       seed=seed, time_scale=time_scale, token=token, out=out)
+                       seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
+                       robot_url=robot_url)
     console = Console(width=None if sys.stdout.isatty() else 180)
     doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)

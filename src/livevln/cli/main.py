@@ -174,8 +174,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     run.add_argument("--server", required=True, help="ws://host:port of `livevln serve`")
-    run.add_argument("--robot", choices=("sim",), default="sim",
-                     help="sim: the embedded MuJoCo robot in real time")
+    run.add_argument("--robot", choices=("sim", "http"), default="sim",
+                     help="sim: the embedded MuJoCo robot in real time; http: a motion API "
+                          "(GET /frame, GET /pose, POST /forward, /rotate, /stop; see "
+                          "docs/deployment.md) at --robot-url")
+    run.add_argument("--robot-url", default="", help="base URL of the HTTP motion API")
     run.add_argument("--runtime", "--runtimes", dest="runtimes", type=_runtime_list,
                      default=("livevln",), help="runtime(s), comma-separated (default: livevln)")
     run.add_argument("--profile", default="navida-g1",
@@ -397,9 +400,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                                     args.token, args.profile, args.time_scale,
                                     args.max_frame_bytes, args.workers)
             if args.command == "run":
+                if args.robot == "http" and not args.robot_url:
+                    raise ConfigError("--robot http needs --robot-url")
                 return deploy.run(args.server, args.runtimes, args.profile, args.split,
                                   args.episodes, args.seed, args.time_scale, args.token,
-                                  args.out, command)
+                                  args.out, command, args.robot, args.robot_url)
             return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,
                                    args.time_scale, args.out, command)
         if args.command == "render":

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
+from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
 from livevln.adapters.robots.sim import SimRobot
 from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.timemodel.profile import Profile
@@ -36,6 +37,8 @@ class RunConfig:
     token: str = ""
     out: Path = Path("runs/run")
     request_timeout_s: float = 5.0
+    robot: str = "sim"  # sim: the MuJoCo robot in real time; http: a motion API at robot_url
+    robot_url: str = ""
 
 
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
@@ -50,8 +53,14 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                                   index=index))
     preset = PRESETS[config.profile.navigator]
     runtime = Runtime(make_config(runtime_name, preset, config.profile.duration_prior()))
-    sim = SimRobot(world, episode)
-    robot = TimedRobot(sim, config.profile.for_episode(config.seed, index), config.time_scale)
+    robot: TimedRobot | HttpRobot
+    source: SimRobot | HttpRobot  # who knows the trajectory (an HTTP robot: its odometry)
+    if config.robot == "http":
+        robot = source = HttpRobot(HttpRobotConfig(config.robot_url))
+    else:
+        source = SimRobot(world, episode)
+        robot = TimedRobot(source, config.profile.for_episode(config.seed, index),
+                           config.time_scale)
     log_path = config.out / "logs" / f"{config.profile.name}_{runtime_name}_ep{index}.jsonl"
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
                               "episode": index, "episode_id": episode.episode_id,
@@ -64,9 +73,11 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
     finally:
         wall = time.perf_counter() - started
     metrics = continuity_metrics(record)
-    metrics.update(navigation_metrics(sim.trajectory, episode.reference_path, true_field,
-                                      stopped=record.outcome is Outcome.STOPPED,
-                                      success_distance=episode.goal_radius))
+    trajectory = source.trajectory
+    if trajectory:
+        metrics.update(navigation_metrics(trajectory, episode.reference_path, true_field,
+                                          stopped=record.outcome is Outcome.STOPPED,
+                                          success_distance=episode.goal_radius))
     metrics["collisions"] = float(world.collisions)
     timing = driver.reply_timing
     entry = {
@@ -78,7 +89,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         "rounds": [r.to_dict() for r in record.rounds],
         "units": [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
                    u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
-        "trajectory": [[round(x, 3), round(y, 3)] for x, y in sim.trajectory],
+        "trajectory": [[round(x, 3), round(y, 3)] for x, y in trajectory],
         "server_timing": {str(k): v for k, v in timing.items()},
         "wall_s": wall,
         "reconnects": navigator.reconnects,

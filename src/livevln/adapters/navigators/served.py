@@ -58,8 +58,35 @@ def oracle_factory(preset: NavigatorPreset) -> Callable[[Reset], Navigator]:
     return build
 
 
+class NullNavigator:
+    """Decodes the frame as a model's preprocessing would, then answers ``horizon`` forward
+    steps at once: for measuring what the runtime and the transport cost beyond the model."""
+
+    def __init__(self, horizon: int) -> None:
+        self.horizon = horizon
+        self.frames_decoded = 0
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, request: NavRequest) -> NavReply:
+        from livevln.adapters.transport.codec import jpeg_decode
+        from livevln.core.units import FORWARD
+
+        jpeg = request.observation.frame.get("rgb_jpeg")
+        if isinstance(jpeg, bytes):
+            jpeg_decode(jpeg)
+            self.frames_decoded += 1
+        return NavReply(request.round, (FORWARD,) * self.horizon)
+
+
+def null_factory(preset: NavigatorPreset) -> Callable[[Reset], Navigator]:
+    return lambda reset: NullNavigator(preset.horizon)
+
+
 SERVED: dict[str, Callable[[NavigatorPreset], Callable[[Reset], Navigator]]] = {
     "oracle": oracle_factory,
+    "null": null_factory,
 }
 
 
