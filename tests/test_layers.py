@@ -60,3 +60,14 @@ def test_world_imports_only_the_core_and_itself() -> None:
         for name in _imports(path):
             if name.startswith("livevln."):
                 assert name.startswith(("livevln.core", "livevln.world")), f"{path.name}: {name}"
+
+
+def test_robot_client_imports_without_sim_report_or_ml_packages() -> None:
+    code = (
+        "import sys; import livevln.drivers.realtime, livevln.adapters.navigators.remote, "
+        "livevln.adapters.robots.http, livevln.adapters.robots.timed; "
+        "heavy = {'mujoco', 'matplotlib', 'torch', 'transformers', 'skfmm'}; "
+        "print(sorted(heavy & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

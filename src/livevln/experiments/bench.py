@@ -6,7 +6,7 @@ import csv
 import json
 import multiprocessing
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -182,8 +182,3 @@ def docs_from_logs(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, 
     manifest = {"command": "(rebuilt from event logs)", "profiles": list(docs), "notes": notes}
     return docs, manifest
 
-
-def default_runtimes() -> Sequence[str]:
-    from livevln.core.variants import VARIANTS
-
-    return tuple(VARIANTS)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -128,6 +127,3 @@ def run_world_episode(
         "trajectory": [[round(x, 3), round(y, 3)] for x, y in robot.trajectory],
     }
 
-
-def finite(value: float) -> float:
-    return value if math.isfinite(value) else 0.0

@@ -6,7 +6,7 @@ import threading
 from collections.abc import Callable
 
 from livevln.adapters.transport.protocol import Reset
-from livevln.core.errors import EpisodeError
+from livevln.core.errors import ConfigError, EpisodeError
 from livevln.core.variants import PRESETS, NavigatorPreset
 from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
 
@@ -93,6 +93,6 @@ SERVED: dict[str, Callable[[NavigatorPreset], Callable[[Reset], Navigator]]] = {
 def build_factory(name: str, preset_name: str) -> tuple[NavigatorPreset, Callable[[Reset],
                                                                                     Navigator]]:
     if name not in SERVED:
-        raise EpisodeError(f"unknown navigator {name!r}; servable: {', '.join(SERVED)}")
+        raise ConfigError(f"unknown navigator {name!r}; servable: {', '.join(SERVED)}")
     preset = PRESETS[preset_name]
     return preset, SERVED[name](preset)
