@@ -152,6 +152,7 @@ def test_server_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
     assert failed and "connection lost" in failed[0]["failed"]
     log = tmp_path / "logs" / "navida-g1_livevln_ep0.jsonl"
     lines = [json.loads(line) for line in log.read_text().splitlines()]
+    assert (tmp_path / "logs" / "navida-g1_livevln_ep0.summary.json").exists()
     assert [x["round"] for x in lines if x["line"] == "round"] == [
         r["round"] for r in entry["rounds"]]  # no round lost from the log
 
@@ -200,3 +201,13 @@ def test_sigint_on_the_client_halts_the_robot_first(tmp_path: Path) -> None:
 
     assert main(["report", str(tmp_path)]) == 0
     assert (tmp_path / "report.html").exists()
+
+
+def test_sigterm_shuts_the_server_down_gracefully() -> None:
+    proc, port = start_server_process("navida-g1", 0.1)
+    nav = RemoteNavigator(RemoteConfig(f"ws://127.0.0.1:{port}"))
+    nav.connect()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0 and b"stopped" in err
+    nav.close()

@@ -94,8 +94,13 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         "wall_s": wall,
         "reconnects": navigator.reconnects,
     }
-    log.close(record, {"t_end": record.t_end, "outcome": entry["outcome"],
-                       "reason": record.reason, "t_wait": record.t_wait, "metrics": metrics})
+    summary = {"t_end": record.t_end, "outcome": entry["outcome"], "reason": record.reason,
+               "t_wait": record.t_wait, "metrics": metrics, "reconnects": navigator.reconnects,
+               "wall_s": wall}
+    log.close(record, summary)
+    log_path.with_suffix(".summary.json").write_text(json.dumps(
+        {**summary, **{k: entry[k] for k in ("episode", "episode_id")}, "runtime": runtime_name,
+         "profile": config.profile.name}, indent=1))
     return entry
 
 
