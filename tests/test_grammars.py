@@ -16,7 +16,7 @@ merged = st.lists(st.builds(ActionUnit, MOVES, st.integers(1, 3)), min_size=1, m
 
 def with_stop(units: st.SearchStrategy, room: int) -> st.SearchStrategy:
     return st.tuples(units, st.booleans()).map(
-        lambda p: tuple(p[0][: room - 1]) + (STOP,) if p[1] else tuple(p[0]))
+        lambda p: (*p[0][: room - 1], STOP) if p[1] else tuple(p[0]))
 
 
 @settings(max_examples=300)
@@ -75,8 +75,8 @@ def test_garbage_after_a_readable_prefix(name: str, text: str, expected: int) ->
     assert not parsed.readable or expected > 0
 
 
-ALPHABET = st.sampled_from(list("↑←→ STOPstopforwardturnleftright0123456789cmdegree,.!?\n\t") +
-                           ["\x00", "é", "🤖", "STOP", "forward 25 cm", "turn left 15 degree"])
+ALPHABET = st.sampled_from([*"↑←→ STOPstopforwardturnleftright0123456789cmdegree,.!?\n\t",
+                            "\x00", "é", "🤖", "STOP", "forward 25 cm", "turn left 15 degree"])
 
 
 @settings(max_examples=400)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 from livevln.core.units import MAX_STEPS, STOP, ActionUnit, Kind
 
@@ -147,8 +147,9 @@ class UniNaVidGrammar:
     """``"forward forward left stop"``: one primitive per word."""
 
     name = "uninavid"
-    _WORDS = {"forward": ActionUnit(Kind.FORWARD), "left": ActionUnit(Kind.TURN_LEFT),
-              "right": ActionUnit(Kind.TURN_RIGHT), "stop": STOP}
+    _WORDS: ClassVar[dict[str, ActionUnit]] = {
+        "forward": ActionUnit(Kind.FORWARD), "left": ActionUnit(Kind.TURN_LEFT),
+        "right": ActionUnit(Kind.TURN_RIGHT), "stop": STOP}
 
     def parse(self, text: str) -> Parsed:
         if not isinstance(text, str):
