@@ -173,7 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    run.add_argument("--server", required=True, help="ws://host:port of `livevln serve`")
+    run.add_argument("--server", required=True,
+                     help="ws://host:port of `livevln serve`, or a proxy to an existing server: "
+                          "streamvln+http://host:5801 (StreamVLN's /eval_vln) or "
+                          "livevln-demo+http://host:5802 (the LiveVLN demo's /get_action); "
+                          "proxies run in skip mode")
     run.add_argument("--robot", choices=("sim", "http"), default="sim",
                      help="sim: the embedded MuJoCo robot in real time; http: a motion API "
                           "(GET /frame, GET /pose, POST /forward, /rotate, /stop; see "

@@ -8,12 +8,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from livevln.adapters.navigators.proxies import LiveVLNDemoProxy, ProxyConfig, StreamVLNProxy
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
 from livevln.adapters.robots.sim import SimRobot
 from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
+from livevln.core.config import PrefixMode
 from livevln.core.events import Outcome
 from livevln.core.metrics import continuity_metrics
 from livevln.core.runtime import Runtime
@@ -22,6 +24,7 @@ from livevln.drivers.eventlog import EventLog
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
+from livevln.ports.navigator import supports_prefix
 from livevln.world.episodes import Episode, check_start, to_vlnce
 from livevln.world.metrics import navigation_metrics
 
@@ -41,24 +44,44 @@ class RunConfig:
     robot_url: str = ""
 
 
+def open_navigator(config: RunConfig) -> RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy:
+    """``ws://`` is a livevln server; ``streamvln+http://`` and ``livevln-demo+http://`` are
+    proxies to those projects' own servers (skip mode: they know nothing of prefixes)."""
+    if config.server.startswith("streamvln+"):
+        return StreamVLNProxy(ProxyConfig(config.server.split("+", 1)[1],
+                                          config.request_timeout_s))
+    if config.server.startswith("livevln-demo+"):
+        return LiveVLNDemoProxy(ProxyConfig(config.server.split("+", 1)[1],
+                                            config.request_timeout_s))
+    remote = RemoteNavigator(RemoteConfig(config.server, token=config.token,
+                                          request_timeout_s=config.request_timeout_s))
+    remote.connect()
+    return remote
+
+
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
-                         navigator: RemoteNavigator, cache: WorldCache) -> dict[str, Any]:
+                         navigator: RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy,
+                         cache: WorldCache) -> dict[str, Any]:
     world = cache.world(episode)
     check_start(episode, world)
     noise_seed = episode_seed(config.seed, index)
     true_field, _, _ = cache.fields(episode, noise_seed)
     world.reseed(noise_seed)
-    navigator.start_episode(Reset(instruction=episode.instruction,
-                                  episode=to_vlnce([episode])["episodes"][0], seed=config.seed,
-                                  index=index))
+    if isinstance(navigator, RemoteNavigator):
+        navigator.start_episode(Reset(instruction=episode.instruction,
+                                      episode=to_vlnce([episode])["episodes"][0],
+                                      seed=config.seed, index=index))
     preset = PRESETS[config.profile.navigator]
-    runtime = Runtime(make_config(runtime_name, preset, config.profile.duration_prior()))
+    forcing = supports_prefix(navigator)
+    runtime = Runtime(make_config(runtime_name, preset, config.profile.duration_prior(),
+                                  prefix=PrefixMode.FORCE if forcing else PrefixMode.NONE))
     robot: TimedRobot | HttpRobot
     source: SimRobot | HttpRobot  # who knows the trajectory (an HTTP robot: its odometry)
     if config.robot == "http":
         robot = source = HttpRobot(HttpRobotConfig(config.robot_url))
     else:
-        source = SimRobot(world, episode)
+        # A proxy sends images to a model that needs them; the oracle reads the pose.
+        source = SimRobot(world, episode, render=not isinstance(navigator, RemoteNavigator))
         robot = TimedRobot(source, config.profile.for_episode(config.seed, index),
                            config.time_scale)
     log_path = config.out / "logs" / f"{config.profile.name}_{runtime_name}_ep{index}.jsonl"
@@ -92,11 +115,12 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         "trajectory": [[round(x, 3), round(y, 3)] for x, y in trajectory],
         "server_timing": {str(k): v for k, v in timing.items()},
         "wall_s": wall,
-        "reconnects": navigator.reconnects,
+        "reconnects": getattr(navigator, "reconnects", 0),
+        "prefix_mode": "force" if forcing else "skip",
     }
     summary = {"t_end": record.t_end, "outcome": entry["outcome"], "reason": record.reason,
-               "t_wait": record.t_wait, "metrics": metrics, "reconnects": navigator.reconnects,
-               "wall_s": wall}
+               "t_wait": record.t_wait, "metrics": metrics, "reconnects": entry["reconnects"],
+               "prefix_mode": entry["prefix_mode"], "wall_s": wall}
     log.close(record, summary)
     log_path.with_suffix(".summary.json").write_text(json.dumps(
         {**summary, **{k: entry[k] for k in ("episode", "episode_id")}, "runtime": runtime_name,
@@ -106,9 +130,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
 
 def run_realtime(config: RunConfig) -> dict[str, Any]:
     """Every runtime on every episode in real time; returns the bench-schema document."""
-    navigator = RemoteNavigator(RemoteConfig(config.server, token=config.token,
-                                             request_timeout_s=config.request_timeout_s))
-    navigator.connect()
+    navigator = open_navigator(config)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     try:
@@ -117,10 +139,12 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
                 entries[name].append(
                     run_realtime_episode(config, name, index, episode, navigator, cache))
     finally:
-        navigator.close()
+        if isinstance(navigator, RemoteNavigator):
+            navigator.close()
     settings = {"runtimes": list(config.runtimes), "episodes": len(config.episodes),
                 "seed": config.seed, "split": "val_unseen", "scenario": "realtime",
-                "time_scale": config.time_scale, "server": config.server}
+                "time_scale": config.time_scale, "server": config.server,
+                "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
     doc = summarize(config.profile, settings, entries)
     config.out.mkdir(parents=True, exist_ok=True)
     (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))

@@ -40,12 +40,19 @@ class NavReply:
     timing: dict[str, float] = field(default_factory=dict)
 
 
+def supports_prefix(navigator: object) -> bool:
+    """Whether a navigator continues after a forced ``pending`` prefix (the default) or must
+    run in skip mode (``supports_prefix = False``: it answers from the frame alone)."""
+    return bool(getattr(navigator, "supports_prefix", True))
+
+
 @runtime_checkable
 class Navigator(Protocol):
     """A continuation generator D(o, pending; tail)."""
 
     def reset(self) -> None:
         """Forget the previous episode."""
+        ...
 
     def infer(self, request: NavRequest) -> NavReply:
         """Answer one request; must not raise on bad model output (set readable=False)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,6 +65,7 @@ class World:
         mujoco.mj_forward(self.model, self.data)
         self.grid: Grid = occupancy_from_model(self.model, self.data, scene.bounds, AGENT_RADIUS)
         self._renderer: Any = None
+        self._render_pool: ThreadPoolExecutor | None = None
         self._rng = random.Random(f"actuation:{scene.seed}:{seed}")
         self.pose = Pose(*scene.rooms[0].centre, 0.0)
         self.collisions = 0
@@ -144,12 +146,22 @@ class World:
 
     def render(self, pose: Pose | None = None, depth: bool = True
                ) -> tuple[np.ndarray, np.ndarray | None]:
-        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 in metres from one renderer."""
+        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 in metres from one renderer.
+
+        Safe from any thread: an OpenGL context belongs to one thread, so every call runs on
+        this world's own render thread.
+        """
+        if self._render_pool is None:
+            self._render_pool = ThreadPoolExecutor(max_workers=1,
+                                                   thread_name_prefix="livevln-render")
+        return self._render_pool.submit(self._render, pose or self.pose, depth).result()
+
+    def _render(self, pose: Pose, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         import mujoco
 
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-        self._sync(pose or self.pose)
+        self._sync(pose)
         r = self._renderer
         r.disable_depth_rendering()
         r.update_scene(self.data, camera="eye")
@@ -163,6 +175,9 @@ class World:
         return rgb, dep
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if self._render_pool is not None:
+            if self._renderer is not None:
+                self._render_pool.submit(self._renderer.close).result()
+                self._renderer = None
+            self._render_pool.shutdown()
+            self._render_pool = None

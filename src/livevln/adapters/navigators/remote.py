@@ -148,6 +148,11 @@ class RemoteNavigator:
 
     # ---- the Navigator port --------------------------------------------------------------
 
+    @property
+    def supports_prefix(self) -> bool:
+        """As the server declared in its welcome."""
+        return self.welcome.supports_prefix if self.welcome is not None else True
+
     def reset(self) -> None:
         pass  # the episode was announced by start_episode
 

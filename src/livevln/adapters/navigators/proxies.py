@@ -1,0 +1,190 @@
+"""Navigator ports in front of existing servers: StreamVLN's /eval_vln, the LiveVLN demo server.
+
+Neither server knows about committed prefixes, so both run in skip mode (``supports_prefix`` is
+False): the runtime aligns each reply with what ran since its frame was captured.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import secrets
+import urllib.error
+import urllib.request
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from livevln.adapters.grammars import grammar
+from livevln.core.units import STOP, ActionUnit, Kind
+from livevln.ports.navigator import NavReply, NavRequest
+
+STREAMVLN_IDS = {0: STOP, 1: ActionUnit(Kind.FORWARD), 2: ActionUnit(Kind.TURN_LEFT),
+                 3: ActionUnit(Kind.TURN_RIGHT)}
+
+
+def multipart(fields: Sequence[tuple[str, str]], files: Sequence[tuple[str, str, bytes, str]]
+              ) -> tuple[bytes, str]:
+    """A multipart/form-data body: (name, value) fields and (name, filename, data, type) files."""
+    boundary = f"livevln-{secrets.token_hex(12)}"
+    out = io.BytesIO()
+    for name, value in fields:
+        out.write(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n'
+                  .encode())
+        out.write(value.encode() + b"\r\n")
+    for name, filename, data, ctype in files:
+        out.write(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; '
+                  f'filename="{filename}"\r\nContent-Type: {ctype}\r\n\r\n'.encode())
+        out.write(data + b"\r\n")
+    out.write(f"--{boundary}--\r\n".encode())
+    return out.getvalue(), f"multipart/form-data; boundary={boundary}"
+
+
+def _encode(rgb: Any, fmt: str) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format=fmt)
+    return buf.getvalue()
+
+
+def _post(url: str, body: bytes | None, ctype: str, timeout: float) -> tuple[int, bytes]:
+    request = urllib.request.Request(url, data=body, method="POST",
+                                     headers={"Content-Type": ctype})
+    try:
+        with urllib.request.urlopen(request, timeout=timeout) as reply:
+            return int(reply.status), bytes(reply.read())
+    except urllib.error.HTTPError as exc:
+        return int(exc.code), exc.read() if exc.fp else b""
+
+
+@dataclass(frozen=True, slots=True)
+class ProxyConfig:
+    url: str  # the server's base URL, e.g. http://gpu:5801
+    timeout_s: float = 5.0
+
+
+class StreamVLNProxy:
+    """StreamVLN's real-world server: ``POST /eval_vln``, multipart with file ``image`` (JPEG)
+    and form field ``json`` = {"reset": bool}; answers {"action": [a0, a1, a2, a3]} with ids
+    0 STOP, 1 forward, 2 left, 3 right (or [0] after STOP). One global session on the server.
+    """
+
+    supports_prefix = False
+
+    def __init__(self, config: ProxyConfig) -> None:
+        self.config = config
+        self._first = True
+        self.calls = 0
+
+    def reset(self) -> None:
+        self._first = True
+
+    def infer(self, request: NavRequest) -> NavReply:
+        frame = request.observation.frame
+        rgb = frame.get("rgb") if isinstance(frame, dict) else None
+        if rgb is None:
+            return NavReply(request.round, (), False, "no RGB frame to send")
+        body, ctype = multipart([("json", json.dumps({"reset": self._first}))],
+                                [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
+        try:
+            status, raw = _post(self.config.url.rstrip("/") + "/eval_vln", body, ctype,
+                                self.config.timeout_s)
+        except (urllib.error.URLError, TimeoutError, OSError) as exc:
+            return NavReply(request.round, (), False, f"streamvln server unreachable: {exc}")
+        self.calls += 1
+        if status != 200:
+            return NavReply(request.round, (), False, f"streamvln server HTTP {status}")
+        self._first = False
+        try:
+            actions = json.loads(raw)["action"]
+            units = tuple(STREAMVLN_IDS[int(a)] for a in actions)
+        except (ValueError, KeyError, TypeError) as exc:
+            return NavReply(request.round, (), False, f"bad streamvln answer: {exc}")
+        if not units:
+            return NavReply(request.round, (), False, "streamvln answered no action")
+        stop = next((i for i, u in enumerate(units) if u.is_stop), None)
+        return NavReply(request.round, units if stop is None else units[: stop + 1],
+                        text=json.dumps(actions))
+
+
+class LiveVLNDemoProxy:
+    """The LiveVLN authors' demo server: ``POST /reset`` clears it; ``POST /get_action``
+    multipart with ``goal`` (the instruction as a JSON string), ``history_000_image``, ...
+    (PNG frames since the last request) and ``image`` (the current frame) answers
+    {"action_e", "guard_g", "action": [action_e, guard_g], "actions", "llm_output"}.
+
+    The whole predicted continuation is in ``actions`` (ids as StreamVLN's, or sub-action
+    text); ``llm_output`` is parsed with the NaVIDA grammar when ``actions`` is missing.
+    History: the frames this proxy sent since its previous request are the frames the robot
+    gave it; a robot that senses only at requests gives one frame per request.
+    """
+
+    supports_prefix = False
+
+    def __init__(self, config: ProxyConfig, history_limit: int = 8) -> None:
+        self.config = config
+        self.history_limit = history_limit
+        self._history: list[bytes] = []
+        self.calls = 0
+
+    def reset(self) -> None:
+        self._history = []
+        # If the server is down, the next get_action reports it as unreachable.
+        with contextlib.suppress(urllib.error.URLError, TimeoutError, OSError):
+            _post(self.config.url.rstrip("/") + "/reset", b"{}", "application/json",
+                  self.config.timeout_s)
+
+    def infer(self, request: NavRequest) -> NavReply:
+        frame = request.observation.frame
+        rgb = frame.get("rgb") if isinstance(frame, dict) else None
+        if rgb is None:
+            return NavReply(request.round, (), False, "no RGB frame to send")
+        png = _encode(rgb, "PNG")
+        files = [(f"history_{i:03d}_image", f"history_{i:03d}.png", data, "image/png")
+                 for i, data in enumerate(self._history[-self.history_limit:])]
+        files.append(("image", "image.png", png, "image/png"))
+        body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
+        try:
+            status, raw = _post(self.config.url.rstrip("/") + "/get_action", body, ctype,
+                                self.config.timeout_s)
+        except (urllib.error.URLError, TimeoutError, OSError) as exc:
+            return NavReply(request.round, (), False, f"livevln server unreachable: {exc}")
+        self.calls += 1
+        self._history = [png]
+        if status != 200:
+            return NavReply(request.round, (), False, f"livevln server HTTP {status}")
+        try:
+            answer = json.loads(raw)
+        except ValueError:
+            return NavReply(request.round, (), False, "livevln server answered non-JSON")
+        units = self._units(answer)
+        if not units:
+            return NavReply(request.round, (), False, "livevln server answered no action")
+        return NavReply(request.round, units, text=str(answer.get("llm_output", "")))
+
+    @staticmethod
+    def _units(answer: Any) -> tuple[ActionUnit, ...]:
+        if not isinstance(answer, dict):
+            return ()
+        actions = answer.get("actions")
+        units: list[ActionUnit] = []
+        if isinstance(actions, list) and actions:
+            for a in actions:
+                if isinstance(a, int) and a in STREAMVLN_IDS:
+                    units.append(STREAMVLN_IDS[a])
+                elif isinstance(a, str):
+                    parsed = grammar("navida").parse(a)
+                    if not parsed.readable:
+                        break
+                    units.extend(parsed.units)
+                else:
+                    break
+        elif isinstance(answer.get("llm_output"), str):
+            parsed = grammar("navida").parse(answer["llm_output"])
+            units = list(parsed.units) if parsed.readable else []
+        stop = next((i for i, u in enumerate(units) if u.is_stop), None)
+        return tuple(units if stop is None else units[: stop + 1])
