@@ -19,10 +19,11 @@ from livevln.core.errors import ConfigError
 
 
 def serve(navigator: str, preset: str, host: str, port: int, token: str,
-          profile: str | None, time_scale: float, max_frame_bytes: int, workers: int) -> int:
+          profile: str | None, time_scale: float, max_frame_bytes: int, workers: int,
+          model: str | None = None) -> int:
     import asyncio
 
-    from livevln.adapters.navigators.served import SERVED, build_factory
+    from livevln.adapters.navigators.served import INPUTS, SERVED, build_factory
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.adapters.transport.protocol import Infer, Reset
     from livevln.adapters.transport.server import NavigatorServer, ServerConfig
@@ -32,7 +33,7 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"livevln serve: listening on {host}: every host that reaches it can drive "
               "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
-    nav_preset, factory = build_factory(navigator, preset)
+    nav_preset, factory = build_factory(navigator, preset, {"model": model})
     delay = None
     if profile is not None:
         loaded = load_profile(profile)
@@ -48,7 +49,8 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
 
     server = NavigatorServer(ServerConfig(navigator, nav_preset, factory, host=host, port=port,
                                           token=token, max_frame_bytes=max_frame_bytes,
-                                          workers=workers, delay=delay))
+                                          workers=workers, delay=delay,
+                                          inputs=INPUTS[navigator]))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     asyncio.run(server.serve())
     print("livevln serve: stopped", file=sys.stderr)
@@ -94,7 +96,7 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
-        robot_url: str = "") -> int:
+        robot_url: str = "", step_limit: int = 500) -> int:
     from rich.console import Console
 
     from livevln.adapters.timemodel.profile import load_profile
@@ -107,7 +109,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     chosen = tuple(load_episodes(split)[:episodes])
     config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
                        seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
-                       robot_url=robot_url)
+                       robot_url=robot_url, step_limit=step_limit)
     console = Console(width=None if sys.stdout.isatty() else 180)
     doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)

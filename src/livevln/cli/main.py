@@ -146,7 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
             "graceful shutdown on SIGINT/SIGTERM. Binds 127.0.0.1 unless told otherwise."
         ),
     )
-    srv.add_argument("--navigator", default="oracle", help="servable navigator (default: oracle)")
+    srv.add_argument("--navigator", default="oracle",
+                     help="oracle (the embedded world's), hf-qwen-vl (a Qwen2.5-VL checkpoint, "
+                          "needs --model and the [hf] extra) or null (for overhead "
+                          "measurements) (default: oracle)")
+    srv.add_argument("--model", default=None,
+                     help="hf-qwen-vl: a save_pretrained folder with model, tokenizer and "
+                          "processor")
     srv.add_argument("--preset", default="navida", choices=("navida", "streamvln"),
                      help="unit grammar and horizon the navigator answers in (default: navida)")
     srv.add_argument("--host", default="127.0.0.1")
@@ -193,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-scale", type=float, default=1.0,
                      help="shorten every duration by this factor (default: 1, real speed)")
     run.add_argument("--token", default="")
+    run.add_argument("--step-limit", type=_positive, default=500,
+                     help="primitive steps after which an episode is ended (default: 500)")
     run.add_argument("--out", type=Path, default=Path("runs/run"))
 
     loop = sub.add_parser(
@@ -210,6 +218,19 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--seed", type=int, default=0)
     loop.add_argument("--time-scale", type=float, default=0.2)
     loop.add_argument("--out", type=Path, default=Path("runs/loopback"))
+
+    tiny = sub.add_parser(
+        "tiny-model",
+        help="build a tiny random Qwen2.5-VL checkpoint for smoke tests (needs the [hf] extra)",
+        description=(
+            "Build and save a ~200k-parameter Qwen2.5-VL with a tokenizer trained on the spot "
+            "(nothing is downloaded). --train-steps teaches it to answer in the NaVIDA "
+            "grammar (well-formed, random actions) so that it can drive a robot end to end."
+        ),
+    )
+    tiny.add_argument("--out", type=Path, required=True)
+    tiny.add_argument("--train-steps", type=int, default=0)
+    tiny.add_argument("--seed", type=int, default=0)
 
     render = sub.add_parser(
         "render",
@@ -402,15 +423,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.command == "serve":
                 return deploy.serve(args.navigator, args.preset, args.host, args.port,
                                     args.token, args.profile, args.time_scale,
-                                    args.max_frame_bytes, args.workers)
+                                    args.max_frame_bytes, args.workers, args.model)
             if args.command == "run":
                 if args.robot == "http" and not args.robot_url:
                     raise ConfigError("--robot http needs --robot-url")
                 return deploy.run(args.server, args.runtimes, args.profile, args.split,
                                   args.episodes, args.seed, args.time_scale, args.token,
-                                  args.out, command, args.robot, args.robot_url)
+                                  args.out, command, args.robot, args.robot_url,
+                                  args.step_limit)
             return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,
                                    args.time_scale, args.out, command)
+        if args.command == "tiny-model":
+            from livevln.adapters.navigators.hf_qwen import save_tiny_model
+
+            path = save_tiny_model(args.out, seed=args.seed, train_steps=args.train_steps)
+            print(f"tiny Qwen2.5-VL written to {path}; serve it with: livevln serve "
+                  f"--navigator hf-qwen-vl --model {path}")
+            return 0
         if args.command == "render":
             return _render(args.split, args.episode, args.width, args.height, args.out)
         if args.command == "episodes":

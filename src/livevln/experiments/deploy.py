@@ -42,6 +42,7 @@ class RunConfig:
     request_timeout_s: float = 5.0
     robot: str = "sim"  # sim: the MuJoCo robot in real time; http: a motion API at robot_url
     robot_url: str = ""
+    step_limit: int = 500
 
 
 def open_navigator(config: RunConfig) -> RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy:
@@ -59,6 +60,13 @@ def open_navigator(config: RunConfig) -> RemoteNavigator | StreamVLNProxy | Live
     return remote
 
 
+def needs_images(navigator: object) -> bool:
+    """A proxy or a served model needs RGB frames; the embedded oracle reads the pose."""
+    if isinstance(navigator, RemoteNavigator):
+        return navigator.welcome is not None and "rgb" in navigator.welcome.inputs
+    return True
+
+
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
                          navigator: RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy,
                          cache: WorldCache) -> dict[str, Any]:
@@ -74,14 +82,15 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
     preset = PRESETS[config.profile.navigator]
     forcing = supports_prefix(navigator)
     runtime = Runtime(make_config(runtime_name, preset, config.profile.duration_prior(),
-                                  prefix=PrefixMode.FORCE if forcing else PrefixMode.NONE))
+                                  prefix=PrefixMode.FORCE if forcing else PrefixMode.NONE,
+                                  step_limit=config.step_limit))
     robot: TimedRobot | HttpRobot
     source: SimRobot | HttpRobot  # who knows the trajectory (an HTTP robot: its odometry)
     if config.robot == "http":
         robot = source = HttpRobot(HttpRobotConfig(config.robot_url))
     else:
         # A proxy sends images to a model that needs them; the oracle reads the pose.
-        source = SimRobot(world, episode, render=not isinstance(navigator, RemoteNavigator))
+        source = SimRobot(world, episode, render=needs_images(navigator))
         robot = TimedRobot(source, config.profile.for_episode(config.seed, index),
                            config.time_scale)
     log_path = config.out / "logs" / f"{config.profile.name}_{runtime_name}_ep{index}.jsonl"

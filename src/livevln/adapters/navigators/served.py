@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
+from typing import Any
 
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError, EpisodeError
@@ -34,7 +35,8 @@ class _WirePoseOracle:
                                            request.progress, request.instruction))
 
 
-def oracle_factory(preset: NavigatorPreset) -> Callable[[Reset], Navigator]:
+def oracle_factory(preset: NavigatorPreset, options: dict[str, Any]
+                   ) -> Callable[[Reset], Navigator]:
     """The embedded oracle: needs the episode (scene seed, goal) in the reset."""
     from livevln.adapters.navigators.oracle import OracleNavigator
     from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
@@ -80,19 +82,65 @@ class NullNavigator:
         return NavReply(request.round, (FORWARD,) * self.horizon)
 
 
-def null_factory(preset: NavigatorPreset) -> Callable[[Reset], Navigator]:
+def null_factory(preset: NavigatorPreset, options: dict[str, Any]
+                 ) -> Callable[[Reset], Navigator]:
     return lambda reset: NullNavigator(preset.horizon)
 
 
-SERVED: dict[str, Callable[[NavigatorPreset], Callable[[Reset], Navigator]]] = {
+def qwen_factory(preset: NavigatorPreset, options: dict[str, Any]
+                 ) -> Callable[[Reset], Navigator]:
+    """A Qwen2.5-VL checkpoint (``options["model"]``), one navigator state per session; the
+    weights are loaded once and shared by the sessions."""
+    from livevln.adapters.navigators.hf_qwen import QwenVLConfig, QwenVLNavigator
+
+    if not options.get("model"):
+        raise ConfigError("--navigator hf-qwen-vl needs --model PATH (a save_pretrained folder)")
+    config = QwenVLConfig(model=str(options["model"]), grammar=preset.name,
+                          max_new_tokens=int(options.get("max_new_tokens", 32)))
+    shared = QwenVLNavigator(config)  # load now: fail at start, not at the first episode
+    lock = threading.Lock()
+
+    def build(reset: Reset) -> Navigator:
+        return _SessionQwen(shared, lock)
+
+    return build
+
+
+class _SessionQwen:
+    """A session's view of the shared model: its own frame history, one generate at a time."""
+
+    supports_prefix = True
+
+    def __init__(self, shared: Any, lock: threading.Lock) -> None:
+        self.shared = shared
+        self.lock = lock
+        self.history: list[Any] = []
+
+    def reset(self) -> None:
+        self.history = []
+
+    def infer(self, request: NavRequest) -> NavReply:
+        with self.lock:
+            self.shared.history = self.history
+            try:
+                return self.shared.infer(request)  # type: ignore[no-any-return]
+            finally:
+                self.history = self.shared.history
+
+
+SERVED: dict[str, Callable[[NavigatorPreset, dict[str, Any]], Callable[[Reset], Navigator]]] = {
     "oracle": oracle_factory,
     "null": null_factory,
+    "hf-qwen-vl": qwen_factory,
 }
 
+# What each servable navigator needs in a frame (stated in the handshake).
+INPUTS = {"oracle": ("pose",), "null": ("rgb",), "hf-qwen-vl": ("rgb",)}
 
-def build_factory(name: str, preset_name: str) -> tuple[NavigatorPreset, Callable[[Reset],
-                                                                                    Navigator]]:
+
+def build_factory(name: str, preset_name: str, options: dict[str, Any] | None = None
+                  ) -> tuple[NavigatorPreset, Callable[[Reset], Navigator]]:
     if name not in SERVED:
         raise ConfigError(f"unknown navigator {name!r}; servable: {', '.join(SERVED)}")
     preset = PRESETS[preset_name]
-    return preset, SERVED[name](preset)
+    return preset, SERVED[name](preset, options or {})

@@ -68,6 +68,7 @@ class Welcome:
     horizon: int
     max_frame_bytes: int
     supports_prefix: bool = True
+    inputs: list[str] = field(default_factory=lambda: ["pose"])  # what a frame must carry
 
 
 @dataclass(frozen=True, slots=True)

@@ -54,6 +54,7 @@ class ServerConfig:
     max_frame_bytes: int = MAX_FRAME_BYTES
     workers: int = 4
     hello_timeout_s: float = 5.0
+    inputs: tuple[str, ...] = ("pose",)  # what the navigator needs in a frame
     # Simulated model time: built per episode from its reset, then (request, n_units) ->
     # the seconds a reply should take in all (the navigator's own time is subtracted).
     delay: Callable[[Reset], Callable[[Infer, int], float]] | None = None
@@ -133,7 +134,8 @@ class NavigatorServer:
         self.stats.sessions_active += 1
         try:
             await ws.send(encode(Welcome(PROTOCOL_VERSION, session.id, cfg.name, cfg.preset.name,
-                                         cfg.preset.horizon, cfg.max_frame_bytes, True)))
+                                         cfg.preset.horizon, cfg.max_frame_bytes, True,
+                                         list(cfg.inputs))))
             async for data in ws:
                 await self._on_message(ws, session, data)
         except ConnectionClosed:
