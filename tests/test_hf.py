@@ -71,7 +71,7 @@ def test_prompt_frames_and_forcing(model_dir: Path) -> None:
     assert prompt.count("<|vision_start|>") == 9  # 8 evenly spaced history frames + current
     assert "blue sofa" in prompt and prompt.startswith("<|im_start|>user\n")
     nav.infer(request(12, (ActionUnit(Kind.FORWARD, 2), ActionUnit(Kind.TURN_LEFT))))
-    assert seen[-1].endswith("<|im_start|>assistant\nforward 50 cm, turn left 15 degree, ")
+    assert seen[-1].endswith("<|im_start|>assistant\nforward 50 cm, turn left 15 degree,")
     images = [nav._image(frame(0))] * 3
     inputs = nav.processor(text=[nav.prompt("go", 3, ())], images=images, return_tensors="pt")
     assert tuple(inputs["image_grid_thw"].shape) == (3, 3)  # one (t, h, w) row per image

@@ -148,6 +148,7 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
                 entries[name].append(
                     run_realtime_episode(config, name, index, episode, navigator, cache))
     finally:
+        cache.close()
         if isinstance(navigator, RemoteNavigator):
             navigator.close()
     settings = {"runtimes": list(config.runtimes), "episodes": len(config.episodes),

@@ -65,6 +65,12 @@ class WorldCache:
         self._worlds.move_to_end(seed)
         return self._worlds[seed]
 
+    def close(self) -> None:
+        """Free the worlds' renderers (on their own threads, as OpenGL requires)."""
+        for world in self._worlds.values():
+            world.close()
+        self._worlds.clear()
+
     def fields(self, episode: Episode, seed: int) -> tuple[GeodesicField, ...]:
         """The true goal's shortest-distance field (task metrics), and the oracle's fields
         to the goal it perceives: shortest distance (when to stop) and clearance (planning)."""

@@ -152,10 +152,12 @@ class QwenVLNavigator:
         return str(text) + self.forced_prefix(pending)
 
     def forced_prefix(self, pending: Sequence[ActionUnit]) -> str:
-        """The committed units in training syntax, ended so that the model continues them."""
+        """The committed units in training syntax, ended so that the model continues them
+        ("forward 50 cm, turn left 30 degree,": the space belongs to the model's next token,
+        as in training, so none is added)."""
         if not pending:
             return ""
-        return self.grammar.render(tuple(pending), trailing=True) + " "
+        return self.grammar.render(tuple(pending), trailing=True)
 
     def infer(self, request: NavRequest) -> NavReply:
         torch = self.torch
@@ -303,7 +305,7 @@ def _teach_grammar(model: Any, processor: Any, tokenizer: Any, steps: int, seed:
     for _ in range(steps):
         units = [ActionUnit(rng.choice((Kind.FORWARD, Kind.FORWARD, Kind.TURN_LEFT,
                                         Kind.TURN_RIGHT)), rng.randint(1, 3))
-                 for _ in range(rng.randint(1, 3))]
+                 for _ in range(3 if rng.random() < 0.8 else rng.randint(1, 2))]
         if rng.random() < 0.15:
             units[-1] = STOP
         answer = g.render(tuple(units))
