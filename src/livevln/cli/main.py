@@ -133,8 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     episodes.add_argument("--scenes", default="0-19",
                           help="scene seeds, e.g. 0-19 or 3,5,8 (default: 0-19)")
-    episodes.add_argument("--per-scene", type=_positive, default=5)
-    episodes.add_argument("--seed", type=int, default=0)
+    episodes.add_argument("--per-scene", type=_positive, default=5,
+                          help="episodes per scene (default: 5)")
+    episodes.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
     episodes.add_argument("--out", type=Path, required=True, help="output .json.gz file")
 
     srv = sub.add_parser(
@@ -193,15 +194,18 @@ def build_parser() -> argparse.ArgumentParser:
                      default=("livevln",), help="runtime(s), comma-separated (default: livevln)")
     run.add_argument("--profile", default="navida-g1",
                      help="unit durations and sensing time of the robot (default: navida-g1)")
-    run.add_argument("--split", default="val_unseen")
-    run.add_argument("--episodes", type=_positive, default=3)
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--split", default="val_unseen",
+                     help="shipped split or a VLN-CE .json.gz file (default: val_unseen)")
+    run.add_argument("--episodes", type=_positive, default=3,
+                     help="the first N episodes of the split (default: 3)")
+    run.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
     run.add_argument("--time-scale", type=float, default=1.0,
                      help="shorten every duration by this factor (default: 1, real speed)")
-    run.add_argument("--token", default="")
+    run.add_argument("--token", default="", help="the token the server requires, if any")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
-    run.add_argument("--out", type=Path, default=Path("runs/run"))
+    run.add_argument("--out", type=Path, default=Path("runs/run"),
+                     help="run folder: JSON, tables and logs/ (default: runs/run)")
 
     loop = sub.add_parser(
         "loopback",
@@ -212,12 +216,17 @@ def build_parser() -> argparse.ArgumentParser:
             "in virtual time and print both side by side."
         ),
     )
-    loop.add_argument("--runtimes", type=_runtime_list, default=("blocking", "livevln"))
-    loop.add_argument("--profile", default="navida-g1")
-    loop.add_argument("--episodes", type=_positive, default=3)
-    loop.add_argument("--seed", type=int, default=0)
-    loop.add_argument("--time-scale", type=float, default=0.2)
-    loop.add_argument("--out", type=Path, default=Path("runs/loopback"))
+    loop.add_argument("--runtimes", type=_runtime_list, default=("blocking", "livevln"),
+                      help="runtimes, comma-separated (default: blocking,livevln)")
+    loop.add_argument("--profile", default="navida-g1",
+                      help="time model of the server and the robot (default: navida-g1)")
+    loop.add_argument("--episodes", type=_positive, default=3,
+                      help="val_unseen episodes per runtime (default: 3)")
+    loop.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
+    loop.add_argument("--time-scale", type=float, default=0.2,
+                      help="shorten every duration by this factor (default: 0.2)")
+    loop.add_argument("--out", type=Path, default=Path("runs/loopback"),
+                      help="run folder (default: runs/loopback)")
 
     tiny = sub.add_parser(
         "tiny-model",
@@ -228,20 +237,22 @@ def build_parser() -> argparse.ArgumentParser:
             "grammar (well-formed, random actions) so that it can drive a robot end to end."
         ),
     )
-    tiny.add_argument("--out", type=Path, required=True)
-    tiny.add_argument("--train-steps", type=int, default=0)
-    tiny.add_argument("--seed", type=int, default=0)
+    tiny.add_argument("--out", type=Path, required=True, help="folder to write the model to")
+    tiny.add_argument("--train-steps", type=int, default=0,
+                      help="teaching steps on the NaVIDA grammar (default: 0, random weights)")
+    tiny.add_argument("--seed", type=int, default=0, help="weights seed (default: 0)")
 
     render = sub.add_parser(
         "render",
         help="save what the robot sees at an episode's start: RGB and depth PNGs",
         description="Render the start view of one episode (RGB, and depth scaled 0-5 m).",
     )
-    render.add_argument("--split", default="val_unseen")
-    render.add_argument("--episode", type=int, default=0)
-    render.add_argument("--width", type=_positive, default=640)
-    render.add_argument("--height", type=_positive, default=480)
-    render.add_argument("--out", type=Path, default=Path("runs/frames"))
+    render.add_argument("--split", default="val_unseen", help="split (default: val_unseen)")
+    render.add_argument("--episode", type=int, default=0, help="episode index (default: 0)")
+    render.add_argument("--width", type=_positive, default=640, help="pixels (default: 640)")
+    render.add_argument("--height", type=_positive, default=480, help="pixels (default: 480)")
+    render.add_argument("--out", type=Path, default=Path("runs/frames"),
+                        help="output folder (default: runs/frames)")
 
     demo = sub.add_parser(
         "demo",
@@ -252,9 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
             "with the HTML report under --out."
         ),
     )
-    demo.add_argument("--episodes", type=_positive, default=10)
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--workers", type=_positive, default=2)
+    demo.add_argument("--episodes", type=_positive, default=10,
+                      help="val_unseen episodes (default: 10)")
+    demo.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
+    demo.add_argument("--workers", type=_positive, default=2,
+                      help="worker processes (default: 2)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"),
                       help="run folder (default: runs/demo)")
     return parser
