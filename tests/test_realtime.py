@@ -27,11 +27,13 @@ SCALE = 0.05  # a ~30 s episode in ~1.5 s
 
 
 def _steady(name: str = "navida-g1"):
-    """A profile with constant times, so that both drivers must take the same decisions."""
+    """A profile with constant times, so that both drivers must take the same decisions: the
+    budget (0.25 s + 0.2 s margin) sits half a second away from any unit's duration (>= 1 s),
+    so thread wake-up delays on a busy machine cannot tip a guard-sizing decision."""
     base = load_profile(name)
     const = Distribution("constant", 0.0)
-    return dataclasses.replace(base, sense=Distribution("constant", 0.1), network=const,
-                               inference=Distribution("constant", 0.4), per_frame_s=0.1,
+    return dataclasses.replace(base, sense=Distribution("constant", 0.05), network=const,
+                               inference=Distribution("constant", 0.2), per_frame_s=0.0,
                                relative_noise=0.0)
 
 
@@ -69,10 +71,11 @@ def test_both_drivers_take_the_same_decisions_on_a_scripted_input(variant: str) 
                   profile.for_episode(0, 1)).run()
     real = Recording(Runtime(make_config(variant, "navida", profile.duration_prior())))
     robot = RouteRobot()
+    scale = 0.1
     RealtimeDriver(real.runtime,
                    DelayedNavigator(RouteNavigator(episode.units, 3), profile.for_episode(0, 1),
-                                    SCALE),
-                   TimedRobot(robot, profile.for_episode(0, 1), SCALE), time_scale=SCALE).run()
+                                    scale),
+                   TimedRobot(robot, profile.for_episode(0, 1), scale), time_scale=scale).run()
     assert _decisions(real.commands) == _decisions(virtual.commands)
     assert robot.executed == [p for p in episode.primitives if not p.is_stop]
     rm, vm = continuity_metrics(real.runtime.record), continuity_metrics(virtual.runtime.record)

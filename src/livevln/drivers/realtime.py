@@ -14,8 +14,6 @@ from livevln.core.events import (
     End,
     Execute,
     Halt,
-    ReplyFailed,
-    ReplyReceived,
     RequestSent,
     Sense,
     Start,
@@ -24,7 +22,8 @@ from livevln.core.events import (
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog
-from livevln.ports.navigator import Navigator, NavRequest, Observation
+from livevln.drivers.replies import reply_event
+from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
 from livevln.ports.robot import Robot
 
 
@@ -43,12 +42,8 @@ class _Sent:
 
 @dataclass(frozen=True, slots=True)
 class _Replied:
-    round: int
-    units: tuple[Any, ...]
-    readable: bool
-    text: str
+    reply: NavReply
     t: float
-    timing: dict[str, float]
 
 
 _STOP = object()
@@ -135,11 +130,8 @@ class RealtimeDriver:
             try:
                 reply = self.navigator.infer(request)
             except Exception as exc:  # the port must not raise; if it does, it is a miss
-                self._events.put(_Replied(command.round, (), False,
-                                          f"{type(exc).__name__}: {exc}", self.now(), {}))
-                continue
-            self._events.put(_Replied(reply.round, reply.units, reply.readable, reply.text,
-                                      self.now(), dict(reply.timing)))
+                reply = NavReply(command.round, (), False, f"{type(exc).__name__}: {exc}")
+            self._events.put(_Replied(reply, self.now()))
 
     # ---- the core's thread ---------------------------------------------------------------
 
@@ -218,15 +210,12 @@ class RealtimeDriver:
             if self.runtime.in_flight == item.round:
                 self._feed(RequestSent(item.round), item.t)
         elif isinstance(item, _Replied):
-            self.reply_timing[item.round] = item.timing
+            reply = item.reply
+            self.reply_timing[reply.round] = dict(reply.timing)
             if self.on_reply_timing is not None:
-                self.on_reply_timing(item.round, item.timing)
-            if self.runtime.in_flight != item.round:
-                self._feed(ReplyReceived(item.round, item.units), item.t)  # counted as stale
-            elif item.readable and item.units:
-                self._feed(ReplyReceived(item.round, item.units), item.t)
-            else:
-                self._feed(ReplyFailed(item.round, item.text or "empty answer"), item.t)
+                self.on_reply_timing(reply.round, dict(reply.timing))
+            # A reply for a round no longer in flight is counted as stale by the core.
+            self._feed(reply_event(reply), item.t)
 
     def _dispatch(self, commands: list[Any]) -> None:
         now = self.now()

@@ -11,8 +11,6 @@ from livevln.core.events import (
     End,
     Execute,
     Halt,
-    ReplyFailed,
-    ReplyReceived,
     RequestSent,
     Sense,
     Start,
@@ -20,6 +18,7 @@ from livevln.core.events import (
 )
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
+from livevln.drivers.replies import reply_event
 from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
 from livevln.ports.robot import InProgress, Robot
 from livevln.ports.timing import TimingModel
@@ -110,11 +109,7 @@ class VirtualDriver:
         elif kind == "reply":
             reply = payload
             self.trace.replies.append((now, reply))
-            if reply.readable and reply.units:
-                self._feed(ReplyReceived(reply.round, reply.units), now)
-            else:
-                reason = "unreadable answer" if not reply.readable else "empty answer"
-                self._feed(ReplyFailed(reply.round, reason), now)
+            self._feed(reply_event(reply), now)
         elif kind == "done":
             running = self._running
             if running is None or running.seq != payload:
