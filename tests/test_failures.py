@@ -45,7 +45,7 @@ def test_an_unreadable_reply_is_a_miss_then_the_episode_recovers() -> None:
     driver, robot = _drive("livevln", Flaky(bad={2}))
     record = driver.runtime.record
     assert record.outcome is Outcome.STOPPED
-    assert record.rounds[2].failed == "unreadable answer"
+    assert record.rounds[2].failed == "unreadable answer: <garbage>"
     assert robot.executed == [p for p in EPISODE.primitives if not p.is_stop]  # nothing invented
     assert continuity_metrics(record)["t_episode"] > 0
 

@@ -10,5 +10,5 @@ def reply_event(reply: NavReply) -> ReplyReceived | ReplyFailed:
     """A usable reply is received; an unreadable or empty one is a failed round (a miss)."""
     if reply.readable and reply.units:
         return ReplyReceived(reply.round, reply.units)
-    default = "unreadable answer" if not reply.readable else "empty answer"
-    return ReplyFailed(reply.round, reply.text or default)
+    why = "unreadable answer" if not reply.readable else "empty answer"
+    return ReplyFailed(reply.round, f"{why}: {reply.text}" if reply.text else why)
