@@ -14,7 +14,6 @@ from livevln import __version__
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.variants import VARIANT_HELP, VARIANTS
 
-PAPER_PROFILES = ("navida-g1", "streamvln-g1")
 
 
 def _runtime_list(text: str) -> tuple[str, ...]:
