@@ -15,7 +15,6 @@ from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.variants import VARIANT_HELP, VARIANTS
 
 
-
 def _runtime_list(text: str) -> tuple[str, ...]:
     names = tuple(VARIANTS) if text == "all" else tuple(n.strip() for n in text.split(",") if n)
     unknown = [n for n in names if n not in VARIANTS]
