@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln import __version__
+from livevln.cli.console import make_console
 from livevln.core.errors import ConfigError
 
 
@@ -97,7 +98,6 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500) -> int:
-    from rich.console import Console
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.deploy import RunConfig, run_realtime
@@ -110,7 +110,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
                        seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                        robot_url=robot_url, step_limit=step_limit)
-    console = Console(width=None if sys.stdout.isatty() else 180)
+    console = make_console()
     doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
@@ -138,13 +138,12 @@ COMPARE = ("n_round", "t_execution", "t_wait", "t_episode", "eta_wait", "n_pause
 def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: int,
              time_scale: float, out: Path, command: str) -> int:
     """Start a server process and a client on loopback, then compare with virtual time."""
-    from rich.console import Console
     from rich.table import Table
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.bench import BenchConfig, run_bench
 
-    console = Console(width=None if sys.stdout.isatty() else 180)
+    console = make_console()
     profile = load_profile(profile_name)
     proc, port = start_server_process(profile_name, time_scale, preset=profile.navigator)
     console.print(f"server pid {proc.pid} on ws://127.0.0.1:{port} (healthy)")

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln import __version__
+from livevln.cli.console import make_console
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.variants import VARIANT_HELP, VARIANTS
 
@@ -319,7 +320,6 @@ def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
 def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
            episodes: int | None, seed: int, workers: int, out: Path, report_episode: int,
            command: str, noise_scale: float = 1.0) -> int:
-    from rich.console import Console
     from rich.progress import Progress, TaskID
 
     from livevln.experiments.bench import BenchConfig, run_bench, write_run
@@ -330,7 +330,7 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
 
     if noise_scale < 0:
         raise ConfigError(f"--noise-scale must be >= 0, got {noise_scale}")
-    console = Console(width=None if sys.stdout.isatty() else 180)
+    console = make_console()
     config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
                          episodes=episodes, seed=seed, workers=workers,
                          world=scaled_noise(noise_scale))
@@ -362,14 +362,13 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
 
 def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
               lengths: str, json_path: Path | None) -> int:
-    from rich.console import Console
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.simulate import SimulateConfig, simulate_profile
     from livevln.experiments.tables import tables_for, to_rich
 
-    console = Console(width=None if sys.stdout.isatty() else 180)
+    console = make_console()
     loaded = [load_profile(p) for p in profiles]
     config = SimulateConfig(runtimes=runtimes, episodes=episodes, seed=seed, lengths=lengths)
     docs: list[dict[str, Any]] = []
@@ -400,6 +399,7 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    command = "livevln " + " ".join(argv if argv is not None else sys.argv[1:])  # for manifests
     try:
         if args.command == "simulate":
             profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
@@ -409,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
             return _bench(args.runtimes, profiles, args.split, args.episodes, args.seed,
                           args.workers, args.out, args.report_episode,
-                          "livevln " + " ".join(argv if argv is not None else sys.argv[1:]),
+                          command,
                           args.noise_scale)
         if args.command == "demo":
             return _bench(DEMO_RUNTIMES, ("navida-g1",), "val_unseen", args.episodes, args.seed,
@@ -428,7 +428,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command in ("serve", "run", "loopback"):
             from livevln.cli import deploy
 
-            command = "livevln " + " ".join(argv if argv is not None else sys.argv[1:])
             if getattr(args, "time_scale", 1.0) <= 0:
                 raise ConfigError(f"--time-scale must be > 0, got {args.time_scale}")
             if args.command == "serve":

@@ -155,13 +155,10 @@ class RealtimeDriver:
                     self._dispatch(self.runtime.poll(self._stamp(self.now())))
                     continue
                 self._on_item(item)
-        except KeyboardInterrupt:
-            self.robot.halt()  # first, before anything else
-            self._abort("interrupted by the operator")
-            raise
-        except Exception as exc:
+        except BaseException as exc:  # an interrupt or a bug: halt first, then record why
             self.robot.halt()
-            self._abort(f"driver error: {type(exc).__name__}: {exc}")
+            self._abort("interrupted by the operator" if isinstance(exc, KeyboardInterrupt)
+                        else f"driver error: {type(exc).__name__}: {exc}")
             raise
         finally:
             self.robot.halt()

@@ -14,7 +14,12 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.experiments.aggregate import summarize
-from livevln.experiments.world_runner import WorldCache, WorldConfig, run_world_episode
+from livevln.experiments.world_runner import (
+    WorldCache,
+    WorldConfig,
+    run_world_episode,
+    unit_rows,
+)
 from livevln.world.episodes import Episode, load_episodes
 
 
@@ -163,8 +168,7 @@ def docs_from_logs(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, 
             "reason": record.reason,
             "metrics": (contents.summary or {}).get("metrics") or continuity_metrics(record),
             "rounds": [r.to_dict() for r in record.rounds],
-            "units": [[u.t_issue, u.t_done if u.t_done is not None else u.t_issue,
-                       u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
+            "units": unit_rows(record),
         }
         if contents.summary is None:
             notes.append(f"{path.name}: incomplete, read up to round "

@@ -16,17 +16,19 @@ from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.config import PrefixMode
-from livevln.core.events import Outcome
-from livevln.core.metrics import continuity_metrics
 from livevln.core.runtime import Runtime
 from livevln.core.variants import PRESETS, make_config
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.experiments.aggregate import summarize
-from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
+from livevln.experiments.world_runner import (
+    WorldCache,
+    WorldConfig,
+    episode_entry,
+    episode_seed,
+)
 from livevln.ports.navigator import supports_prefix
 from livevln.world.episodes import Episode, check_start, to_vlnce
-from livevln.world.metrics import navigation_metrics
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,29 +106,15 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         record = driver.run()
     finally:
         wall = time.perf_counter() - started
-    metrics = continuity_metrics(record)
-    trajectory = source.trajectory
-    if trajectory:
-        metrics.update(navigation_metrics(trajectory, episode.reference_path, true_field,
-                                          stopped=record.outcome is Outcome.STOPPED,
-                                          success_distance=episode.goal_radius))
-    metrics["collisions"] = float(world.collisions)
-    timing = driver.reply_timing
-    entry = {
-        "episode": index,
-        "episode_id": episode.episode_id,
-        "outcome": record.outcome.value if record.outcome else None,
-        "reason": record.reason,
-        "metrics": metrics,
-        "rounds": [r.to_dict() for r in record.rounds],
-        "units": [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
-                   u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
-        "trajectory": [[round(x, 3), round(y, 3)] for x, y in trajectory],
-        "server_timing": {str(k): v for k, v in timing.items()},
+    entry = episode_entry(index, episode, record, source.trajectory, true_field,
+                          world.collisions)
+    metrics = entry["metrics"]
+    entry.update({
+        "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
         "wall_s": wall,
         "reconnects": getattr(navigator, "reconnects", 0),
         "prefix_mode": "force" if forcing else "skip",
-    }
+    })
     summary = {"t_end": record.t_end, "outcome": entry["outcome"], "reason": record.reason,
                "t_wait": record.t_wait, "metrics": metrics, "reconnects": entry["reconnects"],
                "prefix_mode": entry["prefix_mode"], "wall_s": wall}

@@ -11,6 +11,7 @@ from livevln.adapters.robots.sim import SimRobot
 from livevln.adapters.timemodel.profile import Profile
 from livevln.core.events import Outcome
 from livevln.core.metrics import continuity_metrics
+from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.variants import PRESETS, make_config
 from livevln.drivers.virtual import VirtualDriver
@@ -117,19 +118,34 @@ def run_world_episode(
     driver = VirtualDriver(runtime, navigator, robot, profile.for_episode(seed, index),
                            instruction=episode.instruction)
     record = driver.run()
+    return episode_entry(index, episode, record, robot.trajectory, field, world.collisions)
+
+
+def unit_rows(record: EpisodeRecord) -> list[list[Any]]:
+    """Issued units as compact rows [t_issue, t_done, role, kind, steps] for timelines."""
+    return [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
+             u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units]
+
+
+def episode_entry(index: int, episode: Episode, record: EpisodeRecord,
+                  trajectory: list[tuple[float, float]], field: GeodesicField,
+                  collisions: int) -> dict[str, Any]:
+    """One episode's entry in a bench document: continuity metrics, task metrics (when a
+    trajectory is known), rounds, units and trajectory."""
     metrics = continuity_metrics(record)
-    metrics.update(navigation_metrics(
-        robot.trajectory, episode.reference_path, field,
-        stopped=record.outcome is Outcome.STOPPED, success_distance=episode.goal_radius))
-    metrics["collisions"] = float(world.collisions)
+    if trajectory:
+        metrics.update(navigation_metrics(
+            trajectory, episode.reference_path, field,
+            stopped=record.outcome is Outcome.STOPPED, success_distance=episode.goal_radius))
+    metrics["collisions"] = float(collisions)
     return {
         "episode": index,
         "episode_id": episode.episode_id,
         "outcome": record.outcome.value if record.outcome else None,
+        "reason": record.reason,
         "metrics": metrics,
         "rounds": [r.to_dict() for r in record.rounds],
-        "units": [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
-                   u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units],
-        "trajectory": [[round(x, 3), round(y, 3)] for x, y in robot.trajectory],
+        "units": unit_rows(record),
+        "trajectory": [[round(x, 3), round(y, 3)] for x, y in trajectory],
     }
 

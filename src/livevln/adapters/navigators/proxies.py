@@ -61,6 +61,23 @@ def _post(url: str, body: bytes | None, ctype: str, timeout: float) -> tuple[int
         return int(exc.code), exc.read() if exc.fp else b""
 
 
+def _frame_rgb(request: NavRequest) -> Any:
+    frame = request.observation.frame
+    return frame.get("rgb") if isinstance(frame, dict) else None
+
+
+def _ask(url: str, body: bytes, ctype: str, timeout: float, who: str
+         ) -> tuple[bytes | None, str]:
+    """POST to an upstream server: (body, "") on 200, else (None, why) for a miss."""
+    try:
+        status, raw = _post(url, body, ctype, timeout)
+    except (urllib.error.URLError, TimeoutError, OSError) as exc:
+        return None, f"{who} server unreachable: {exc}"
+    if status != 200:
+        return None, f"{who} server HTTP {status}"
+    return raw, ""
+
+
 @dataclass(frozen=True, slots=True)
 class ProxyConfig:
     url: str  # the server's base URL, e.g. http://gpu:5801
@@ -84,20 +101,16 @@ class StreamVLNProxy:
         self._first = True
 
     def infer(self, request: NavRequest) -> NavReply:
-        frame = request.observation.frame
-        rgb = frame.get("rgb") if isinstance(frame, dict) else None
+        rgb = _frame_rgb(request)
         if rgb is None:
             return NavReply(request.round, (), False, "no RGB frame to send")
         body, ctype = multipart([("json", json.dumps({"reset": self._first}))],
                                 [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
-        try:
-            status, raw = _post(self.config.url.rstrip("/") + "/eval_vln", body, ctype,
-                                self.config.timeout_s)
-        except (urllib.error.URLError, TimeoutError, OSError) as exc:
-            return NavReply(request.round, (), False, f"streamvln server unreachable: {exc}")
+        raw, why = _ask(self.config.url.rstrip("/") + "/eval_vln", body, ctype,
+                        self.config.timeout_s, "streamvln")
+        if raw is None:
+            return NavReply(request.round, (), False, why)
         self.calls += 1
-        if status != 200:
-            return NavReply(request.round, (), False, f"streamvln server HTTP {status}")
         self._first = False
         try:
             actions = json.loads(raw)["action"]
@@ -139,8 +152,7 @@ class LiveVLNDemoProxy:
                   self.config.timeout_s)
 
     def infer(self, request: NavRequest) -> NavReply:
-        frame = request.observation.frame
-        rgb = frame.get("rgb") if isinstance(frame, dict) else None
+        rgb = _frame_rgb(request)
         if rgb is None:
             return NavReply(request.round, (), False, "no RGB frame to send")
         png = _encode(rgb, "PNG")
@@ -148,15 +160,12 @@ class LiveVLNDemoProxy:
                  for i, data in enumerate(self._history[-self.history_limit:])]
         files.append(("image", "image.png", png, "image/png"))
         body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
-        try:
-            status, raw = _post(self.config.url.rstrip("/") + "/get_action", body, ctype,
-                                self.config.timeout_s)
-        except (urllib.error.URLError, TimeoutError, OSError) as exc:
-            return NavReply(request.round, (), False, f"livevln server unreachable: {exc}")
+        raw, why = _ask(self.config.url.rstrip("/") + "/get_action", body, ctype,
+                        self.config.timeout_s, "livevln")
+        if raw is None:
+            return NavReply(request.round, (), False, why)
         self.calls += 1
         self._history = [png]
-        if status != 200:
-            return NavReply(request.round, (), False, f"livevln server HTTP {status}")
         try:
             answer = json.loads(raw)
         except ValueError:
