@@ -435,7 +435,6 @@ SCALE = 0.2  # wall seconds per robot second: five robot seconds per wall second
 CMD_TIMEOUT = 0.5
 SPEED = 0.4
 CONTROL_PERIOD = 0.1  # the client streams at 10 Hz of robot time; the trace samples at 10 Hz
-LOADED_MACHINE = 0.2  # robot seconds (40 ms of wall time at SCALE) of scheduling slack
 
 CLIENT = textwrap.dedent("""
     import sys, time
@@ -538,22 +537,20 @@ def test_a_sigkilled_client_leaves_the_robot_at_rest(tmp_path: Path) -> None:
     assert last_command is not None and last_command <= killed.t
     in_motion = [i for i, s in enumerate(trace) if s["v"] != 0.0 or s["omega"] != 0.0]
     assert in_motion, "the trace never saw the robot move"
-    last_moving = trace[in_motion[-1]]
-    first_rest = trace[in_motion[-1] + 1]
-    assert last_moving["t"] > last_command  # it kept moving after the last command ...
+    assert trace[in_motion[-1]]["t"] > last_command  # it kept moving after the last command ...
     assert all(s["v"] == 0.0 and s["omega"] == 0.0 for s in trace[in_motion[-1] + 1:])
-    # The base stops in (timeout + decel - one 10 ms physics step, timeout + decel]: the first
-    # step past the timeout already decelerates. The trace sees it up to a period later.
-    measured = first_rest["t"] - last_command
-    decel = SPEED / LIMITS.max_accel
-    bound = CMD_TIMEOUT + decel + CONTROL_PERIOD + LOADED_MACHINE
+    rest_since = trace[-1]["rest_since"]  # ... and came to rest at this robot time (10 ms steps)
+    assert rest_since is not None and rest_since > last_command
+    # The watchdog fires on the first 10 ms physics step past the timeout, and the base then
+    # brakes at its emergency deceleration: SPEED / estop_accel = 0.04 s, inside one period.
+    measured = rest_since - last_command
+    braking = SPEED / LIMITS.estop_accel
+    assert braking <= CONTROL_PERIOD
+    bound = CMD_TIMEOUT + CONTROL_PERIOD
     print(f"\nSIGKILL -> rest over HTTP: last command at robot t={last_command:.3f} s, "
-          f"client killed by t={killed.t:.2f} s, first trace sample at rest t="
-          f"{first_rest['t']:.2f} s: {measured:.3f} robot s from the last command to rest "
-          f"(watchdog {CMD_TIMEOUT} + deceleration {decel:.2f} = {CMD_TIMEOUT + decel:.2f}, "
-          f"less up to one physics step, plus up to one {CONTROL_PERIOD} s trace period; "
-          f"asserted {CMD_TIMEOUT}..{bound:.2f}); {(first_rest['t'] - killed.t):.2f} robot s "
-          f"from the kill")
-    # Not before the watchdog fired and the base braked (less one physics step: the first step
-    # after the timeout already brakes).
-    assert CMD_TIMEOUT + decel - 0.01 - 1e-9 <= measured <= bound, measured
+          f"client killed by t={killed.t:.2f} s, at rest at t={rest_since:.3f} s: "
+          f"{measured:.3f} robot s from the last command to rest (watchdog {CMD_TIMEOUT} + "
+          f"emergency braking {braking:.2f}; asserted {CMD_TIMEOUT + braking - 0.01:.2f}.."
+          f"{bound:.2f} = cmd_timeout_s + one control period); "
+          f"{(rest_since - killed.t):.2f} robot s from the kill")
+    assert CMD_TIMEOUT + braking - 0.01 - 1e-9 <= measured <= bound, measured

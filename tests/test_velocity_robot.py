@@ -188,12 +188,22 @@ def test_watchdog_in_virtual_time_brings_the_robot_to_rest(world: World) -> None
     assert robot.odometry().v == LIMITS.max_v
     robot.advance(PERIOD)
     assert robot.commanded == (0.0, 0.0)
-    assert robot.odometry().v < LIMITS.max_v
+    # An emergency stop: the first step past the timeout brakes at estop_accel, not max_accel.
+    assert robot.odometry().v == pytest.approx(LIMITS.max_v - LIMITS.estop_accel * PERIOD)
     robot.advance(1.0)
     rest = _first_rest_after(robot, 0.0)
-    assert rest <= robot.cmd_timeout_s + LIMITS.max_v / LIMITS.max_accel + PERIOD + EPS
+    assert rest <= robot.cmd_timeout_s + LIMITS.max_v / LIMITS.estop_accel + PERIOD + EPS
     assert rest > robot.cmd_timeout_s
+    assert robot.rest_since == pytest.approx(rest)
     assert robot.odometry().v == 0.0
+
+
+def test_the_emergency_deceleration_is_at_least_the_driving_one() -> None:
+    with pytest.raises(ConfigError, match=r"velocity\.estop_accel must be >= "
+                                          r"velocity\.max_accel"):
+        VelocityLimits(max_accel=3.0, estop_accel=2.0)
+    with pytest.raises(ConfigError, match=r"velocity\.estop_alpha"):
+        VelocityLimits(max_alpha=30.0)
 
 
 def test_a_robot_fed_every_100ms_keeps_moving(world: World) -> None:
@@ -227,7 +237,7 @@ def test_watchdog_in_real_time_brings_the_robot_to_rest(world: World) -> None:
     waited = odo.t - last.t
     tolerance = 1.0  # robot-seconds (0.2 s of wall time) for a loaded 2-core machine
     assert robot.cmd_timeout_s <= waited
-    assert waited <= robot.cmd_timeout_s + LIMITS.max_v / LIMITS.max_accel + tolerance
+    assert waited <= robot.cmd_timeout_s + LIMITS.max_v / LIMITS.estop_accel + tolerance
     # Once closed, virtual time goes on from where the thread left it.
     t = robot.odometry().t
     robot.advance(0.1)

@@ -108,7 +108,8 @@ def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]
 
 def _speed_figure(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]], img: Path,
                   profile: str, episode: int, manifest: dict[str, Any]) -> Path | None:
-    """One runtime's speeds in this run's motion mode and, run again here, in the other."""
+    """One runtime's speeds in this run's motion mode and, run again here on the same base, in
+    the other."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.motion import parse_mode
     from livevln.experiments.plots import speed_plot
@@ -128,7 +129,7 @@ def _speed_figure(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]],
     try:
         ep = load_episodes(str(config.get("split", "val_unseen")))[episode]
         again = run_world_episode(name, loaded, ep, episode, int(config.get("seed", 0)), cache,
-                                  other)
+                                  other, base=str(config.get("base", "units")))
     finally:
         cache.close()
     series = {mode: entry["speeds"], other: again["speeds"]}

@@ -27,12 +27,19 @@ class Odometry:
 
 @dataclass(frozen=True, slots=True)
 class VelocityLimits:
-    """What the base can do: speeds (m/s, rad/s) and accelerations (m/s^2, rad/s^2)."""
+    """What the base can do: speeds (m/s, rad/s) and accelerations (m/s^2, rad/s^2).
+
+    ``estop_accel`` and ``estop_alpha`` are the decelerations of a watchdog stop (the base's
+    emergency stop, harder than its driving limits): the defaults bring the default top speeds
+    to rest in 0.05 s, half a 10 Hz control period. Commanded stops use the driving limits.
+    """
 
     max_v: float = 0.5
     max_omega: float = 1.2
     max_accel: float = 2.5
     max_alpha: float = 3.2
+    estop_accel: float = 10.0
+    estop_alpha: float = 24.0
 
     def __post_init__(self) -> None:
         require_finite(self, "velocity")
@@ -40,6 +47,11 @@ class VelocityLimits:
             value = getattr(self, name)
             if not value > 0:
                 raise ConfigError(f"velocity.{name} must be > 0, got {value}")
+        for estop, drive in (("estop_accel", "max_accel"), ("estop_alpha", "max_alpha")):
+            if getattr(self, estop) < getattr(self, drive):
+                raise ConfigError(f"velocity.{estop} must be >= velocity.{drive} (an emergency "
+                                  f"stop brakes at least as hard as driving), got "
+                                  f"{getattr(self, estop)} < {getattr(self, drive)}")
 
 
 @runtime_checkable
@@ -53,8 +65,9 @@ class VelocityRobot(Protocol):
     how long that takes). ``reset`` may block until the base is in its start state.
 
     Safety: a base comes to rest by itself when commands go stale: if no ``command`` arrives
-    for ``cmd_timeout_s`` the commanded velocity becomes zero and the base decelerates at its
-    limits (ROS convention: ``cmd_vel_timeout`` 0.5 s). A controller therefore re-sends its
+    for ``cmd_timeout_s`` the commanded velocity becomes zero and the base brakes to rest
+    (ROS convention: ``cmd_vel_timeout`` 0.5 s; the simulated base brakes at its emergency
+    deceleration, ``VelocityLimits.estop_accel``). A controller therefore re-sends its
     command faster than that, typically at 10 Hz or more.
     """
 

@@ -45,6 +45,8 @@ from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
 if TYPE_CHECKING:
     from _typeshed import WriteableBuffer
 
+    from livevln.adapters.robots.velocity_sim import SimVelocityRobot
+
 log = logging.getLogger("livevln.velocity_http")
 
 HOST = "127.0.0.1"
@@ -514,9 +516,10 @@ def _error_text(raw: bytes) -> str:
 
 class _Trace:
     """Appends one JSON line per ``TRACE_PERIOD_S`` of robot time to ``path``:
-    ``{"t", "x", "y", "yaw", "v", "omega", "last_command_t"}``, on the robot's clock."""
+    ``{"t", "x", "y", "yaw", "v", "omega", "last_command_t", "rest_since"}``, on the robot's
+    clock."""
 
-    def __init__(self, path: Path, robot: VelocityRobot, server: VelocityApiServer,
+    def __init__(self, path: Path, robot: SimVelocityRobot, server: VelocityApiServer,
                  time_scale: float) -> None:
         self._file: TextIO = path.open("a", encoding="utf-8")
         self._robot = robot
@@ -537,6 +540,7 @@ class _Trace:
                     continue
                 line = {name: getattr(odo, name) for name in _ODOM_FIELDS}
                 line["last_command_t"] = self._server.last_command_t
+                line["rest_since"] = self._robot.rest_since
                 self._file.write(json.dumps(line) + "\n")
                 self._file.flush()
                 # The next multiple of the period; a late sample skips the ones it missed.
@@ -583,10 +587,15 @@ def build_parser() -> argparse.ArgumentParser:
             "client\nre-sends its command faster than --cmd-timeout or the base comes to "
             "rest.\n"
             "\n"
+            "watchdog: with no command for --cmd-timeout the base brakes at its emergency\n"
+            "deceleration (--estop-accel, --estop-alpha) to rest.\n"
+            "\n"
             "trace: --trace PATH appends one JSON line per 0.1 s of robot time:\n"
-            "  {\"t\", \"x\", \"y\", \"yaw\", \"v\", \"omega\", \"last_command_t\"}\n"
+            "  {\"t\", \"x\", \"y\", \"yaw\", \"v\", \"omega\", \"last_command_t\", "
+            "\"rest_since\"}\n"
             "where last_command_t is the robot time the latest command arrived (null before "
-            "one).\n"
+            "one)\nand rest_since the robot time the base came to rest, to one 10 ms physics "
+            "step\n(null while it moves).\n"
             "\n"
             "example:\n"
             "  python -m livevln.adapters.robots.velocity_http --episode 3 --time-scale 0.5 "
@@ -619,6 +628,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-alpha", type=_positive, default=defaults.max_alpha,
                         metavar="RAD_S2",
                         help=f"yaw acceleration limit, rad/s^2 (default: {defaults.max_alpha})")
+    parser.add_argument("--estop-accel", type=_positive, default=defaults.estop_accel,
+                        metavar="M_S2",
+                        help=f"forward deceleration of a watchdog stop, m/s^2, at least "
+                             f"--max-accel (default: {defaults.estop_accel})")
+    parser.add_argument("--estop-alpha", type=_positive, default=defaults.estop_alpha,
+                        metavar="RAD_S2",
+                        help=f"yaw deceleration of a watchdog stop, rad/s^2, at least "
+                             f"--max-alpha (default: {defaults.estop_alpha})")
     parser.add_argument("--trace", type=Path, default=None, metavar="PATH",
                         help="append the robot's state every 0.1 s of robot time to PATH "
                              "(JSON lines; see below)")
@@ -632,7 +649,8 @@ def serve_main(argv: list[str] | None = None) -> int:
     if not 0 <= args.port <= 65535:
         parser.error(f"--port must be in 0..65535, got {args.port}")
     try:
-        limits = VelocityLimits(args.max_v, args.max_omega, args.max_accel, args.max_alpha)
+        limits = VelocityLimits(args.max_v, args.max_omega, args.max_accel, args.max_alpha,
+                                args.estop_accel, args.estop_alpha)
     except ConfigError as exc:
         parser.error(str(exc))
 
@@ -674,7 +692,9 @@ def serve_main(argv: list[str] | None = None) -> int:
 
         info = {"time_scale": scale, "scene_seed": seed, "episode": episode.episode_id,
                 "limits": {"max_v": limits.max_v, "max_omega": limits.max_omega,
-                           "max_accel": limits.max_accel, "max_alpha": limits.max_alpha}}
+                           "max_accel": limits.max_accel, "max_alpha": limits.max_alpha,
+                           "estop_accel": limits.estop_accel,
+                           "estop_alpha": limits.estop_alpha}}
         try:
             server = VelocityApiServer(robot, port=args.port, clock=robot_clock, info=info)
         except OSError as exc:

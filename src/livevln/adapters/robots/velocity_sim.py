@@ -30,7 +30,8 @@ def _approach(current: float, target: float, max_delta: float) -> float:
 
 
 class SimVelocityRobot:
-    """The world's agent driven by (v, omega) commands with acceleration limits and a watchdog.
+    """The world's agent driven by (v, omega) commands with acceleration limits and a watchdog
+    (stale commands: braking at the emergency decelerations of ``limits``).
 
     Robot time is ``steps / physics_hz``. ``advance(dt)`` runs the physics for ``dt`` seconds of
     virtual time; ``start_realtime(time_scale)`` runs it on a daemon thread against the clock
@@ -67,6 +68,8 @@ class SimVelocityRobot:
         self._bumped = self._in_contact = False
         self.trajectory: list[tuple[float, float]] = []
         self.speeds: list[tuple[float, float, float]] = []
+        self.rest_since: float | None = 0.0
+        """Robot time the base last came to rest (to one physics step); None while it moves."""
         self.reset()
 
     # ---- the port ------------------------------------------------------------------------
@@ -85,6 +88,7 @@ class SimVelocityRobot:
             self._bumped = self._in_contact = False
             self.trajectory = [(self.start.x, self.start.y)]
             self.speeds = []
+            self.rest_since = self._steps / self.physics_hz
 
     def command(self, v: float, omega: float) -> None:
         if not (math.isfinite(v) and math.isfinite(omega)):
@@ -204,14 +208,21 @@ class SimVelocityRobot:
     def _step(self) -> None:
         dt = 1.0 / self.physics_hz
         t = (self._steps + 1) / self.physics_hz
-        if self._watchdog.expired(t):
+        lim = self.limits
+        accel, alpha = lim.max_accel, lim.max_alpha
+        if self._watchdog.expired(t):  # stale commands: an emergency stop
             self._cmd = (0.0, 0.0)
+            accel, alpha = lim.estop_accel, lim.estop_alpha
         was_moving = self._v != 0.0 or self._omega != 0.0
-        self._v = _approach(self._v, self._cmd[0], self.limits.max_accel * dt)
-        self._omega = _approach(self._omega, self._cmd[1], self.limits.max_alpha * dt)
+        self._v = _approach(self._v, self._cmd[0], accel * dt)
+        self._omega = _approach(self._omega, self._cmd[1], alpha * dt)
         self._integrate(dt)
         self._steps += 1
         self.speeds.append((t, self._v, self._omega))
+        if was_moving and self._v == 0.0 and self._omega == 0.0:
+            self.rest_since = t
+        elif self._v != 0.0 or self._omega != 0.0:
+            self.rest_since = None
         self._trace(was_moving)
 
     def _integrate(self, dt: float) -> None:

@@ -29,10 +29,14 @@ GAIN = 3.0
 
 
 def velocity_limits(model: MotionModel) -> VelocityLimits:
-    """A velocity base with the motion model's limits (forward and turn axes)."""
+    """A velocity base with the motion model's limits (forward and turn axes) and the default
+    emergency deceleration (or the driving one, where that is harder)."""
+    default = VelocityLimits()
     return VelocityLimits(max_v=model.forward.max_velocity, max_omega=model.turn.max_velocity,
                           max_accel=model.forward.max_acceleration,
-                          max_alpha=model.turn.max_acceleration)
+                          max_alpha=model.turn.max_acceleration,
+                          estop_accel=max(default.estop_accel, model.forward.max_acceleration),
+                          estop_alpha=max(default.estop_alpha, model.turn.max_acceleration))
 
 
 class _Phase(enum.Enum):
