@@ -18,7 +18,7 @@ gl-libs:
 
 $(STAMP): pyproject.toml | gl-libs
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,sim,report,hf]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,sim,report,hf,robot]'
 	@touch $(STAMP)
 
 demo: $(STAMP)
