@@ -16,12 +16,22 @@ gl-libs:
 			--no-install-recommends $(GL_PACKAGES); \
 	fi
 
+# `make demo` needs the world and the report only (no torch: 1.5 GB for a 5 s demo);
+# `make test` installs every extra. A full install also satisfies the demo.
+DEMO_STAMP := $(VENV)/.demo-stamp
+PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
+
+$(DEMO_STAMP): pyproject.toml | gl-libs
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(PIP) -e '.[sim,report]'
+	@touch $(DEMO_STAMP)
+
 $(STAMP): pyproject.toml | gl-libs
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev,sim,report,hf,robot]'
-	@touch $(STAMP)
+	$(PIP) -e '.[dev,sim,report,hf,robot]'
+	@touch $(STAMP) $(DEMO_STAMP)
 
-demo: $(STAMP)
+demo: $(DEMO_STAMP)
 	$(BIN)/livevln demo
 
 test: $(STAMP) lint typecheck unit

@@ -129,7 +129,7 @@ def test_units_become_motion_calls_and_sensing_reads_frame_and_pose(api: FakeMot
     assert 'POST /rotate {"angle_deg": 15.0}' in api.calls
     frame = robot.sense()
     assert frame["rgb"].shape == (24, 32, 3)
-    assert frame["pose"].yaw == pytest.approx(start.yaw + math.radians(15), abs=1e-6)
+    assert frame["pose"][2] == pytest.approx(start.yaw + math.radians(15), abs=1e-6)
     assert len(robot.trajectory) == 3
 
 
@@ -149,7 +149,8 @@ def test_halt_interrupts_a_move_and_errors_are_clear(api: FakeMotionApi) -> None
     dead = HttpRobot(HttpRobotConfig("http://127.0.0.1:9", frame_timeout_s=0.5))
     with pytest.raises(RobotError, match="GET /frame"):
         dead.sense()
-    dead.halt()  # best effort: never raises
+    with pytest.raises(RobotError, match="POST /stop"):  # an unconfirmed stop is a fault
+        dead.halt()
 
 
 def test_runtime_drives_the_http_robot_through_an_episode(api: FakeMotionApi, tmp_path: Path

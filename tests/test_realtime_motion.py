@@ -241,8 +241,8 @@ def test_a_run_keeps_each_variants_prefix_mode(runtime: str, forcing: bool,
                                                expected: PrefixMode) -> None:
     """The robot client once forced prefixes on every variant the server allowed, so its
     lerobot-async was not LeRobot's (7 requests where virtual time sent 20)."""
-    from livevln.experiments.deploy import RunConfig, episode_runtime
+    from livevln.experiments.client import episode_runtime
 
-    config = RunConfig(server="ws://127.0.0.1:1", runtimes=(runtime,),
-                       profile=load_profile("navida-g1"), episodes=())
-    assert episode_runtime(config, runtime, forcing).config.prefix is expected
+    chosen = episode_runtime(runtime, load_profile("navida-g1"), MotionMode.DISCRETE, 500,
+                             forcing)
+    assert chosen.config.prefix is expected

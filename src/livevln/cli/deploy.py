@@ -125,6 +125,38 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     return 1 if failed else 0
 
 
+def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
+              instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
+              seed: int, time_scale: float, token: str, out: Path, command: str,
+              step_limit: int = 500, motion: str = "discrete") -> int:
+    """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
+    from livevln.adapters.timemodel.profile import load_profile
+    from livevln.experiments.field import FieldConfig, failed
+    from livevln.experiments.field import run_field as run_episodes
+    from livevln.experiments.motion import parse_mode
+    from livevln.experiments.report import write_tables
+    from livevln.experiments.tables import tables_for, to_rich
+
+    config = FieldConfig(server=server, runtimes=runtimes, profile=load_profile(profile_name),
+                         instructions=instructions, robot=robot, robot_url=robot_url,
+                         ros2=ros2, seed=seed, time_scale=time_scale, token=token, out=out,
+                         step_limit=step_limit, motion=parse_mode(motion))
+    console = make_console()
+    doc = run_episodes(config)
+    _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
+    write_tables(out, {config.profile.name: doc})
+    for table in tables_for(doc):
+        console.print(to_rich(table))
+    bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
+    for e in bad:
+        reason = e["reason"] or ""
+        why = "; ".join([reason, *(f for f in e.get("robot_faults", []) if f not in reason)])
+        print(f"livevln run: episode {e['episode']} ({e['instruction'][:40]!r}) ended in "
+              f"error: {why}", file=sys.stderr)
+    console.print(f"results and JSONL event logs in {out}/")
+    return 1 if bad else 0
+
+
 def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "manifest.json").write_text(json.dumps({

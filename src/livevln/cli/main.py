@@ -19,6 +19,20 @@ from livevln.motion.chain import MotionMode
 
 MOTION_MODES = tuple(m.value for m in MotionMode)
 BASES = ("units", "velocity")  # experiments.world_runner.BASES, without importing the world
+FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # experiments.field.ROBOTS
+ROBOTS_EPILOG = """real robots:
+  http           GET /frame (JPEG), GET /pose, POST /forward {distance_m}, /rotate
+                 {angle_deg}, /stop, each answering when done (docs/deployment.md)
+  velocity-http  POST /cmd_vel {v, omega} streamed at the profile's control rate, GET /odom,
+                 GET /frame, POST /stop; the base's watchdog stops it when commands stop
+  ros2           geometry_msgs/Twist on cmd_vel, nav_msgs/Odometry on odom,
+                 sensor_msgs/CompressedImage, over Cyclone DDS (docs/ros2.md)
+
+example (two machines):
+  gpu$   livevln serve --host 0.0.0.0 --token SECRET --navigator hf-qwen-vl --model DIR
+  robot$ livevln run --server ws://gpu:8765 --token SECRET --robot http \\
+           --robot-url http://127.0.0.1:8080 --instruction "walk to the kitchen and stop"
+"""
 
 
 def _runtime_list(text: str) -> tuple[str, ...]:
@@ -40,6 +54,16 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is in 0..65535, got {value}")
     return value
 
 
@@ -85,9 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sim.add_argument("--profile", default="navida-g1",
+    sim.add_argument("--profile", "--profiles", dest="profile", default="navida-g1",
                      help="profile name(s) or .toml path(s), comma-separated (default: navida-g1)")
-    sim.add_argument("--runtimes", type=_runtime_list, default=tuple(VARIANTS),
+    sim.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
+                     default=tuple(VARIANTS),
                      help="comma-separated runtimes, or 'all' (default: all)")
     sim.add_argument("--episodes", type=_positive, default=40,
                      help="episodes per profile, the same for every runtime (default: 40)")
@@ -112,9 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    bench.add_argument("--runtimes", type=_runtime_list, default=tuple(VARIANTS),
+    bench.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
+                       default=tuple(VARIANTS),
                        help="comma-separated runtimes, or 'all' (default: all)")
-    bench.add_argument("--profiles", default="navida-g1,streamvln-g1",
+    bench.add_argument("--profile", "--profiles", dest="profiles",
+                       default="navida-g1,streamvln-g1",
                        help="comma-separated profile names or .toml paths "
                             "(default: navida-g1,streamvln-g1)")
     bench.add_argument("--split", default="val_unseen",
@@ -150,7 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     report.add_argument("--episode", type=int, default=0,
                         help="episode for the timeline and trajectory plots (default: 0)")
-    report.add_argument("--runtimes", type=_runtime_list, default=None,
+    report.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
+                        default=None,
                         help="runtimes in the timeline and trajectory plots "
                              "(default: blocking, livevln, livevln-ours)")
 
@@ -184,58 +212,82 @@ def build_parser() -> argparse.ArgumentParser:
                           "processor")
     srv.add_argument("--preset", default="navida", choices=("navida", "streamvln"),
                      help="unit grammar and horizon the navigator answers in (default: navida)")
-    srv.add_argument("--host", default="127.0.0.1")
-    srv.add_argument("--port", type=int, default=8765)
+    srv.add_argument("--host", default="127.0.0.1",
+                     help="address to listen on; 0.0.0.0 for robots on other machines (then "
+                          "set --token) (default: 127.0.0.1)")
+    srv.add_argument("--port", type=_port, default=8765,
+                     help="TCP port, 0 picks a free one (default: 8765)")
     srv.add_argument("--token", default="", help="require this token in every client's hello")
     srv.add_argument("--profile", default=None,
-                     help="simulate the model time of this profile (network + inference)")
+                     help="simulate the model time of this profile (network + inference); "
+                          "without it the oracle and null navigators answer at once, which no "
+                          "robot's server does (a warning says so)")
     srv.add_argument("--time-scale", type=float, default=1.0,
                      help="multiply simulated times by this (default: 1)")
-    srv.add_argument("--max-frame-bytes", type=_positive, default=4 * 1024 * 1024)
+    srv.add_argument("--max-frame-bytes", type=_positive, default=4 * 1024 * 1024,
+                     metavar="BYTES",
+                     help="largest message a client may send (default: 4194304, 4 MiB)")
     srv.add_argument("--workers", type=_positive, default=4,
                      help="inference worker threads (default: 4)")
 
     run = sub.add_parser(
         "run",
-        help="the robot client: run episodes in real time against a navigator server",
+        help="the robot client: drive a robot in real time against a navigator server",
         description=(
-            "Drive the simulated MuJoCo robot in real time (units take their profile duration) "
-            "with a runtime, against `livevln serve`. Writes a JSONL event log per episode, "
-            "the bench-schema JSON and tables into --out; `livevln report` reads them. Exits 1 "
-            "when an episode ended in error (server lost for good), 130 on Ctrl-C (robot "
-            "halted first)."
+            "Drive a robot in real time with a runtime, against `livevln serve` (or a proxy to "
+            "a navigator's own server).\n\n"
+            "A real robot (--robot http, velocity-http or ros2) follows --instruction (or the\n"
+            "instructions of --instructions FILE): no world is built, nothing of the simulator\n"
+            "is imported, and the figures are continuity metrics (waiting, pauses, episode\n"
+            "time) and the trajectory from odometry; there are no task metrics, since nothing\n"
+            "knows the goal. The simulated robot (--robot sim, needs the [sim] extra) runs the\n"
+            "episodes of --split in the embedded world and adds SR, SPL, nDTW.\n\n"
+            "Writes a JSONL event log per episode, the bench-schema JSON and tables into --out; "
+            "`livevln report` reads them. Exits 0 when every episode ended, 1 when one ended in "
+            "error (a robot fault, the server lost for good; the robot halted first, the "
+            "reason printed and logged), 2 on a bad option or an unreachable server, 130 on "
+            "Ctrl-C (robot halted first)."
         ),
-        epilog=_runtimes_epilog(),
+        epilog=_runtimes_epilog() + "\n\n" + ROBOTS_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     run.add_argument("--server", required=True,
-                     help="ws://host:port of `livevln serve`, or a proxy to an existing server: "
-                          "streamvln+http://host:5801 (StreamVLN's /eval_vln) or "
-                          "livevln-demo+http://host:5802 (the LiveVLN demo's /get_action); "
+                     help="ws://host:port (wss:// for TLS) of `livevln serve`, or a proxy to an "
+                          "existing server: streamvln+http://host:5801 (StreamVLN's /eval_vln) "
+                          "or livevln-demo+http://host:5802 (the LiveVLN demo's /get_action); "
                           "proxies run in skip mode")
-    run.add_argument("--robot", choices=("sim", "http"), default="sim",
-                     help="sim: the embedded MuJoCo robot in real time; http: a motion API "
-                          "(GET /frame, GET /pose, POST /forward, /rotate, /stop; see "
-                          "docs/deployment.md) at --robot-url")
-    run.add_argument("--robot-url", default="", help="base URL of the HTTP motion API")
-    run.add_argument("--runtime", "--runtimes", dest="runtimes", type=_runtime_list,
+    run.add_argument("--robot", choices=("sim", *FIELD_ROBOTS), default="sim",
+                     help="sim: the embedded MuJoCo robot; http: a unit-level motion API; "
+                          "velocity-http: the HTTP velocity API; ros2: ROS 2 cmd_vel/odom over "
+                          "DDS (see below) (default: sim)")
+    run.add_argument("--robot-url", default="",
+                     help="base URL of the robot's HTTP API (--robot http, velocity-http)")
+    run.add_argument("--instruction", action="append", default=None, metavar="TEXT",
+                     help="a real robot's instruction; repeat for several episodes")
+    run.add_argument("--instructions", type=Path, default=None, metavar="FILE",
+                     help="a real robot's instructions: one per line, or a VLN-CE .json(.gz) "
+                          "whose instruction texts are used")
+    run.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
                      default=("livevln",), help="runtime(s), comma-separated (default: livevln)")
     run.add_argument("--profile", default="navida-g1",
-                     help="unit durations and sensing time of the robot (default: navida-g1)")
+                     help="the navigator's grammar, the sensing time the guard budgets for and "
+                          "the robot's [motion] limits (default: navida-g1)")
     run.add_argument("--split", default="val_unseen",
-                     help="shipped split or a VLN-CE .json.gz file (default: val_unseen)")
+                     help="--robot sim: shipped split or a VLN-CE .json.gz file "
+                          "(default: val_unseen)")
     run.add_argument("--episodes", type=_positive, default=3,
-                     help="the first N episodes of the split (default: 3)")
+                     help="--robot sim: the first N episodes of the split (default: 3)")
     run.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
     run.add_argument("--time-scale", type=float, default=1.0,
-                     help="shorten every duration by this factor (default: 1, real speed)")
+                     help="wall seconds per profile second: below 1 runs faster than real "
+                          "time, for simulated robots and tests (default: 1, real speed)")
     run.add_argument("--token", default="", help="the token the server requires, if any")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
     run.add_argument("--out", type=Path, default=Path("runs/run"),
                      help="run folder: JSON, tables and logs/ (default: runs/run)")
-    _motion_options(run, "the simulated robot is a velocity base that crosses committed units "
-                         "at speed (needs a profile with [motion]; not with --robot http)")
+    _motion_options(run, "a velocity robot crosses committed units at speed (needs a profile "
+                         "with [motion]; --robot sim, velocity-http or ros2)")
 
     loop = sub.add_parser(
         "loopback",
@@ -246,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
             "in virtual time and print both side by side."
         ),
     )
-    loop.add_argument("--runtimes", type=_runtime_list, default=("blocking", "livevln"),
+    loop.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
+                      default=("blocking", "livevln"),
                       help="runtimes, comma-separated (default: blocking,livevln)")
     loop.add_argument("--profile", default="navida-g1",
                       help="time model of the server and the robot (default: navida-g1)")
@@ -436,10 +489,48 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     return 0
 
 
+def _run(args: argparse.Namespace, command: str) -> int:
+    """``livevln run``: a real robot follows instructions; the simulated one runs episodes."""
+    from livevln.cli import deploy
+
+    given = bool(args.instruction or args.instructions)
+    if args.robot == "sim":
+        if given:
+            raise ConfigError("--instruction and --instructions are for real robots (--robot "
+                              "http, velocity-http or ros2): the simulated robot runs the "
+                              "episodes of --split")
+        return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
+                          args.seed, args.time_scale, args.token, args.out, command,
+                          step_limit=args.step_limit, motion=args.motion)
+    from livevln.experiments.field import load_instructions
+
+    instructions = tuple(args.instruction or ())
+    if args.instructions is not None:
+        instructions += load_instructions(args.instructions)
+    return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
+                            args.robot, args.robot_url, {}, args.seed, args.time_scale,
+                            args.token, args.out, command, args.step_limit, args.motion)
+
+
+def _redacted(argv: Sequence[str]) -> str:
+    """The command line for manifests, without the value of ``--token``."""
+    out: list[str] = []
+    hide = False
+    for arg in argv:
+        if hide:
+            out.append("***")
+        elif arg.startswith("--token="):
+            out.append("--token=***")
+        else:
+            out.append(arg)
+        hide = arg == "--token"
+    return "livevln " + " ".join(out)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    command = "livevln " + " ".join(argv if argv is not None else sys.argv[1:])  # for manifests
+    command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
     try:
         if args.command == "simulate":
             profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
@@ -475,12 +566,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                     args.token, args.profile, args.time_scale,
                                     args.max_frame_bytes, args.workers, args.model)
             if args.command == "run":
-                if args.robot == "http" and not args.robot_url:
-                    raise ConfigError("--robot http needs --robot-url")
-                return deploy.run(args.server, args.runtimes, args.profile, args.split,
-                                  args.episodes, args.seed, args.time_scale, args.token,
-                                  args.out, command, args.robot, args.robot_url,
-                                  args.step_limit, args.motion)
+                return _run(args, command)
             return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,
                                    args.time_scale, args.out, command, args.motion)
         if args.command == "tiny-model":
@@ -501,6 +587,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
     except (LiveVLNError, FileNotFoundError) as exc:
         print(f"livevln: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # an optional package this command needs
+        from livevln.adapters.extras import EXTRAS, missing_extra
+
+        if (exc.name or "").split(".")[0] not in EXTRAS:
+            raise
+        print(f"livevln: error: {missing_extra(exc.name or 'a package', args.command)}",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("livevln: interrupted", file=sys.stderr)

@@ -24,6 +24,7 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.replies import RANK_DONE, RANK_REPLY, RANK_SENT, order_key, reply_event
+from livevln.drivers.status import CONNECTION_STATES, Status, snapshot
 from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
 from livevln.ports.robot import CommitAware, Robot
 
@@ -73,6 +74,11 @@ class RealtimeDriver:
     timestamp is taken where it happens and divided by ``time_scale``, so the core and its
     metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
     Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
+
+    After every step the core's thread publishes a ``Status`` snapshot (labelled ``label``):
+    ``status()`` returns the latest from any thread, and ``on_status``, if given, is called
+    with it on the core's thread (it must be quick). The navigator's ``connection`` attribute,
+    when it has one (``RemoteNavigator``), is copied into it.
     """
 
     def __init__(
@@ -87,6 +93,8 @@ class RealtimeDriver:
         clock: Callable[[], float] = time.monotonic,
         on_reply_timing: Callable[[int, dict[str, float]], None] | None = None,
         join_timeout_s: float = 30.0,
+        label: str = "",
+        on_status: Callable[[Status], None] | None = None,
     ) -> None:
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
@@ -101,6 +109,7 @@ class RealtimeDriver:
         self.on_reply_timing = on_reply_timing
         self.join_timeout_s = join_timeout_s
         self.reply_timing: dict[int, dict[str, float]] = {}
+        self.halt_failures: list[str] = []
         self._events: queue.Queue[Any] = queue.Queue()
         self._exec_q: queue.Queue[Any] = queue.Queue()
         self._sense_q: queue.Queue[Any] = queue.Queue()
@@ -109,9 +118,20 @@ class RealtimeDriver:
         self._steps_done = 0
         self._steps_at_sense = 0
         self._ended = False
+        self.label = label
+        self.on_status = on_status
+        self._status: Status | None = None
+        self._status_lock = threading.Lock()
 
     def now(self) -> float:
         return (self.clock() - self._t0) / self.time_scale
+
+    def status(self) -> Status | None:
+        """The latest snapshot, its clock and open wait advanced to now (thread-safe); None
+        before the episode starts."""
+        with self._status_lock:
+            latest = self._status
+        return None if latest is None else latest.at(self.now())
 
     # ---- worker threads ------------------------------------------------------------------
 
@@ -158,8 +178,14 @@ class RealtimeDriver:
     # ---- the core's thread ---------------------------------------------------------------
 
     def run(self) -> EpisodeRecord:
-        self.navigator.reset()
-        self.robot.reset()
+        try:
+            self.navigator.reset()
+            self.robot.reset()
+        except Exception as exc:  # the episode ends before it starts, the robot halted
+            self._t0 = self.clock()
+            self._feed(Abort(f"robot fault: reset failed: {type(exc).__name__}: {exc}"), 0.0)
+            self._halt()
+            return self.runtime.record
         threads = [threading.Thread(target=self._execution, name="livevln-exec", daemon=True),
                    threading.Thread(target=self._inference, name="livevln-infer", daemon=True)]
         for thread in threads:
@@ -182,12 +208,12 @@ class RealtimeDriver:
                     pending = arrival_order([*pending, *self._drain()])
                     self._on_item(pending.pop(0))
         except BaseException as exc:  # an interrupt or a bug: halt first, then record why
-            self.robot.halt()
+            self._halt()
             self._abort("interrupted by the operator" if isinstance(exc, KeyboardInterrupt)
                         else f"driver error: {type(exc).__name__}: {exc}")
             raise
         finally:
-            self.robot.halt()
+            self._halt()
             self._exec_q.put(_STOP)
             self._sense_q.put(_STOP)
             # A request still in flight finishes (or meets its deadline) before the navigator
@@ -195,6 +221,7 @@ class RealtimeDriver:
             for thread in threads:
                 thread.join(timeout=self.join_timeout_s)
             self._sync()
+            self._publish(self._last)
         return self.runtime.record
 
     def _drain(self) -> list[Any]:
@@ -204,6 +231,16 @@ class RealtimeDriver:
                 items.append(self._events.get_nowait())
             except queue.Empty:
                 return items
+
+    def _halt(self) -> None:
+        """Halt the robot; a halt that fails is kept in ``halt_failures`` and, while the
+        episode runs, ends it (the robot may still be moving: the operator must know)."""
+        try:
+            self.robot.halt()
+        except Exception as exc:
+            reason = f"halt failed: {type(exc).__name__}: {exc}"
+            self.halt_failures.append(reason)
+            self._abort(f"robot fault: {reason}")
 
     def _abort(self, reason: str) -> None:
         if not self._ended:
@@ -228,10 +265,20 @@ class RealtimeDriver:
             self._commit_aware.commit(self.runtime.committed)
         self._dispatch(commands)
         self._sync()
+        self._publish(now)
 
     def _sync(self) -> None:
         if self.log is not None:
             self.log.sync(self.runtime.record, self.runtime.open_rounds)
+
+    def _publish(self, now: float) -> None:
+        connection = getattr(self.navigator, "connection", "ok")
+        status = snapshot(self.runtime, now, label=self.label,
+                          connection=connection if connection in CONNECTION_STATES else "ok")
+        with self._status_lock:
+            self._status = status
+        if self.on_status is not None:
+            self.on_status(status)
 
     def _on_item(self, item: Any) -> None:
         if isinstance(item, _Fault):
@@ -267,7 +314,7 @@ class RealtimeDriver:
             elif isinstance(command, Execute):
                 self._exec_q.put((command.seq, command.unit))
             elif isinstance(command, Halt):
-                self.robot.halt()
+                self._halt()
             elif isinstance(command, End):
-                self.robot.halt()
                 self._ended = True
+                self._halt()

@@ -14,13 +14,13 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.experiments.aggregate import summarize
+from livevln.experiments.client import unit_rows
 from livevln.experiments.motion import blended
 from livevln.experiments.world_runner import (
     WorldCache,
     WorldConfig,
     check_base,
     run_world_episode,
-    unit_rows,
 )
 from livevln.motion.chain import MotionMode
 from livevln.world.episodes import Episode, load_episodes

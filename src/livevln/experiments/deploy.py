@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from livevln.adapters.navigators.proxies import LiveVLNDemoProxy, ProxyConfig, StreamVLNProxy
-from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
+from livevln.adapters.navigators.remote import RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
 from livevln.adapters.robots.sim import SimRobot
 from livevln.adapters.robots.timed import TimedRobot
@@ -18,14 +16,20 @@ from livevln.adapters.robots.velocity_sim import SimVelocityRobot
 from livevln.adapters.robots.velocity_units import VelocityUnitRobot, velocity_limits
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
-from livevln.core.config import PrefixMode
 from livevln.core.errors import ConfigError
 from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
-from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log, summary_of
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.experiments.aggregate import summarize
-from livevln.experiments.motion import TRACE_HZ, runtime_config
+from livevln.experiments.client import (
+    ClientNavigator,
+    episode_log,
+    episode_runtime,
+    needs_images,
+    open_navigator,
+    prefix_mode,
+)
+from livevln.experiments.motion import TRACE_HZ
 from livevln.experiments.world_runner import (
     WorldCache,
     WorldConfig,
@@ -65,32 +69,6 @@ EpisodeRobot = TimedRobot | HttpRobot | VelocityUnitRobot
 TrajectorySource = SimRobot | HttpRobot | SimVelocityRobot  # who knows where the robot went
 
 
-def open_navigator(config: RunConfig) -> RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy:
-    """``ws://`` is a livevln server; ``streamvln+http://`` and ``livevln-demo+http://`` are
-    proxies to those projects' own servers (skip mode: they know nothing of prefixes)."""
-    if config.server.startswith("streamvln+"):
-        return StreamVLNProxy(ProxyConfig(config.server.split("+", 1)[1],
-                                          config.request_timeout_s))
-    if config.server.startswith("livevln-demo+"):
-        return LiveVLNDemoProxy(ProxyConfig(config.server.split("+", 1)[1],
-                                            config.request_timeout_s))
-    remote = RemoteNavigator(RemoteConfig(config.server, token=config.token,
-                                          request_timeout_s=config.request_timeout_s))
-    remote.connect()
-    return remote
-
-
-def needs_images(navigator: object) -> bool:
-    """A proxy or a served model needs RGB frames; the embedded oracle reads the pose."""
-    if isinstance(navigator, RemoteNavigator):
-        return navigator.welcome is not None and "rgb" in navigator.welcome.inputs
-    return True
-
-
-def episode_log(out: Path, profile: str, runtime: str, index: int) -> Path:
-    return out / "logs" / f"{profile}_{runtime}_ep{index}.jsonl"
-
-
 def check_logs(out: Path, doc: dict[str, Any]) -> dict[str, int]:
     """Rebuild every episode of a real-time run from its event log and compare it with what the
     client recorded: round lines that differ (0 unless a line was written before it was final)
@@ -112,8 +90,7 @@ def check_logs(out: Path, doc: dict[str, Any]) -> dict[str, int]:
 
 
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
-                         navigator: RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy,
-                         cache: WorldCache) -> dict[str, Any]:
+                         navigator: ClientNavigator, cache: WorldCache) -> dict[str, Any]:
     world = cache.world(episode)
     check_start(episode, world)
     noise_seed = episode_seed(config.seed, index)
@@ -124,7 +101,8 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                                       episode=to_vlnce([episode])["episodes"][0],
                                       seed=config.seed, index=index))
     forcing = supports_prefix(navigator)
-    runtime = episode_runtime(config, runtime_name, forcing)
+    runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
+                              forcing)
     log_path = episode_log(config.out, config.profile.name, runtime_name, index)
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
                               "episode": index, "episode_id": episode.episode_id,
@@ -158,23 +136,6 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         {**summary, **{k: entry[k] for k in ("episode", "episode_id")}, "runtime": runtime_name,
          "profile": config.profile.name}, indent=1))
     return entry
-
-
-def episode_runtime(config: RunConfig, runtime_name: str, forcing: bool) -> Runtime:
-    """The core of one episode; continuous motion brings cruise durations and a stop margin.
-    A navigator that cannot continue a committed prefix turns the variant's prefix mode into
-    skip mode; a variant in skip mode by design (lerobot-async) stays in it."""
-    chosen = runtime_config(runtime_name, config.profile, config.motion,
-                            step_limit=config.step_limit)
-    if not forcing:
-        chosen = dataclasses.replace(chosen, prefix=PrefixMode.NONE)
-    return Runtime(chosen)
-
-
-def prefix_mode(runtime: Runtime) -> str:
-    """How the episode's requests stated what was committed: force, frozen or skip."""
-    prefix = runtime.config.prefix
-    return "skip" if prefix is PrefixMode.NONE else prefix.value
 
 
 def episode_robot(config: RunConfig, index: int, episode: Episode, world: World, render: bool
@@ -216,7 +177,7 @@ def speed_metrics(base: SimVelocityRobot, profile: Profile) -> dict[str, float]:
 
 def run_realtime(config: RunConfig) -> dict[str, Any]:
     """Every runtime on every episode in real time; returns the bench-schema document."""
-    navigator = open_navigator(config)
+    navigator = open_navigator(config.server, config.token, config.request_timeout_s)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     try:

@@ -19,6 +19,7 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.variants import PRESETS
 from livevln.drivers.virtual import VirtualDriver
+from livevln.experiments.client import unit_rows
 from livevln.experiments.motion import (
     TRACE_HZ,
     executor,
@@ -200,12 +201,6 @@ def unit_path(world: World, episode: Episode, record: EpisodeRecord) -> list[tup
         pose = world.planned(pose, unit.unit)
         points.append((pose.x, pose.y))
     return points
-
-
-def unit_rows(record: EpisodeRecord) -> list[list[Any]]:
-    """Issued units as compact rows [t_issue, t_done, role, kind, steps] for timelines."""
-    return [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
-             u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units]
 
 
 def episode_entry(index: int, episode: Episode, record: EpisodeRecord,

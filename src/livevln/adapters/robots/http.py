@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import threading
 import urllib.error
@@ -10,7 +9,7 @@ import urllib.request
 from dataclasses import dataclass, field
 from typing import Any
 
-from livevln.core.errors import LiveVLNError
+from livevln.core.errors import LiveVLNError, RemoteProtocolError
 from livevln.core.units import ActionUnit, Kind, StepSizes
 from livevln.core.validation import require_finite
 from livevln.ports.robot import InProgress
@@ -25,7 +24,8 @@ class HttpRobotConfig:
     """Where the motion API lives and how big a step is. Paths are joined to ``base_url``.
 
     - ``GET frame_path`` answers the current RGB frame as a JPEG body;
-    - ``GET pose_path`` (optional, "" to skip) answers odometry ``{"x", "y", "yaw"}``;
+    - ``GET pose_path`` (optional, "" to skip) answers odometry ``{"x", "y", "yaw"}``, sent to
+      the navigator as the frame's ``"pose": [x, y, yaw]``;
     - ``POST forward_path`` with ``{"distance_m": d}`` and ``POST rotate_path`` with
       ``{"angle_deg": a}`` (positive turns left) answer once the motion is done;
     - ``POST stop_path`` stops all motion at once.
@@ -93,12 +93,13 @@ class HttpRobot:
         from livevln.adapters.transport.codec import jpeg_decode
 
         jpeg = self._call("GET", self.config.frame_path, None, self.config.frame_timeout_s)
-        frame: dict[str, Any] = {"rgb": jpeg_decode(jpeg)}
+        try:
+            frame: dict[str, Any] = {"rgb": jpeg_decode(jpeg)}
+        except RemoteProtocolError as exc:
+            raise RobotError(f"GET {self.config.frame_path}: {exc}") from None
         pose = self._pose()
         if pose is not None:
-            from livevln.world.sim import Pose
-
-            frame["pose"] = Pose(*pose)
+            frame["pose"] = list(pose)
         return frame
 
     def execute(self, unit: ActionUnit) -> None:
@@ -117,7 +118,7 @@ class HttpRobot:
                 self.trajectory.append((pose[0], pose[1]))
 
     def halt(self) -> None:
+        """``POST stop_path``; raises ``RobotError`` when the API did not confirm the stop (the
+        robot may still be moving: the driver ends the episode and says so)."""
         self.halts += 1
-        # Best effort: when the API is gone, so is the motion it was running.
-        with contextlib.suppress(RobotError):
-            self._call("POST", self.config.stop_path, {}, self.config.frame_timeout_s)
+        self._call("POST", self.config.stop_path, {}, self.config.frame_timeout_s)

@@ -1,0 +1,25 @@
+"""Optional packages: a clear error naming the extra that installs one that is missing."""
+
+from __future__ import annotations
+
+import importlib.util
+
+from livevln.core.errors import ConfigError
+
+EXTRAS = {"PIL": "robot", "cyclonedds": "robot", "mujoco": "sim", "skfmm": "sim",
+          "matplotlib": "report", "torch": "hf", "transformers": "hf"}
+"""Which extra of ``pip install 'livevln[EXTRA]'`` brings each optional top-level module."""
+
+
+def missing_extra(module: str, why: str) -> ConfigError:
+    """The error for ``module`` missing: what needed it and the install line."""
+    top = module.split(".")[0]
+    extra = EXTRAS.get(top)
+    hint = f"pip install 'livevln[{extra}]'" if extra else f"pip install {top}"
+    return ConfigError(f"{why} needs the {top} package, which is not installed: {hint}")
+
+
+def require(module: str, why: str) -> None:
+    """Raise ``missing_extra`` unless ``module`` can be imported."""
+    if importlib.util.find_spec(module) is None:
+        raise missing_extra(module, why)

@@ -1,0 +1,238 @@
+"""Real-time episodes on a real robot: an instruction and no world; continuity metrics only."""
+
+from __future__ import annotations
+
+import gzip
+import itertools
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from livevln.adapters.extras import require
+from livevln.adapters.navigators.remote import RemoteNavigator
+from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
+from livevln.adapters.robots.trail import OdometryTrail
+from livevln.adapters.robots.velocity_units import VelocityUnitRobot
+from livevln.adapters.timemodel.profile import Profile
+from livevln.adapters.transport.protocol import Reset
+from livevln.core.errors import ConfigError
+from livevln.core.metrics import continuity_metrics
+from livevln.drivers.eventlog import EventLog, summary_of
+from livevln.drivers.realtime import RealtimeDriver
+from livevln.experiments.aggregate import summarize
+from livevln.experiments.client import (
+    ClientNavigator,
+    episode_log,
+    episode_runtime,
+    open_navigator,
+    prefix_mode,
+    unit_rows,
+)
+from livevln.experiments.motion import TRACE_HZ
+from livevln.motion.chain import MotionMode
+from livevln.motion.trace import motion_metrics
+from livevln.ports.navigator import supports_prefix
+
+ROBOTS = ("http", "velocity-http", "ros2")
+"""Real robots: a unit-level HTTP motion API, the HTTP velocity API, ROS 2 over DDS."""
+VELOCITY_ROBOTS = ("velocity-http", "ros2")
+
+
+@dataclass(frozen=True, slots=True)
+class FieldConfig:
+    """A run on a real robot. ``profile`` gives the navigator's grammar, the sensing time the
+    guard budgets for and, for velocity robots, the motion model (limits, control rate).
+    ``ros2`` holds ``Ros2Config`` fields (topic names, domain id, timeouts)."""
+
+    server: str
+    runtimes: tuple[str, ...]
+    profile: Profile
+    instructions: tuple[str, ...]
+    robot: str
+    robot_url: str = ""
+    ros2: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    time_scale: float = 1.0
+    token: str = ""
+    out: Path = Path("runs/run")
+    request_timeout_s: float = 5.0
+    step_limit: int = 500
+    motion: MotionMode = MotionMode.DISCRETE
+
+    def __post_init__(self) -> None:
+        if self.robot not in ROBOTS:
+            raise ConfigError(f"unknown robot {self.robot!r}; real robots: {', '.join(ROBOTS)}")
+        if self.robot in ("http", "velocity-http") and not self.robot_url:
+            raise ConfigError(f"--robot {self.robot} needs --robot-url")
+        if self.robot == "http" and self.motion is MotionMode.CONTINUOUS:
+            raise ConfigError("continuous motion needs a velocity robot: --robot velocity-http "
+                              "or ros2 (the unit-level motion API starts and ends every unit "
+                              "at rest)")
+        if self.robot in VELOCITY_ROBOTS:
+            self.profile.require_motion()
+        if not self.instructions:
+            raise ConfigError("a real robot needs an instruction: --instruction TEXT or "
+                              "--instructions FILE")
+        if any(not text.strip() for text in self.instructions):
+            raise ConfigError("an instruction is empty")
+        if not (math.isfinite(self.time_scale) and self.time_scale > 0):
+            raise ConfigError(f"--time-scale must be a finite number > 0, got {self.time_scale}")
+
+
+def load_instructions(path: Path) -> tuple[str, ...]:
+    """Instructions from a file: one per line (text), or a VLN-CE episode file (.json or
+    .json.gz) whose episodes' ``instruction.instruction_text`` are used (its scenes are not)."""
+    name = path.name
+    try:
+        if name.endswith((".json", ".json.gz")):
+            opener = gzip.open if name.endswith(".gz") else open
+            with opener(path, "rt", encoding="utf-8") as handle:
+                doc = json.load(handle)
+            texts = [e["instruction"]["instruction_text"] for e in doc["episodes"]]
+            if not all(isinstance(t, str) for t in texts):
+                raise TypeError("an instruction_text is not a string")
+        else:
+            texts = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
+    except OSError as exc:
+        raise ConfigError(f"cannot read the instructions {path}: {exc.strerror or exc}") from None
+    except (ValueError, KeyError, TypeError, EOFError) as exc:
+        raise ConfigError(f"{path} is not a VLN-CE episode file (episodes[].instruction."
+                          f"instruction_text): {type(exc).__name__}: {exc}") from None
+    chosen = tuple(t for t in texts if t.strip())
+    if not chosen:
+        raise ConfigError(f"{path} holds no instruction")
+    return chosen
+
+
+FieldRobot = HttpRobot | VelocityUnitRobot
+
+
+def open_robot(config: FieldConfig) -> tuple[FieldRobot, HttpRobot | OdometryTrail]:
+    """The robot of the run, and who keeps its trajectory (its odometry)."""
+    if config.robot in ("http", "ros2"):
+        require("PIL", f"--robot {config.robot} (its camera frames are JPEG)")
+    if config.robot == "http":
+        http = HttpRobot(HttpRobotConfig(config.robot_url))
+        return http, http
+    model = config.profile.require_motion()
+    if config.robot == "velocity-http":
+        from livevln.adapters.robots.velocity_http import HttpVelocityRobot
+
+        base: Any = HttpVelocityRobot(config.robot_url)
+    else:
+        from livevln.adapters.robots.ros2 import Ros2Config, Ros2VelocityRobot
+
+        base = Ros2VelocityRobot(Ros2Config(**config.ros2))
+    trail = OdometryTrail(base, 1.0 / TRACE_HZ)
+    return VelocityUnitRobot(trail, model, config.motion, time_scale=config.time_scale), trail
+
+
+def path_length(points: list[tuple[float, float]]) -> float:
+    return sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(points))
+
+
+def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instruction: str,
+                      navigator: ClientNavigator, robot: FieldRobot,
+                      trail: HttpRobot | OdometryTrail) -> dict[str, Any]:
+    """One episode; its event log and summary are written next to the run's JSON."""
+    if isinstance(navigator, RemoteNavigator):
+        navigator.start_episode(Reset(instruction=instruction, seed=config.seed, index=index))
+    runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
+                              supports_prefix(navigator))
+    episode_id = f"field-{index}"
+    log_path = episode_log(config.out, config.profile.name, runtime_name, index)
+    log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
+                              "episode": index, "episode_id": episode_id,
+                              "instruction": instruction, "time_scale": config.time_scale,
+                              "server": config.server, "robot": config.robot,
+                              "motion": config.motion.value})
+    driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
+                            instruction=instruction, log=log)
+    started = time.perf_counter()
+    record = driver.run()
+    wall = time.perf_counter() - started
+    faults = list(dict.fromkeys(driver.halt_failures))  # the robot may not be at rest
+    if isinstance(trail, OdometryTrail):
+        try:
+            trail.mark()
+        except Exception as exc:  # the episode's figures stand without its last point
+            faults.append(f"odometry failed after the episode: {type(exc).__name__}: {exc}")
+    metrics = continuity_metrics(record)
+    metrics["path_length"] = path_length(trail.trajectory)
+    if isinstance(trail, OdometryTrail):
+        model = config.profile.require_motion()
+        metrics.update(motion_metrics(trail.speeds, model.forward.max_velocity,
+                                      model.turn.max_velocity))
+    entry: dict[str, Any] = {
+        "episode": index,
+        "episode_id": episode_id,
+        "instruction": instruction,
+        "outcome": record.outcome.value if record.outcome else None,
+        "reason": record.reason,
+        "metrics": metrics,
+        "rounds": [r.to_dict() for r in record.rounds],
+        "units": unit_rows(record),
+        "trajectory": [[round(x, 3), round(y, 3)] for x, y in trail.trajectory],
+        "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
+        "wall_s": wall,
+        "reconnects": getattr(navigator, "reconnects", 0),
+        "prefix_mode": prefix_mode(runtime),
+        "robot_faults": faults,
+    }
+    extra = {"metrics": metrics, "reconnects": entry["reconnects"],
+             "prefix_mode": entry["prefix_mode"], "wall_s": wall, "robot_faults": faults}
+    log.close(record, extra)
+    log_path.with_suffix(".summary.json").write_text(json.dumps(
+        {**summary_of(record), **extra, "episode": index, "episode_id": episode_id,
+         "runtime": runtime_name, "profile": config.profile.name}, indent=1))
+    return entry
+
+
+def run_field(config: FieldConfig) -> dict[str, Any]:
+    """Every runtime on every instruction, one after the other, on one robot; returns the
+    bench-schema document (continuity and motion metrics, no task metrics). A robot that
+    fails ends its episode (halted, outcome ``error``) and the run: the next episode would
+    start from wherever the failure left the robot."""
+    navigator = open_navigator(config.server, config.token, config.request_timeout_s)
+    entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
+    try:
+        robot, trail = open_robot(config)
+        try:
+            for name in config.runtimes:
+                for index, instruction in enumerate(config.instructions):
+                    entry = run_field_episode(config, name, index, instruction, navigator,
+                                              robot, trail)
+                    entries[name].append(entry)
+                    if failed(entry):
+                        raise _Stopped
+        except _Stopped:
+            pass
+        finally:
+            if isinstance(robot, VelocityUnitRobot):
+                robot.close()
+            if isinstance(trail, OdometryTrail):
+                trail.close()
+    finally:
+        if isinstance(navigator, RemoteNavigator):
+            navigator.close()
+    settings = {"runtimes": list(config.runtimes), "episodes": len(config.instructions),
+                "seed": config.seed, "scenario": "field", "robot": config.robot,
+                "motion": config.motion.value, "time_scale": config.time_scale,
+                "server": config.server,
+                "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
+    doc = summarize(config.profile, settings, {k: v for k, v in entries.items() if v})
+    config.out.mkdir(parents=True, exist_ok=True)
+    (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))
+    return doc
+
+
+def failed(entry: dict[str, Any]) -> bool:
+    """An episode that ended in error, or after which the robot could not be halted."""
+    return entry["outcome"] == "error" or bool(entry.get("robot_faults"))
+
+
+class _Stopped(Exception):
+    """A robot failure ended the run."""
