@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 # Headless OpenGL for MuJoCo's renderer (EGL with Mesa's software driver), from Debian.
 GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1
 
-.PHONY: demo test lint typecheck unit clean gl-libs
+.PHONY: demo test lint typecheck unit robot-install clean gl-libs
 
 gl-libs:
 	@if command -v dpkg >/dev/null 2>&1 && ! dpkg -s $(GL_PACKAGES) >/dev/null 2>&1; then \
@@ -34,7 +34,20 @@ $(STAMP): pyproject.toml | gl-libs
 demo: $(DEMO_STAMP)
 	$(BIN)/livevln demo
 
-test: $(STAMP) lint typecheck unit
+test: $(STAMP) lint typecheck unit robot-install
+
+# The robot computer's install: a venv with the [robot] extra alone drives real-time episodes
+# (HTTP motion API, ROS 2 over DDS) against `livevln serve`; nothing of the simulator in it.
+ROBOT_VENV ?= .venv-robot
+ROBOT_STAMP := $(ROBOT_VENV)/.installed-stamp
+
+$(ROBOT_STAMP): pyproject.toml
+	rm -rf $(ROBOT_VENV) && $(PYTHON) -m venv $(ROBOT_VENV)
+	$(ROBOT_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[robot]'
+	@touch $(ROBOT_STAMP)
+
+robot-install: $(STAMP) $(ROBOT_STAMP)
+	$(BIN)/python .ci/robot_install.py $(ROBOT_VENV)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
@@ -46,4 +59,4 @@ unit: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(ROBOT_VENV) runs .pytest_cache .mypy_cache .ruff_cache

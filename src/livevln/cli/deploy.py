@@ -34,6 +34,10 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"livevln serve: listening on {host}: every host that reaches it can drive "
               "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
+    if profile is None and navigator in ("oracle", "null"):
+        print(f"livevln serve: the {navigator} navigator answers at once and no --profile "
+              "adds model time: robots will see no inference latency, unlike any real "
+              "model's server (pass --profile navida-g1 to simulate one)", file=sys.stderr)
     nav_preset, factory = build_factory(navigator, preset, {"model": model})
     delay = None
     if profile is not None:
@@ -77,10 +81,11 @@ def wait_healthy(port: int, timeout_s: float = 30.0) -> None:
 
 
 def start_server_process(profile: str, time_scale: float, port: int | None = None,
-                         token: str = "", preset: str = "navida") -> tuple[subprocess.Popen[bytes],
-                                                                           int]:
+                         token: str = "", preset: str = "navida", navigator: str = "oracle"
+                         ) -> tuple[subprocess.Popen[bytes], int]:
+    """``livevln serve`` in a child process on loopback, once healthy: (process, port)."""
     port = port or _free_port()
-    cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator", "oracle",
+    cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator", navigator,
            "--preset", preset, "--port", str(port), "--profile", profile,
            "--time-scale", str(time_scale)]
     if token:

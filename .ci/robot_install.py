@@ -1,0 +1,143 @@
+"""The light robot install, checked: a venv with only ``livevln[robot]`` drives a real-time episode.
+
+Usage: ``python .ci/robot_install.py ROBOT_VENV`` (``make robot-install`` builds the venv with
+``pip install -e '.[robot]'`` and runs this with the full venv's Python). The navigator server
+(``livevln serve --navigator null``) and the robot's own processes run from the full install;
+the robot client runs from ROBOT_VENV alone, against a robot that is not the simulator
+(examples/motion_api_server.py, a unicycle behind the HTTP motion API) and, when the full
+install has the DDS node, against the simulated base over ROS 2 / DDS. Prints the venv's size,
+the client's import time and every third-party module it imported; exits 1 on any failure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCALE = 0.2
+HEAVY = {"mujoco", "skfmm", "matplotlib", "torch", "transformers", "scipy"}
+
+CLIENT = """
+import json, sys, time
+started = time.perf_counter()
+from livevln.cli.main import main
+imported_s = time.perf_counter() - started
+code = main(sys.argv[1:])
+stdlib = set(sys.stdlib_module_names)
+third = sorted({n.split(".")[0] for n in sys.modules} - stdlib - {"livevln", "__main__"}
+               - {"cython_runtime"})
+third = [n for n in third if not n.startswith("_")]
+print("CLIENT " + json.dumps({"import_s": imported_s, "third_party": third}))
+sys.exit(code)
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _started(cmd: list[str], pattern: str, env: dict[str, str] | None = None
+             ) -> tuple[subprocess.Popen[str], re.Match[str]]:
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        match = re.search(pattern, line)
+        if match:
+            return proc, match
+    proc.kill()
+    raise SystemExit(f"{cmd[:3]} did not start: {proc.stderr.read() if proc.stderr else ''}")
+
+
+def _client(venv: Path, argv: list[str], out: Path) -> dict[str, object]:
+    python = str(venv / "bin" / "python")
+    started = time.monotonic()
+    done = subprocess.run([python, "-c", CLIENT, *argv, "--out", str(out)],
+                          capture_output=True, text=True, timeout=180)
+    wall = time.monotonic() - started
+    line = next((x for x in done.stdout.splitlines() if x.startswith("CLIENT ")), None)
+    if done.returncode != 0 or line is None:
+        raise SystemExit(f"the robot client failed (exit {done.returncode}):\n{done.stdout}\n"
+                         f"{done.stderr}")
+    report: dict[str, object] = json.loads(line[len("CLIENT "):])
+    heavy = HEAVY & set(report["third_party"])  # type: ignore[arg-type]
+    if heavy:
+        raise SystemExit(f"the robot client imported {sorted(heavy)}")
+    doc = json.loads((out / "navida-g1.json").read_text())
+    episode = doc["runtimes"]["livevln"]["episodes"][0]
+    report.update(wall_s=wall, outcome=episode["outcome"], n_round=episode["metrics"]["n_round"],
+                  t_episode=episode["metrics"]["t_episode"],
+                  path_length=episode["metrics"]["path_length"])
+    return report
+
+
+def main() -> int:
+    venv = Path(sys.argv[1]).resolve()
+    size = subprocess.run(["du", "-sm", str(venv)], capture_output=True, text=True).stdout
+    print(f"robot venv {venv.name}: {size.split()[0]} MB (pip install -e '.[robot]')")
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "livevln.cli.main", "serve", "--navigator",
+                               "null", "--profile", "navida-g1", "--time-scale", str(SCALE),
+                               "--port", str(port)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        from livevln.cli.deploy import wait_healthy
+
+        wait_healthy(port)
+        common = ["run", "--server", f"ws://127.0.0.1:{port}", "--instruction",
+                  "go down the corridor and stop", "--step-limit", "8", "--time-scale",
+                  str(SCALE)]
+        api, found = _started([str(venv / "bin" / "python"),
+                               str(ROOT / "examples" / "motion_api_server.py"), "--port", "0",
+                               "--time-scale", str(SCALE)], r"listening on (http://\S+)")
+        procs.append(api)
+        with tempfile.TemporaryDirectory() as tmp:
+            http = _client(venv, [*common, "--robot", "http", "--robot-url", found.group(1)],
+                           Path(tmp) / "http")
+        print(f"HTTP motion API: {json.dumps(http)}")
+        if os.environ.get("LIVEVLN_SKIP_DDS") != "1" and _has_dds_node():
+            domain = 100 + os.getpid() % 100
+            env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
+            node, _ = _started([sys.executable, "-m", "livevln.adapters.robots.ros2_node",
+                                "--time-scale", str(SCALE), "--domain-id", str(domain)],
+                               r"ready|publishing|listening", env=env)
+            procs.append(node)
+            with tempfile.TemporaryDirectory() as tmp:
+                dds = _client(venv, [*common, "--robot", "ros2", "--ros2-domain", str(domain),
+                                     "--profile", "navida-g1"], Path(tmp) / "dds")
+            print(f"ROS 2 over DDS: {json.dumps(dds)}")
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait(timeout=10)
+        server.terminate()
+        server.wait(timeout=10)
+    print("robot install: ok")
+    return 0
+
+
+def _has_dds_node() -> bool:
+    import importlib.util
+
+    return (importlib.util.find_spec("livevln.adapters.robots.ros2_node") is not None
+            and importlib.util.find_spec("cyclonedds") is not None)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

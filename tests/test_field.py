@@ -1,0 +1,128 @@
+"""`livevln run` on a real robot: an instruction, no world, every robot failure a clean end.
+
+The robot is examples/motion_api_server.py (a unicycle behind the unit-level HTTP motion API, not
+the simulator) and the navigator a real `livevln serve` on loopback; every run is a subprocess
+with a deadline, so that a hang fails the test instead of stalling the suite.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from livevln.cli.deploy import start_server_process
+
+ROOT = Path(__file__).resolve().parents[1]
+MOTION_API = ROOT / "examples" / "motion_api_server.py"
+SCALE = 0.2  # wall seconds per robot second
+HEAVY = {"mujoco", "skfmm", "matplotlib", "torch", "transformers", "scipy"}
+
+# The client in its own interpreter, reporting what it imported after the run.
+CLIENT = """
+import json, sys
+from livevln.cli.main import main
+code = main(sys.argv[1:])
+heavy = sorted({name.split(".")[0] for name in sys.modules} & set(HEAVY_MODULES))
+print("IMPORTED-HEAVY " + json.dumps(heavy))
+sys.exit(code)
+"""
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[str]:
+    proc, port = start_server_process("navida-g1", SCALE, navigator="null")
+    try:
+        yield f"ws://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _motion_api(*options: str) -> tuple[subprocess.Popen[str], str]:
+    proc = subprocess.Popen([sys.executable, str(MOTION_API), "--port", "0", "--time-scale",
+                             str(SCALE), *options], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    match = re.fullmatch(r"listening on (http://127\.0\.0\.1:\d+)\n", line)
+    if not match:
+        proc.kill()
+        raise AssertionError(f"motion API did not start: {line!r} {proc.stderr.read()!r}")
+    return proc, match.group(1)
+
+
+def _run(server: str, robot_url: str, out: Path, *extra: str, timeout: float = 60.0
+         ) -> tuple[int, str, str, float]:
+    argv = ["run", "--server", server, "--robot", "http", "--robot-url", robot_url,
+            "--instruction", "walk down the hall and stop at the door", "--step-limit", "8",
+            "--time-scale", str(SCALE), "--out", str(out), *extra]
+    started = time.monotonic()
+    code = CLIENT.replace("HEAVY_MODULES", repr(sorted(HEAVY)))
+    done = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,
+                          timeout=timeout)
+    return done.returncode, done.stdout, done.stderr, time.monotonic() - started
+
+
+def _calls(api: subprocess.Popen[str]) -> str:
+    api.terminate()
+    _, err = api.communicate(timeout=10)
+    return err
+
+
+def test_a_real_robot_follows_an_instruction_without_a_world(server: str, tmp_path: Path
+                                                             ) -> None:
+    api, url = _motion_api("--verbose")
+    try:
+        code, out, err, _ = _run(server, url, tmp_path / "run")
+    finally:
+        calls = _calls(api)
+    assert code == 0, err
+    assert "IMPORTED-HEAVY []" in out  # no simulator, report or ML package on the robot side
+    doc = json.loads((tmp_path / "run" / "navida-g1.json").read_text())
+    episode = doc["runtimes"]["livevln"]["episodes"][0]
+    assert doc["config"]["scenario"] == "field"
+    assert episode["instruction"] == "walk down the hall and stop at the door"
+    assert episode["outcome"] == "step_limit"  # the null navigator never says STOP
+    metrics = episode["metrics"]
+    assert "sr" not in metrics and "spl" not in metrics  # nothing knows the goal
+    assert metrics["n_round"] >= 2 and metrics["t_episode"] > 0
+    # The null navigator answers forward steps: the odometry trajectory is the 8 steps, 2 m.
+    assert metrics["path_length"] == pytest.approx(8 * 0.25, abs=0.02)
+    assert "POST /forward" in calls and "POST /stop" in calls
+    log = (tmp_path / "run" / "logs" / "navida-g1_livevln_ep0.jsonl").read_text()
+    assert log.splitlines()[0].startswith("{") and "walk down the hall" in log
+
+
+@pytest.mark.parametrize(("fault", "call", "words"), [
+    ("frame:2", "sense", "GET /frame: HTTP 500"),
+    ("forward:2", "execute", "POST /forward: HTTP 500"),
+    ("pose:4", "odometry", "GET /pose: HTTP 500"),
+    ("stop:1", "stop", "halt failed: RobotError: POST /stop: HTTP 500"),
+])
+def test_every_robot_failure_ends_the_run_with_the_reason(server: str, tmp_path: Path,
+                                                          fault: str, call: str,
+                                                          words: str) -> None:
+    api, url = _motion_api("--fail", fault, "--verbose")
+    try:
+        code, out, err, took = _run(server, url, tmp_path / "run", timeout=60)
+    finally:
+        calls = _calls(api)
+    assert code == 1, (call, out, err)
+    assert words in err and "Traceback" not in err, err
+    assert "IMPORTED-HEAVY []" in out
+    doc = json.loads((tmp_path / "run" / "navida-g1.json").read_text())
+    episode = doc["runtimes"]["livevln"]["episodes"][0]
+    reason = " ".join([episode["reason"] or "", *episode["robot_faults"]])
+    assert words in reason
+    # The robot was told to stop after the fault (for a failing stop: it was tried).
+    assert "POST /stop" in calls
+    # The fault ends the run at once, not at a deadline: well under the run's 60 s.
+    print(f"\n{call} fault -> exit {code} in {took:.2f} s: {err.strip().splitlines()[-1]}")
+    assert took < 30
