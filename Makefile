@@ -50,7 +50,7 @@ robot-install: $(STAMP) $(ROBOT_STAMP)
 	$(BIN)/python .ci/robot_install.py $(ROBOT_VENV)
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks examples .ci
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

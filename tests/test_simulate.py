@@ -72,3 +72,16 @@ def test_paper_profiles_reproduce_the_native_rows_and_livevln_overlaps_the_rest(
             assert episode["metrics"]["t_wait_after_boot"] == pytest.approx(0.0, abs=1e-9)
     assert live["episode_mean"]["t_wait_after_boot"] < blocking["t_wait_after_boot"]
     assert live["episode_mean"]["t_episode"] < blocking["t_episode"]
+
+
+def test_format_json_prints_only_the_tables_on_stdout(capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    assert main(["simulate", "--runtime", "blocking,livevln", "--episodes", "3",
+                 "--format", "json"]) == 0
+    captured = capsys.readouterr()
+    tables = json.loads(captured.out)  # nothing else on stdout
+    titles = [t["title"] for t in tables]
+    assert any(t.startswith("Continuity (Table II layout)") for t in titles)
+    continuity = next(t for t in tables if t["title"].startswith("Continuity"))
+    assert {"blocking", "livevln"} <= {row[0] for row in continuity["rows"]}
+    assert "episodes in" in captured.err  # the run's summary went to stderr

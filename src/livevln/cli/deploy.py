@@ -102,13 +102,14 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
-        robot_url: str = "", step_limit: int = 500, motion: str = "discrete") -> int:
+        robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
+        fmt: str = "table") -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.deploy import RunConfig, run_realtime
     from livevln.experiments.motion import parse_mode
     from livevln.experiments.report import write_tables
-    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.experiments.tables import render_tables, tables_for
     from livevln.world.episodes import load_episodes
 
     profile = load_profile(profile_name)
@@ -116,12 +117,11 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
                        seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                        robot_url=robot_url, step_limit=step_limit, motion=parse_mode(motion))
-    console = make_console()
+    console = make_console(stderr=fmt != "table")
     doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
-    for table in tables_for(doc):
-        console.print(to_rich(table))
+    render_tables(tables_for(doc), fmt, make_console())
     failed = [e for entry in doc["runtimes"].values() for e in entry["episodes"]
               if e["outcome"] == "error"]
     for e in failed:
@@ -133,25 +133,24 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
 def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
-              step_limit: int = 500, motion: str = "discrete") -> int:
+              step_limit: int = 500, motion: str = "discrete", fmt: str = "table") -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.field import FieldConfig, failed
     from livevln.experiments.field import run_field as run_episodes
     from livevln.experiments.motion import parse_mode
     from livevln.experiments.report import write_tables
-    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.experiments.tables import render_tables, tables_for
 
     config = FieldConfig(server=server, runtimes=runtimes, profile=load_profile(profile_name),
                          instructions=instructions, robot=robot, robot_url=robot_url,
                          ros2=ros2, seed=seed, time_scale=time_scale, token=token, out=out,
                          step_limit=step_limit, motion=parse_mode(motion))
-    console = make_console()
+    console = make_console(stderr=fmt != "table")
     doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})
-    for table in tables_for(doc):
-        console.print(to_rich(table))
+    render_tables(tables_for(doc), fmt, make_console())
     bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
     for e in bad:
         reason = e["reason"] or ""

@@ -90,6 +90,16 @@ def _motion_options(parser: argparse.ArgumentParser, continuous: str, blend: boo
                                  "brakes (a corner cut of at most the braking distance)")
 
 
+TABLE_FORMATS = ("table", "json", "csv", "markdown")  # experiments.tables.TABLE_FORMATS
+
+
+def _format_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--format", choices=TABLE_FORMATS, default="table", dest="fmt",
+                        help="how the tables are printed on stdout: table (fitted to the "
+                             "terminal, or to COLUMNS when piped), json, csv or markdown; "
+                             "other messages then go to stderr (default: table)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="livevln",
@@ -120,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--lengths", choices=("short", "r2r"), default="short",
                      help="episode lengths: short ~30 primitives like the paper's robot runs, "
                           "r2r 40-140 (default: short)")
+    _format_option(sim)
     sim.add_argument("--json", type=Path, metavar="PATH",
                      help="write results as JSON (one document, or a list for several profiles)")
     _motion_options(sim, "committed units are crossed at speed (needs a profile with [motion])",
@@ -157,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--noise-scale", type=float, default=1.0, metavar="F",
                        help="multiply every noise (pose estimate, goal grounding, actuation) by "
                             "F; 0 is a noiseless oracle (default: 1)")
+    _format_option(bench)
     bench.add_argument("--report-episode", type=int, default=0, metavar="N",
                        help="episode shown in the report's timeline and trajectory (default: 0)")
     _motion_options(bench, "committed units are crossed at speed; with --base velocity the "
@@ -284,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--token", default="", help="the token the server requires, if any")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
+    _format_option(run)
     run.add_argument("--out", type=Path, default=Path("runs/run"),
                      help="run folder: JSON, tables and logs/ (default: runs/run)")
     _motion_options(run, "a velocity robot crosses committed units at speed (needs a profile "
@@ -406,19 +419,19 @@ def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
 def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
            episodes: int | None, seed: int, workers: int, out: Path, report_episode: int,
            command: str, noise_scale: float = 1.0, motion: str = "discrete",
-           base: str = "units", blend_turns: bool = False) -> int:
+           base: str = "units", blend_turns: bool = False, fmt: str = "table") -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.experiments.bench import BenchConfig, run_bench, write_run
     from livevln.experiments.motion import parse_mode
     from livevln.experiments.report import build_report
-    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.experiments.tables import render_tables, tables_for
     from livevln.experiments.world_runner import scaled_noise
     from livevln.world.episodes import load_episodes
 
     if not 0 <= noise_scale < math.inf:
         raise ConfigError(f"--noise-scale must be >= 0, got {noise_scale}")
-    console = make_console()
+    console = make_console(stderr=fmt != "table")
     config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
                          episodes=episodes, seed=seed, workers=workers, blend_turns=blend_turns,
                          world=scaled_noise(noise_scale), motion=parse_mode(motion),
@@ -437,9 +450,7 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
                            "workers": workers, "noise_scale": noise_scale, "motion": motion,
                            "blend_turns": blend_turns, "base": base}}
     write_run(out, docs, timing, manifest)
-    for doc in docs.values():
-        for table in tables_for(doc):
-            console.print(to_rich(table))
+    render_tables([t for doc in docs.values() for t in tables_for(doc)], fmt, make_console())
     html_path = build_report(out, docs, manifest, episode=min(report_episode, n_eps - 1))
     console.print(
         f"{timing['episodes']:.0f} episodes in {timing['wall_s']:.1f} s with {workers} "
@@ -452,15 +463,15 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
 
 def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
               lengths: str, json_path: Path | None, motion: str = "discrete",
-              blend_turns: bool = False) -> int:
+              blend_turns: bool = False, fmt: str = "table") -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.motion import blended, parse_mode
     from livevln.experiments.simulate import SimulateConfig, simulate_profile
-    from livevln.experiments.tables import tables_for, to_rich
+    from livevln.experiments.tables import render_tables, tables_for
 
-    console = make_console()
+    console = make_console(stderr=fmt != "table")
     loaded = [blended(load_profile(p), blend_turns) for p in profiles]
     config = SimulateConfig(runtimes=runtimes, episodes=episodes, seed=seed, lengths=lengths,
                             motion=parse_mode(motion))
@@ -475,9 +486,7 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
 
             docs.append(simulate_profile(profile, config, advance))
     elapsed = time.perf_counter() - started
-    for doc in docs:
-        for table in tables_for(doc):
-            console.print(to_rich(table))
+    render_tables([t for doc in docs for t in tables_for(doc)], fmt, make_console())
     n_eps = len(loaded) * len(runtimes) * episodes
     console.print(f"{n_eps} episodes in {elapsed:.2f} s of wall time "
                   f"({1000 * elapsed / n_eps:.2f} ms per episode)")
@@ -501,7 +510,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
                               "episodes of --split")
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, args.token, args.out, command,
-                          step_limit=args.step_limit, motion=args.motion)
+                          step_limit=args.step_limit, motion=args.motion, fmt=args.fmt)
     from livevln.experiments.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -509,7 +518,8 @@ def _run(args: argparse.Namespace, command: str) -> int:
         instructions += load_instructions(args.instructions)
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, {}, args.seed, args.time_scale,
-                            args.token, args.out, command, args.step_limit, args.motion)
+                            args.token, args.out, command, args.step_limit, args.motion,
+                            fmt=args.fmt)
 
 
 def _redacted(argv: Sequence[str]) -> str:
@@ -535,13 +545,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "simulate":
             profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
             return _simulate(profiles, args.runtimes, args.episodes, args.seed, args.lengths,
-                             args.json, args.motion, args.blend_turns)
+                             args.json, args.motion, args.blend_turns, args.fmt)
         if args.command == "bench":
             profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
             return _bench(args.runtimes, profiles, args.split, args.episodes, args.seed,
                           args.workers, args.out, args.report_episode,
                           command, args.noise_scale, args.motion, args.base,
-                          args.blend_turns)
+                          args.blend_turns, args.fmt)
         if args.command == "demo":
             return _bench(DEMO_RUNTIMES, ("navida-g1",), "val_unseen", args.episodes, args.seed,
                           args.workers, args.out, 0, "livevln demo")

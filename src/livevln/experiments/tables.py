@@ -1,10 +1,16 @@
-"""Tables in the layouts of the paper (I: task, II: continuity, III: ablation), rich or Markdown."""
+"""Tables in the layouts of the paper (I: task, II: continuity, III: ablation), and their output:
+rich tables fitted to the terminal's width, JSON, CSV, Markdown or HTML."""
 
 from __future__ import annotations
 
+import csv
+import io
+import json
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from livevln.core.errors import ConfigError
 from livevln.experiments.paper import (
     CALIBRATED_PROFILES,
     CALIBRATION_METRICS,
@@ -64,8 +70,8 @@ def provenance(doc: dict[str, Any]) -> str:
     everything else, gains over blocking included, is a simulator's and says so."""
     config = doc["config"]
     scenario = str(config.get("scenario", ""))
-    if scenario.startswith("realtime") and config.get("robot") == "http":
-        return "measured on the robot"
+    if scenario == "field" or (scenario.startswith("realtime") and config.get("robot") == "http"):
+        return f"measured in real time on the {config.get('robot')} robot"
     if scenario == "timing-only":
         return "simulated: timing-only"
     if scenario == "world":
@@ -189,15 +195,199 @@ def calibration_table(doc: dict[str, Any]) -> TableData | None:
     return table
 
 
-def to_rich(data: TableData) -> Any:
-    from rich.table import Table
+# ---- rendering -----------------------------------------------------------------------------
 
-    table = Table(title=data.title)
+TABLE_FORMATS = ("table", "json", "csv", "markdown")
+"""What ``render_tables`` and ``format_tables`` write: rich tables fitted to the width, or text."""
+
+_RULE = 3
+"""Characters a rich column costs beyond its content: one space of padding each side and one
+vertical rule (the table's left edge is one more)."""
+
+
+def _words(text: str) -> list[str]:
+    return text.split() or [text]
+
+
+def _cell_len(text: str) -> int:
+    from rich.cells import cell_len
+
+    return int(cell_len(text))
+
+
+def _content_widths(data: TableData) -> tuple[list[int], list[int]]:
+    """Per column: the width that shows every header on one line (natural) and the narrowest
+    that wraps headers between words and never wraps a cell (minimal). The first column (the
+    runtime) is never wrapped: its minimal width is its natural width."""
+    natural, minimal = [], []
     for i, header in enumerate(data.headers):
-        table.add_column(header, justify="left" if i == 0 else "right")
-    for i, row in enumerate(data.rows):
-        table.add_row(*(f"[dim]{c}[/dim]" if i in data.dim_rows else c for c in row))
-    return table
+        cells = max((_cell_len(row[i]) for row in data.rows if i < len(row)), default=0)
+        natural.append(max(cells, _cell_len(header)))
+        minimal.append(natural[-1] if i == 0 else
+                       max(cells, max(_cell_len(w) for w in _words(header))))
+    return natural, minimal
+
+
+def _allocate(columns: list[int], natural: list[int], minimal: list[int], room: int
+              ) -> list[int]:
+    """Content widths for ``columns`` within ``room``: natural widths when they fit, else the
+    minimal ones, widened to natural for as many columns as the room allows (fewest first)."""
+    if sum(natural[c] for c in columns) <= room:
+        return [natural[c] for c in columns]
+    widths = {c: minimal[c] for c in columns}
+    left = room - sum(widths.values())
+    for c in sorted(columns, key=lambda c: natural[c] - minimal[c]):
+        need = natural[c] - widths[c]
+        if 0 < need <= left:
+            widths[c], left = natural[c], left - need
+    return [widths[c] for c in columns]
+
+
+def _groups(rest: list[int], cost: list[int], room: int) -> list[list[int]]:
+    """Split ``rest`` (in order) into as few groups as fit ``room`` (each holds at least one
+    column), then even out the column counts when the same number of groups still fits."""
+    greedy: list[list[int]] = []
+    used = room + 1
+    for c in rest:
+        if greedy and used + cost[c] <= room:
+            greedy[-1].append(c)
+            used += cost[c]
+        else:
+            greedy.append([c])
+            used = cost[c]
+    n = len(greedy)
+    if n <= 1:
+        return greedy
+    size, extra = divmod(len(rest), n)
+    even, start = [], 0
+    for i in range(n):
+        stop = start + size + (1 if i < extra else 0)
+        even.append(rest[start:stop])
+        start = stop
+    return even if all(sum(cost[c] for c in g) <= room for g in even) else greedy
+
+
+def layout(data: TableData, width: int) -> list[list[tuple[int, int]]]:
+    """How ``data`` fits ``width`` characters: a list of parts, each a list of (column index,
+    content width). One part when the table fits (headers wrapped between words if needed);
+    else several, each repeating the first column (the runtime) at its full width."""
+    natural, minimal = _content_widths(data)
+    n = len(data.headers)
+    if n == 0:
+        return [[]]
+    outer = 1 + _RULE * n  # the left edge, then padding and a rule per column
+    if sum(minimal) + outer <= width:
+        columns = list(range(n))
+        return [list(zip(columns, _allocate(columns, natural, minimal, width - outer),
+                         strict=True))]
+    key = natural[0]
+    room = width - 1 - (key + _RULE)  # what the other columns of one part may use
+    cost = [w + _RULE for w in minimal]
+    parts = []
+    for group in _groups(list(range(1, n)), cost, room):
+        widths = _allocate(group, natural, minimal, room - _RULE * len(group))
+        parts.append([(0, key), *zip(group, widths, strict=True)])
+    return parts
+
+
+def _part_width(part: list[tuple[int, int]]) -> int:
+    return 1 + sum(content + _RULE for _, content in part)
+
+
+def to_rich_parts(data: TableData, width: int) -> list[Any]:
+    """``data`` as rich renderables that fit ``width`` (see ``layout``): one titled Table, or
+    for a split table its title once, then its parts titled "part i of n". Cells are plain
+    text (no markup); reference rows are dim."""
+    from rich.constrain import Constrain
+    from rich.table import Table
+    from rich.text import Text
+
+    parts = layout(data, width)
+    out: list[Any] = []
+    if len(parts) > 1:
+        widest = min(width, max(_part_width(p) for p in parts))
+        out.append(Constrain(Text(data.title, style="table.title", justify="center"), widest))
+    for number, part in enumerate(parts, start=1):
+        title = data.title if len(parts) == 1 else f"part {number} of {len(parts)}"
+        table = Table(title=Text(title))
+        for index, content in part:
+            table.add_column(Text(data.headers[index]), justify="left" if index == 0 else "right",
+                             width=content, overflow="fold")
+        for i, row in enumerate(data.rows):
+            style = "dim" if i in data.dim_rows else ""
+            table.add_row(*(Text(row[index], style=style) for index, _ in part))
+        out.append(table)
+    return out
+
+
+class FittedTable:
+    """A rich renderable: ``data`` split into as many tables as the width it is printed at
+    needs (``console.print(FittedTable(data))``)."""
+
+    def __init__(self, data: TableData) -> None:
+        self.data = data
+
+    def __rich_console__(self, console: Any, options: Any) -> Iterator[Any]:
+        yield from to_rich_parts(self.data, options.max_width)
+
+
+def to_rich(data: TableData) -> FittedTable:
+    """What the CLI prints: fits the console's width when printed."""
+    return FittedTable(data)
+
+
+def to_json(tables: Sequence[TableData]) -> str:
+    """A JSON list of ``{"title", "columns", "rows", "reference_rows"}`` (cells as printed;
+    ``reference_rows``: indices of the paper's rows)."""
+    return json.dumps([{"title": t.title, "columns": t.headers, "rows": t.rows,
+                        "reference_rows": sorted(t.dim_rows)} for t in tables], indent=1)
+
+
+def to_csv(tables: Sequence[TableData]) -> str:
+    """Each table as a CSV block: a ``# title`` comment line, the header row, the rows; blocks
+    are separated by a blank line."""
+    blocks = []
+    for t in tables:
+        buf = io.StringIO()
+        buf.write(f"# {t.title}\n")
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(t.headers)
+        writer.writerows(t.rows)
+        blocks.append(buf.getvalue())
+    return "\n".join(blocks)
+
+
+def format_tables(tables: Sequence[TableData], fmt: str, width: int = 80) -> str:
+    """``tables`` as text in ``fmt`` (one of ``TABLE_FORMATS``); ``width`` is used by "table"
+    only (rich tables without colour, fitted to it)."""
+    if fmt == "table":
+        from rich.console import Console
+
+        buf = io.StringIO()
+        console = Console(file=buf, width=width, color_system=None, force_terminal=False)
+        for t in tables:
+            console.print(to_rich(t))
+        return buf.getvalue()
+    if fmt == "json":
+        return to_json(tables) + "\n"
+    if fmt == "csv":
+        return to_csv(tables)
+    if fmt == "markdown":
+        return "\n".join(to_markdown(t) for t in tables)
+    raise ConfigError(f"unknown table format {fmt!r}; known: {', '.join(TABLE_FORMATS)}")
+
+
+def render_tables(tables: Sequence[TableData], fmt: str, console: Any) -> None:
+    """Print ``tables`` to a rich ``console`` in ``fmt`` (one of ``TABLE_FORMATS``): "table"
+    fits them to ``console.width`` (never cutting a runtime name); "json", "csv" and
+    "markdown" are written as they are, neither wrapped nor highlighted."""
+    if fmt not in TABLE_FORMATS:
+        raise ConfigError(f"unknown table format {fmt!r}; known: {', '.join(TABLE_FORMATS)}")
+    if fmt == "table":
+        for t in tables:
+            console.print(to_rich(t))
+        return
+    console.out(format_tables(tables, fmt).rstrip("\n"), highlight=False)
 
 
 def to_markdown(data: TableData) -> str:
