@@ -6,6 +6,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +33,23 @@ from livevln.ports.navigator import NavReply, NavRequest
 
 log = logging.getLogger("livevln.client")
 
+ConnectionListener = Callable[[str, str], None]
+"""Called with ("lost", detail) when the server is lost, the detail starting with the reason
+(refused, timeout, closed or unreachable, then a colon), and with ("back", detail) when it
+answers again ("reconnected after 0.8 s (episode reset replayed)", "round 7 answered after
+6.1 s")."""
+
+
+def loss_reason(exc: BaseException) -> str:
+    """Why a call found the server gone, in one word."""
+    if isinstance(exc, ConnectionRefusedError | ServerError):
+        return "refused"  # nothing listens on the port, or the handshake was turned down
+    if isinstance(exc, TimeoutError):
+        return "timeout"
+    if isinstance(exc, ConnectionClosed | ConnectionError | EOFError):
+        return "closed"
+    return "unreachable"  # no route, unknown host and the other OSErrors
+
 
 class ServerError(LiveVLNError):
     """The server refused us for good (bad token, wrong protocol, bad episode)."""
@@ -53,10 +71,21 @@ class RemoteConfig:
 class RemoteNavigator:
     """Talks to a navigator server. ``infer`` never raises: a lost server, a timeout or an
     error reply comes back as an unreadable reply, which the runtime treats as a miss; the
-    next call reconnects (with backoff) and replays the episode's reset."""
+    next call reconnects (with backoff) and replays the episode's reset.
 
-    def __init__(self, config: RemoteConfig) -> None:
+    ``connection`` is "ok" until the server is first lost, "lost" from a closed connection,
+    a refused reconnect or a passed deadline until it answers again, then "back". Each change
+    to "lost" or "back" is logged and passed to ``on_connection`` (on the calling thread: the
+    driver's inference thread), once per change. With a listener the log line is INFO (the
+    listener tells the operator), without one WARNING.
+    """
+
+    def __init__(self, config: RemoteConfig,
+                 on_connection: ConnectionListener | None = None) -> None:
         self.config = config
+        self.on_connection = on_connection
+        self.connection = "ok"
+        self._lost_at = 0.0
         self._ws: ClientConnection | None = None
         self.welcome: Welcome | None = None
         self._reset: Reset | None = None
@@ -139,11 +168,13 @@ class RemoteNavigator:
                 if self._reset is not None:
                     self._send_reset()
                 self.reconnects += 1
-                log.warning("reconnected to %s", self.config.url)
+                self._back("reconnected",
+                           "" if self._reset is None else "episode reset replayed")
             except (OSError, ServerError, TimeoutError, ConnectionClosed,
                     RemoteProtocolError) as exc:
                 self.close()
                 self.failures.append(f"reconnect: {type(exc).__name__}: {exc}")
+                self._lost(exc)
                 self._next_attempt = time.monotonic() + self._backoff
                 self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
                 if time.monotonic() >= deadline:
@@ -185,6 +216,8 @@ class RemoteNavigator:
                 answer = decode(self._recv(self._ws, left))
                 if isinstance(answer, Reply) and answer.round == request.round:
                     received = time.monotonic()
+                    if self.connection == "lost":  # lost to a deadline, never disconnected
+                        self._back(f"round {request.round} answered")
                     timing = dict(answer.timing)
                     timing["client_s"] = received - started
                     timing["transport_s"] = (received - sent) - timing.get("server_s", 0.0)
@@ -193,14 +226,45 @@ class RemoteNavigator:
                 if isinstance(answer, Error) and answer.round in (None, request.round):
                     return self._failed(request, f"server error {answer.code}: {answer.message}")
                 # A reply for an older round arrived late: never applied to this one.
-        except TimeoutError:
+        except TimeoutError as exc:
             # The reply may still come: carrying its round id, it is skipped when it does.
+            self._lost(exc, f"no reply to round {request.round} within "
+                            f"{self.config.request_timeout_s:g} s")
             return self._failed(request, "deadline passed")
         except (ConnectionClosed, OSError) as exc:
             self.close()
+            self._lost(exc)
             return self._failed(request, f"connection lost: {type(exc).__name__}")
         except RemoteProtocolError as exc:
             return self._failed(request, f"bad reply: {exc}")
+
+    # ---- connection events ---------------------------------------------------------------
+
+    def _lost(self, exc: BaseException, detail: str = "") -> None:
+        if self.connection == "lost":
+            log.debug("server %s still unreachable: %s: %s", self.config.url,
+                      type(exc).__name__, exc)
+            return
+        self.connection = "lost"
+        self._lost_at = time.monotonic()
+        self._tell("lost", f"{loss_reason(exc)}: {detail or f'{type(exc).__name__}: {exc}'}")
+
+    def _back(self, what: str, note: str = "") -> None:
+        if self.connection != "lost":
+            return
+        self.connection = "back"
+        self._tell("back", f"{what} after {time.monotonic() - self._lost_at:.1f} s"
+                           + (f" ({note})" if note else ""))
+
+    def _tell(self, state: str, detail: str) -> None:
+        log.log(logging.INFO if self.on_connection is not None else logging.WARNING,
+                "server %s %s: %s", self.config.url, state, detail)
+        if self.on_connection is None:
+            return
+        try:
+            self.on_connection(state, detail)
+        except Exception:  # a listener's bug must not make infer raise
+            log.exception("connection listener failed on %r", state)
 
     def _failed(self, request: NavRequest, why: str) -> NavReply:
         self.failures.append(why)

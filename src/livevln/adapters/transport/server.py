@@ -1,4 +1,11 @@
-"""The navigator server: WebSocket + msgpack, a navigator per session, inference off the loop."""
+"""The navigator server: WebSocket + msgpack, a navigator per session, inference off the loop.
+
+Logs (logger ``livevln.server``): INFO for each session opened and closed (peer, session id,
+navigator, duration, requests served) and each episode reset; WARNING for each error sent to a
+client (code and message; never a traceback to the client); ERROR with the traceback only for a
+navigator or server bug; DEBUG for every request's timing (round, queue, inference and total
+ms, units returned), and every ``summary_every_s`` an INFO summary of each busy session.
+"""
 
 from __future__ import annotations
 
@@ -59,17 +66,45 @@ class ServerConfig:
     # Simulated model time: built per episode from its reset, then (request, n_units) ->
     # the seconds a reply should take in all (the navigator's own time is subtracted).
     delay: Callable[[Reset], Callable[[Infer, int], float]] | None = None
+    # Per-request timing is logged at DEBUG (10 requests/s per robot); each session's
+    # requests are summed up at INFO at most this often (None: only when it closes).
+    summary_every_s: float | None = 60.0
 
     def __post_init__(self) -> None:
         require_finite(self, "server")
 
 
 @dataclass(slots=True)
+class _Timings:
+    """Server seconds of a run of requests: their count, sum and maximum."""
+
+    n: int = 0
+    total_s: float = 0.0
+    max_s: float = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.total_s += seconds
+        self.max_s = max(self.max_s, seconds)
+
+    def describe(self) -> str:
+        if not self.n:
+            return "no requests"
+        return (f"{self.n} requests, server mean {1000 * self.total_s / self.n:.1f} ms, "
+                f"max {1000 * self.max_s:.1f} ms")
+
+
+@dataclass(slots=True)
 class _Session:
     id: str
+    peer: str = "?"
+    opened: float = 0.0  # monotonic
     navigator: Navigator | None = None
     delay: Callable[[Infer, int], float] | None = None
     requests: int = 0
+    errors: int = 0
+    window: _Timings = field(default_factory=_Timings)  # since the last summary
+    window_start: float = 0.0
 
 
 @dataclass(slots=True)
@@ -103,8 +138,13 @@ class NavigatorServer:
     # ---- one WebSocket session -----------------------------------------------------------
 
     async def _send_error(self, ws: ServerConnection, code: str, message: str,
-                          round_: int | None = None) -> None:
+                          round_: int | None = None, session: _Session | None = None) -> None:
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1
+        if session is not None:
+            session.errors += 1
+        log.warning("session %s (%s): error %s sent%s: %s",
+                    "-" if session is None else session.id, _peer(ws), code,
+                    "" if round_ is None else f" for round {round_}", message)
         with contextlib.suppress(ConnectionClosed):
             await ws.send(encode(Error(code, message, round_)))
 
@@ -112,7 +152,9 @@ class NavigatorServer:
         cfg = self.config
         try:
             first = await asyncio.wait_for(ws.recv(), cfg.hello_timeout_s)
-        except (TimeoutError, ConnectionClosed):
+        except (TimeoutError, ConnectionClosed) as exc:
+            log.info("connection from %s dropped before its hello (%s)", _peer(ws),
+                     "timeout" if isinstance(exc, TimeoutError) else "closed")
             return
         try:
             hello = decode(first) if isinstance(first, bytes) else None
@@ -133,9 +175,13 @@ class NavigatorServer:
             await self._send_error(ws, "bad_token", "the token is missing or wrong")
             await ws.close(1008, "bad token")
             return
-        session = _Session(id=secrets.token_hex(4))
+        opened = time.monotonic()
+        session = _Session(id=secrets.token_hex(4), peer=_peer(ws), opened=opened,
+                           window_start=opened)
         self.stats.sessions_opened += 1
         self.stats.sessions_active += 1
+        log.info("session %s opened from %s (client %s, navigator %s)", session.id,
+                 session.peer, hello.client, cfg.name)
         try:
             await ws.send(encode(Welcome(PROTOCOL_VERSION, session.id, cfg.name, cfg.preset.name,
                                          cfg.preset.horizon, cfg.max_frame_bytes, True,
@@ -144,23 +190,32 @@ class NavigatorServer:
                 await self._on_message(ws, session, data)
         except ConnectionClosed:
             pass
+        except Exception:  # a bug of ours: the traceback stays here, the client gets a code
+            log.exception("session %s: server error", session.id)
+            await self._send_error(ws, "internal", "server error", session=session)
+            await ws.close(1011, "server error")
         finally:
             self.stats.sessions_active -= 1
+            log.info("session %s closed (%s, navigator %s, %.1f s, %d requests served, "
+                     "%d errors, close code %s)", session.id, session.peer, cfg.name,
+                     time.monotonic() - session.opened, session.requests, session.errors,
+                     ws.close_code)
 
     async def _on_message(self, ws: ServerConnection, session: _Session, data: Any) -> None:
         received = time.monotonic()
         if isinstance(data, str):
-            await self._send_error(ws, "malformed", "text frames are not accepted; send msgpack")
+            await self._send_error(ws, "malformed", "text frames are not accepted; send msgpack",
+                                   session=session)
             return
         if len(data) > self.config.max_frame_bytes:
             await self._send_error(ws, "frame_too_large",
                                    f"frame of {len(data)} bytes exceeds the limit of "
-                                   f"{self.config.max_frame_bytes}")
+                                   f"{self.config.max_frame_bytes}", session=session)
             return
         try:
             message = decode(data)
         except RemoteProtocolError as exc:
-            await self._send_error(ws, "malformed", str(exc))
+            await self._send_error(ws, "malformed", str(exc), session=session)
             return
         loop = asyncio.get_running_loop()
         if isinstance(message, Reset):
@@ -170,28 +225,52 @@ class NavigatorServer:
                 session.navigator.reset()
             except (LiveVLNError, ValueError, KeyError, TypeError) as exc:
                 session.navigator = None
-                await self._send_error(ws, "bad_episode", f"cannot start the episode: {exc}")
+                await self._send_error(ws, "bad_episode", f"cannot start the episode: {exc}",
+                                       session=session)
                 return
             except Exception as exc:  # never a traceback to the client
-                log.exception("navigator factory failed")
-                await self._send_error(ws, "internal", f"navigator failed: {type(exc).__name__}")
+                log.exception("session %s: navigator factory failed", session.id)
+                await self._send_error(ws, "internal", f"navigator failed: {type(exc).__name__}",
+                                       session=session)
                 return
             session.delay = self.config.delay(message) if self.config.delay else None
+            episode = message.episode
+            log.info("session %s: episode %s (index %s, seed %s) ready in %.1f ms", session.id,
+                     episode.get("episode_id", "-") if isinstance(episode, dict) else "-",
+                     message.index, message.seed, 1000 * (time.monotonic() - received))
             await ws.send(encode(Ready(session.id)))
         elif isinstance(message, Infer):
             if session.navigator is None:
                 await self._send_error(ws, "no_episode", "send a reset before infer",
-                                       message.round)
+                                       message.round, session=session)
                 return
             self.stats.requests += 1
             session.requests += 1
             reply = await loop.run_in_executor(self._pool, self._infer, session, message,
                                                received)
+            if isinstance(reply, Error):
+                await self._send_error(ws, reply.code, reply.message, reply.round, session)
+                return
             with contextlib.suppress(ConnectionClosed):
                 await ws.send(encode(reply))
+            self._log_timing(session, reply)  # after the reply: logging never delays it
         else:
             await self._send_error(ws, "malformed",
-                                   f"a client may not send {type(message).__name__.lower()}")
+                                   f"a client may not send {type(message).__name__.lower()}",
+                                   session=session)
+
+    def _log_timing(self, session: _Session, reply: Reply) -> None:
+        timing = reply.timing
+        log.debug("session %s round %s: queue %.1f ms, inference %.1f ms, total %.1f ms, "
+                  "%d units", session.id, reply.round, 1000 * timing["queue_s"],
+                  1000 * timing["infer_s"], 1000 * timing["server_s"], len(reply.units))
+        session.window.add(timing["server_s"])
+        every = self.config.summary_every_s
+        now = time.monotonic()
+        if every is not None and now - session.window_start >= every:
+            log.info("session %s: %s in the last %.0f s (%d in all)", session.id,
+                     session.window.describe(), now - session.window_start, session.requests)
+            session.window, session.window_start = _Timings(), now
 
     def _infer(self, session: _Session, message: Infer, received: float) -> Reply | Error:
         started = time.monotonic()
@@ -202,7 +281,7 @@ class NavigatorServer:
         except RemoteProtocolError as exc:
             return Error("malformed", str(exc), message.round)
         except Exception as exc:
-            log.exception("navigator failed on round %s", message.round)
+            log.exception("session %s: navigator failed on round %s", session.id, message.round)
             return Error("internal", f"navigator failed: {type(exc).__name__}", message.round)
         model_s = time.monotonic() - started
         if session.delay is not None:
@@ -242,6 +321,15 @@ class NavigatorServer:
     def stop(self) -> None:
         if self._stop is not None:
             self._stop.set()
+
+
+def _peer(ws: ServerConnection) -> str:
+    """The client's address as host:port (IPv6 in brackets)."""
+    address = ws.remote_address
+    if not isinstance(address, tuple) or len(address) < 2:
+        return str(address)
+    host, port = address[0], address[1]
+    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
 
 
 def request_from_wire(message: Infer) -> NavRequest:
