@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -10,13 +11,16 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from livevln import __version__
 from livevln.cli.console import make_console
 from livevln.core.errors import ConfigError
+
+if TYPE_CHECKING:
+    from livevln.cli.live import LiveStatus
 
 
 def serve(navigator: str, preset: str, host: str, port: int, token: str,
@@ -103,7 +107,7 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
-        fmt: str = "table") -> int:
+        fmt: str = "table", quiet: bool = False) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.deploy import RunConfig, run_realtime
@@ -114,11 +118,13 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
 
     profile = load_profile(profile_name)
     chosen = tuple(load_episodes(split)[:episodes])
-    config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
-                       seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
-                       robot_url=robot_url, step_limit=step_limit, motion=parse_mode(motion))
     console = make_console(stderr=fmt != "table")
-    doc = run_realtime(config)
+    with live_status(quiet) as live:
+        config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
+                           seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
+                           robot_url=robot_url, step_limit=step_limit,
+                           motion=parse_mode(motion), observer=live)
+        doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
     render_tables(tables_for(doc), fmt, make_console())
@@ -130,10 +136,27 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     return 1 if failed else 0
 
 
+@contextlib.contextmanager
+def live_status(quiet: bool) -> Iterator[LiveStatus]:
+    """The live status line on stderr while a real-time run goes, warnings printed through it
+    (so they do not garble the line)."""
+    from livevln.cli.live import LiveStatus
+
+    with LiveStatus(quiet=quiet) as live:
+        handler = live.log_handler()
+        root = logging.getLogger()
+        root.addHandler(handler)
+        try:
+            yield live
+        finally:
+            root.removeHandler(handler)
+
+
 def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
-              step_limit: int = 500, motion: str = "discrete", fmt: str = "table") -> int:
+              step_limit: int = 500, motion: str = "discrete", fmt: str = "table",
+              quiet: bool = False) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.field import FieldConfig, failed
@@ -142,12 +165,14 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
     from livevln.experiments.report import write_tables
     from livevln.experiments.tables import render_tables, tables_for
 
-    config = FieldConfig(server=server, runtimes=runtimes, profile=load_profile(profile_name),
-                         instructions=instructions, robot=robot, robot_url=robot_url,
-                         ros2=ros2, seed=seed, time_scale=time_scale, token=token, out=out,
-                         step_limit=step_limit, motion=parse_mode(motion))
     console = make_console(stderr=fmt != "table")
-    doc = run_episodes(config)
+    with live_status(quiet) as live:
+        config = FieldConfig(server=server, runtimes=runtimes,
+                             profile=load_profile(profile_name), instructions=instructions,
+                             robot=robot, robot_url=robot_url, ros2=ros2, seed=seed,
+                             time_scale=time_scale, token=token, out=out,
+                             step_limit=step_limit, motion=parse_mode(motion), observer=live)
+        doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})
     render_tables(tables_for(doc), fmt, make_console())
@@ -173,7 +198,8 @@ COMPARE = ("n_round", "t_execution", "t_wait", "t_episode", "eta_wait", "n_pause
 
 
 def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: int,
-             time_scale: float, out: Path, command: str, motion: str = "discrete") -> int:
+             time_scale: float, out: Path, command: str, motion: str = "discrete",
+             quiet: bool = False) -> int:
     """Start a server process and a client on loopback, then compare with virtual time (the
     same motion mode in both)."""
     from rich.table import Table
@@ -196,7 +222,7 @@ def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: 
     started = time.perf_counter()
     try:
         code = run(f"ws://127.0.0.1:{port}", runtimes, profile_name, "val_unseen", episodes,
-                   seed, time_scale, "", out, command, motion=motion)
+                   seed, time_scale, "", out, command, motion=motion, quiet=quiet)
     finally:
         proc.terminate()
         try:

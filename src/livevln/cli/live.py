@@ -17,22 +17,16 @@ import threading
 import time
 from collections.abc import Callable
 from types import TracebackType
-from typing import Protocol, TextIO
+from typing import TextIO
 
 from livevln.core.events import Outcome
 from livevln.core.records import EpisodeRecord
-from livevln.drivers.status import Status
+from livevln.drivers.status import Status, StatusSource
 
 BACK_SHOWN_S = 3.0
 """How long (wall seconds) the live line says the server is back after it came back."""
 
 _CLEAR = "\r\x1b[K"  # to the start of the line, and erase it
-
-
-class StatusSource(Protocol):
-    """What a running episode offers the renderer: ``RealtimeDriver`` is one."""
-
-    def status(self) -> Status | None: ...
 
 
 def separator(stream: TextIO) -> str:
@@ -93,7 +87,8 @@ def episode_line(label: str, record: EpisodeRecord) -> str:
     outcome = "unfinished" if record.outcome is None else record.outcome.value
     n_round = sum(1 for r in record.rounds if r.applied)
     line = (f"{label}: {outcome} in {t_episode:.1f}s, waited {record.t_wait:.2f}s{share}, "
-            f"{n_round} rounds, {record.n_miss} misses")
+            f"{n_round} round{'s' * (n_round != 1)}, {record.n_miss} "
+            f"miss{'es' * (record.n_miss != 1)}")
     if record.outcome is not Outcome.STOPPED and record.reason:
         line += f": {record.reason}"
     return line

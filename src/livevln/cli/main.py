@@ -100,6 +100,13 @@ def _format_option(parser: argparse.ArgumentParser) -> None:
                              "other messages then go to stderr (default: table)")
 
 
+def _quiet_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quiet", action="store_true",
+                        help="no live status on stderr (the one line per episode: round, "
+                             "phase, guard, latency estimate, misses, waiting so far; a line "
+                             "when the server is lost and back); errors are still printed")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="livevln",
@@ -297,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
     _format_option(run)
+    _quiet_option(run)
     run.add_argument("--out", type=Path, default=Path("runs/run"),
                      help="run folder: JSON, tables and logs/ (default: runs/run)")
     _motion_options(run, "a velocity robot crosses committed units at speed (needs a profile "
@@ -321,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
     loop.add_argument("--time-scale", type=float, default=0.2,
                       help="shorten every duration by this factor (default: 0.2)")
+    _quiet_option(loop)
     loop.add_argument("--out", type=Path, default=Path("runs/loopback"),
                       help="run folder (default: runs/loopback)")
     _motion_options(loop, "committed units are crossed at speed, in real time by a velocity "
@@ -510,7 +519,8 @@ def _run(args: argparse.Namespace, command: str) -> int:
                               "episodes of --split")
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, args.token, args.out, command,
-                          step_limit=args.step_limit, motion=args.motion, fmt=args.fmt)
+                          step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
+                          quiet=args.quiet)
     from livevln.experiments.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -519,7 +529,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, {}, args.seed, args.time_scale,
                             args.token, args.out, command, args.step_limit, args.motion,
-                            fmt=args.fmt)
+                            fmt=args.fmt, quiet=args.quiet)
 
 
 def _redacted(argv: Sequence[str]) -> str:
@@ -578,7 +588,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.command == "run":
                 return _run(args, command)
             return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,
-                                   args.time_scale, args.out, command, args.motion)
+                                   args.time_scale, args.out, command, args.motion,
+                                   args.quiet)
         if args.command == "tiny-model":
             from livevln.adapters.navigators.hf_qwen import save_tiny_model
 

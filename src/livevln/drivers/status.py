@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Protocol
 
 from livevln.core.events import Role
 from livevln.core.runtime import Phase, Runtime
@@ -98,3 +99,9 @@ def snapshot(runtime: Runtime, now: float, *, label: str = "",
         outcome=None if record.outcome is None else record.outcome.value,
         reason=record.reason,
     )
+
+
+class StatusSource(Protocol):
+    """Who offers the latest ``Status`` of a running episode: ``RealtimeDriver`` is one."""
+
+    def status(self) -> Status | None: ...

@@ -5,8 +5,9 @@ from __future__ import annotations
 import dataclasses
 import socket
 import ssl
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from livevln.adapters.navigators.proxies import LiveVLNDemoProxy, ProxyConfig, StreamVLNProxy
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator, ServerError
@@ -15,13 +16,29 @@ from livevln.core.config import PrefixMode
 from livevln.core.errors import ConfigError
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
+from livevln.drivers.status import StatusSource
 from livevln.experiments.motion import runtime_config
 from livevln.motion.chain import MotionMode
 
 ClientNavigator = RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy
 
 
-def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0
+class Observer(Protocol):
+    """Who follows a real-time run as it goes (the CLI's live status line)."""
+
+    def start_episode(self, label: str, source: StatusSource) -> None: ...
+
+    def end_episode(self, record: EpisodeRecord) -> None: ...
+
+    def connection(self, state: str, detail: str) -> None: ...
+
+
+def episode_label(runtime: str, index: int, total: int) -> str:
+    return f"{runtime} ep {index + 1}/{total}"
+
+
+def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0,
+                   on_connection: Callable[[str, str], None] | None = None
                    ) -> ClientNavigator:
     """``ws://`` (or ``wss://``) is a livevln server; ``streamvln+http://`` and
     ``livevln-demo+http://`` are proxies to those projects' own servers (skip mode: they know
@@ -34,7 +51,8 @@ def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0
         raise ConfigError(f"--server {server!r}: expected ws://host:port, wss://host:port, "
                           "streamvln+http://... or livevln-demo+http://...")
     remote = RemoteNavigator(RemoteConfig(server, token=token,
-                                          request_timeout_s=request_timeout_s))
+                                          request_timeout_s=request_timeout_s),
+                             on_connection=on_connection)
     try:
         remote.connect()
     except OSError as exc:

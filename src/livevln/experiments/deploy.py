@@ -23,6 +23,8 @@ from livevln.drivers.realtime import RealtimeDriver
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
+    Observer,
+    episode_label,
     episode_log,
     episode_runtime,
     needs_images,
@@ -57,6 +59,7 @@ class RunConfig:
     robot: str = "sim"  # sim: the MuJoCo robot in real time; http: a motion API at robot_url
     robot_url: str = ""
     step_limit: int = 500
+    observer: Observer | None = None  # follows the run (the CLI's live status)
     motion: MotionMode = MotionMode.DISCRETE  # continuous: the sim robot as a velocity base
 
     def __post_init__(self) -> None:
@@ -109,14 +112,19 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                               "time_scale": config.time_scale, "server": config.server,
                               "motion": config.motion.value})
     robot, source = episode_robot(config, index, episode, world, needs_images(navigator))
+    label = episode_label(runtime_name, index, len(config.episodes))
     driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
-                            instruction=episode.instruction, log=log)
+                            instruction=episode.instruction, log=log, label=label)
+    if config.observer is not None:
+        config.observer.start_episode(label, driver)
     started = time.perf_counter()
     try:
         record = driver.run()
     finally:
         wall = time.perf_counter() - started
         close_robot(robot, source)
+    if config.observer is not None:
+        config.observer.end_episode(record)
     entry = episode_entry(index, episode, record, source.trajectory, true_field,
                           world.collisions)
     metrics = entry["metrics"]
@@ -177,7 +185,8 @@ def speed_metrics(base: SimVelocityRobot, profile: Profile) -> dict[str, float]:
 
 def run_realtime(config: RunConfig) -> dict[str, Any]:
     """Every runtime on every episode in real time; returns the bench-schema document."""
-    navigator = open_navigator(config.server, config.token, config.request_timeout_s)
+    navigator = open_navigator(config.server, config.token, config.request_timeout_s,
+                               config.observer.connection if config.observer else None)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     try:

@@ -25,6 +25,8 @@ from livevln.drivers.realtime import RealtimeDriver
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
+    Observer,
+    episode_label,
     episode_log,
     episode_runtime,
     open_navigator,
@@ -60,6 +62,7 @@ class FieldConfig:
     out: Path = Path("runs/run")
     request_timeout_s: float = 5.0
     step_limit: int = 500
+    observer: Observer | None = None  # follows the run (the CLI's live status)
     motion: MotionMode = MotionMode.DISCRETE
 
     def __post_init__(self) -> None:
@@ -149,11 +152,16 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
                               "instruction": instruction, "time_scale": config.time_scale,
                               "server": config.server, "robot": config.robot,
                               "motion": config.motion.value})
+    label = episode_label(runtime_name, index, len(config.instructions))
     driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
-                            instruction=instruction, log=log)
+                            instruction=instruction, log=log, label=label)
+    if config.observer is not None:
+        config.observer.start_episode(label, driver)
     started = time.perf_counter()
     record = driver.run()
     wall = time.perf_counter() - started
+    if config.observer is not None:
+        config.observer.end_episode(record)
     faults = list(dict.fromkeys(driver.halt_failures))  # the robot may not be at rest
     if isinstance(trail, OdometryTrail):
         try:
@@ -196,7 +204,8 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     bench-schema document (continuity and motion metrics, no task metrics). A robot that
     fails ends its episode (halted, outcome ``error``) and the run: the next episode would
     start from wherever the failure left the robot."""
-    navigator = open_navigator(config.server, config.token, config.request_timeout_s)
+    navigator = open_navigator(config.server, config.token, config.request_timeout_s,
+                               config.observer.connection if config.observer else None)
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     try:
         robot, trail = open_robot(config)

@@ -1,0 +1,454 @@
+"""The VelocityRobot port over ROS 2 topics on DDS, with Cyclone DDS's Python bindings and no ROS
+install: ``cmd_vel`` (Twist) out, ``odom`` (Odometry) and a compressed camera image in.
+
+A ROS 2 topic ``/name`` is the DDS topic ``rt/name`` with the type ``pkg::msg::dds_::Name_``
+(``ros2_msgs``), so a base that runs rmw_cyclonedds_cpp, or any DDS with the same type names
+and compatible QoS, is driven directly. ``VelocityUnitRobot`` streams the commands at the
+control rate; this file is only the transport. ``cyclonedds`` (the ``robot`` extra) is imported
+when a robot is built, so that this module imports without it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
+
+from livevln.adapters.robots.http import RobotError
+from livevln.core.errors import ConfigError
+from livevln.core.validation import require_finite
+from livevln.ports.velocity import Odometry
+
+if TYPE_CHECKING:
+    import numpy as np
+    from cyclonedds.core import Qos
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.idl import IdlStruct
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+T = TypeVar("T")
+
+ROBOT_EXTRA_HINT = "ROS 2 needs the robot extra: pip install 'livevln[robot]'"
+TOPIC_PREFIX = "rt/"  # rmw's prefix of a ROS 2 topic on DDS (services use rq/ and rr/)
+MAX_DOMAIN_ID = 232  # the largest id whose RTPS ports fit in 16 bits (ROS advises 0..101)
+QOS_CHOICES = ("reliable", "best_effort")
+DEFAULT_DEPTH = 10  # ROS 2's default profile: reliable, volatile, keep-last 10
+SENSOR_DEPTH = 5  # ROS 2's sensor-data profile: best effort, volatile, keep-last 5
+_TAKE = 64  # samples taken per listener call; only the latest counts
+_POLL_S = 0.01  # how often reset() looks for the base's cmd_vel subscriber
+# A ROS 2 topic name, absolute or relative: tokens of [A-Za-z0-9_] not starting with a digit.
+_TOPIC = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+def domain_id_from_env() -> int:
+    """``ROS_DOMAIN_ID`` as ROS 2 reads it: unset or empty is domain 0."""
+    raw = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    if not raw:
+        return 0
+    try:
+        value = int(raw)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_DOMAIN_ID:
+        raise ConfigError(f"ROS_DOMAIN_ID must be an integer in 0..{MAX_DOMAIN_ID}, "
+                          f"got {raw!r}")
+    return value
+
+
+def check_topic(name: str, value: str) -> None:
+    """Refuse what is not a ROS 2 topic name, naming the field ``name``."""
+    if not _TOPIC.fullmatch(value):
+        raise ConfigError(f"{name} must be a ROS 2 topic name (tokens of letters, digits and _ "
+                          f"separated by /, none starting with a digit), got {value!r}")
+
+
+def check_domain_id(name: str, value: object) -> None:
+    """Refuse what is not a DDS domain id, naming the field ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_DOMAIN_ID:
+        raise ConfigError(f"{name} must be an integer in 0..{MAX_DOMAIN_ID}, got {value!r}")
+
+
+def dds_topic(name: str) -> str:
+    """The DDS topic of a ROS 2 topic: ``cmd_vel`` and ``/cmd_vel`` are both ``rt/cmd_vel``."""
+    return TOPIC_PREFIX + name.lstrip("/")
+
+
+def loopback_dds_config(multicast: bool = False) -> str:
+    """A Cyclone DDS configuration (the value of ``CYCLONEDDS_URI``) that keeps DDS on 127.0.0.1.
+
+    Without ``multicast``, participants find each other by unicast to the ports of 127.0.0.1,
+    which works wherever loopback does (multicast on ``lo`` does not work everywhere).
+    """
+    no_multicast = "" if multicast else "<AllowMulticast>false</AllowMulticast>"
+    peers = ("" if multicast else
+             "<Discovery><ParticipantIndex>auto</ParticipantIndex>"
+             "<MaxAutoParticipantIndex>30</MaxAutoParticipantIndex>"
+             "<Peers><Peer address=\"127.0.0.1\"/></Peers></Discovery>")
+    return ("<CycloneDDS><Domain id=\"any\"><General><Interfaces>"
+            "<NetworkInterface address=\"127.0.0.1\"/></Interfaces>"
+            f"{no_multicast}</General>{peers}</Domain></CycloneDDS>")
+
+
+@dataclass(frozen=True, slots=True)
+class Ros2Config:
+    """Where the base's topics are and what counts as a fault.
+
+    Topics are ROS 2 names (``cmd_vel``, ``/robot1/odom``), relative ones in the root namespace.
+    ``image_topic`` "" means no camera: frames then carry the pose only. ``domain_id`` defaults
+    to ``ROS_DOMAIN_ID`` (0 when unset); the network interface is Cyclone's configuration
+    (``CYCLONEDDS_URI``, see docs/ros2.md). ``odom_qos`` and ``image_qos`` are the readers'
+    reliability: ``best_effort`` matches both kinds of publisher, ``reliable`` only reliable
+    ones. ``cmd_vel_stamped`` sends ``TwistStamped`` (Jazzy's diff_drive_controller), stamped
+    with this computer's clock in ``cmd_vel_frame_id``.
+
+    Commands are clipped to ``max_v`` (m/s) and ``max_omega`` (rad/s). ``cmd_timeout_s`` is the
+    base's own watchdog (its ``cmd_vel_timeout``), which this adapter reports but cannot set.
+    Faults, in seconds of this computer's clock: the latest odometry older than
+    ``odom_timeout_s``, or the latest image older than ``frame_timeout_s``; before the first
+    sample each may take ``connect_timeout_s`` from construction (DDS discovery).
+    """
+
+    cmd_vel_topic: str = "cmd_vel"
+    odom_topic: str = "odom"
+    image_topic: str = "camera/image_raw/compressed"
+    domain_id: int = field(default_factory=domain_id_from_env)
+    odom_qos: str = "best_effort"
+    image_qos: str = "best_effort"
+    cmd_vel_stamped: bool = False
+    cmd_vel_frame_id: str = "base_link"
+    max_v: float = 0.5
+    max_omega: float = 1.2
+    cmd_timeout_s: float = 0.5
+    odom_timeout_s: float = 0.5
+    frame_timeout_s: float = 1.0
+    connect_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        require_finite(self, "ros2")
+        for name in ("max_v", "max_omega", "cmd_timeout_s", "odom_timeout_s",
+                     "frame_timeout_s", "connect_timeout_s"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ConfigError(f"ros2.{name} must be > 0, got {value}")
+        for name in ("cmd_vel_topic", "odom_topic", "image_topic"):
+            if getattr(self, name) or name != "image_topic":
+                check_topic(f"ros2.{name}", getattr(self, name))
+        check_domain_id("ros2.domain_id", self.domain_id)
+        for name in ("odom_qos", "image_qos"):
+            if getattr(self, name) not in QOS_CHOICES:
+                raise ConfigError(f"ros2.{name} must be one of {', '.join(QOS_CHOICES)}, "
+                                  f"got {getattr(self, name)!r}")
+
+
+def _require_cyclonedds() -> None:
+    try:
+        import cyclonedds.domain  # noqa: F401
+    except ImportError:
+        raise ConfigError(ROBOT_EXTRA_HINT) from None
+
+
+def qos(reliability: str, depth: int, writer: bool = False) -> Qos:
+    """A ROS 2 QoS profile: ``reliability`` ("reliable" or "best_effort"), volatile, keep-last
+    ``depth``, plain CDR on the writer's side (what rmw writes); a reader takes both encodings."""
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.util import duration
+
+    rel = (Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100))
+           if reliability == "reliable" else Policy.Reliability.BestEffort)
+    representation = Policy.DataRepresentation(use_cdrv0_representation=True,
+                                               use_xcdrv2_representation=not writer)
+    return Qos(rel, Policy.Durability.Volatile, Policy.History.KeepLast(depth), representation)
+
+
+def stamp_seconds(stamp: Any) -> float:
+    """A ``builtin_interfaces/Time`` as seconds."""
+    return float(stamp.sec) + float(stamp.nanosec) * 1e-9
+
+
+def yaw_of(q: Any) -> float:
+    """The yaw (rotation about z, counter-clockwise positive) of a quaternion."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def odometry_of(sample: Any) -> Odometry:
+    """A ``nav_msgs/Odometry`` sample as the port's Odometry (values as sent, NaN included)."""
+    position, twist = sample.pose.pose.position, sample.twist.twist
+    return Odometry(stamp_seconds(sample.header.stamp), float(position.x), float(position.y),
+                    yaw_of(sample.pose.pose.orientation), float(twist.linear.x),
+                    float(twist.angular.z))
+
+
+class _Latest(Generic[T]):
+    """The newest sample of one topic, or the fault that replaced it, and when it arrived
+    (``time.monotonic()``); a listener thread puts, any thread gets, waiting for the first one
+    until a deadline."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._value: T | None = None
+        self._fault: str | None = None
+        self._arrived: float | None = None
+        self.count = 0
+
+    def put(self, value: T | None, fault: str | None = None) -> None:
+        with self._cond:
+            self._value, self._fault, self._arrived = value, fault, time.monotonic()
+            self.count += 1
+            self._cond.notify_all()
+
+    def get(self, deadline: float) -> tuple[T | None, float, str | None] | None:
+        """(value, arrival, fault), or None when nothing came by ``deadline``."""
+        with self._cond:
+            while self._arrived is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._value, self._arrived, self._fault
+
+
+class Ros2VelocityRobot:
+    """The VelocityRobot port over ROS 2 ``cmd_vel``, ``odom`` and a ``CompressedImage`` topic.
+
+    ``command`` and ``stop`` publish one Twist each at once (latest wins; the base's own
+    ``cmd_vel_timeout`` stops it when they stop coming); ``odometry`` and ``sense`` return the
+    newest sample a listener thread received, never waiting except for the first one (up to
+    ``connect_timeout_s`` from construction). ``odometry().t`` is the header stamp, on the
+    base's clock. Stale or never-received odometry or images, non-finite odometry and images
+    that do not decode raise ``RobotError`` naming the topic. ``reset`` waits for odometry, an
+    image and the base's ``cmd_vel`` subscriber, then commands zero velocity; it does not move
+    the base. Thread-safe; ``close()`` (or ``with``) leaves the DDS domain.
+    """
+
+    def __init__(self, config: Ros2Config | None = None) -> None:
+        self.config = config = config or Ros2Config()
+        _require_cyclonedds()
+        from cyclonedds.core import DDSException
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.topic import Topic
+
+        from livevln.adapters.robots import ros2_msgs as msgs
+
+        self._msgs = msgs
+        self._lock = threading.Lock()  # orders the writes of command() and stop()
+        self._closed = False
+        self._odom: _Latest[Odometry] = _Latest()
+        self._frame: _Latest[tuple[str, bytes]] = _Latest()
+        self._deadline = time.monotonic() + config.connect_timeout_s
+        self.commands = 0
+        """Commands published so far (zero-velocity ones included)."""
+        self.topics = {"cmd_vel": dds_topic(config.cmd_vel_topic),
+                       "odom": dds_topic(config.odom_topic)}
+        if config.image_topic:
+            self.topics["image"] = dds_topic(config.image_topic)
+        self._cmd_type: type[IdlStruct] = msgs.TwistStamped_ if config.cmd_vel_stamped \
+            else msgs.Twist_
+        try:
+            self._participant: DomainParticipant = DomainParticipant(config.domain_id)
+        except DDSException as exc:
+            raise ConfigError(f"ros2: cannot join DDS domain {config.domain_id}: {exc} (is "
+                              f"CYCLONEDDS_URI a valid Cyclone DDS configuration?)") from None
+        p = self._participant
+        try:
+            cmd_topic = Topic(p, self.topics["cmd_vel"], self._cmd_type)
+            self._writer: DataWriter[Any] = DataWriter(
+                p, cmd_topic, qos=qos("reliable", DEFAULT_DEPTH, writer=True))
+            self._readers: list[DataReader[Any]] = []
+            self._subscribe(Topic(p, self.topics["odom"], msgs.Odometry_), config.odom_qos,
+                            DEFAULT_DEPTH, self._odom, odometry_of)
+            if config.image_topic:
+                self._subscribe(Topic(p, self.topics["image"], msgs.CompressedImage_),
+                                config.image_qos, SENSOR_DEPTH, self._frame,
+                                lambda sample: (str(sample.format), bytes(sample.data)))
+        except DDSException as exc:
+            self.close()
+            raise RobotError(f"ros2: cannot create the DDS topics: {exc}") from None
+
+    def _subscribe(self, topic: Topic[Any], reliability: str, depth: int,
+                   latest: _Latest[Any], convert: Callable[[Any], Any]) -> None:
+        """A reader of ``topic`` whose listener puts the newest valid sample into ``latest``
+        (or the fault, when a sample does not deserialise)."""
+        from cyclonedds.core import Listener
+        from cyclonedds.sub import DataReader
+
+        def on_data_available(reader: DataReader[Any]) -> None:
+            try:
+                samples = reader.take(_TAKE)
+                valid = [s for s in samples if s.sample_info.valid_data]
+                if valid:
+                    latest.put(convert(valid[-1]))
+            except Exception as exc:  # a peer's sample that does not deserialise
+                latest.put(None, f"a sample on {topic.name} could not be read "
+                                 f"({type(exc).__name__}: {exc})")
+
+        self._readers.append(DataReader(self._participant, topic, qos=qos(reliability, depth),
+                                        listener=Listener(  # type: ignore[no-untyped-call]
+                                            on_data_available=on_data_available)))
+
+    # ---- the VelocityRobot port ------------------------------------------------------------
+
+    @property
+    def cmd_timeout_s(self) -> float:
+        return self.config.cmd_timeout_s
+
+    def reset(self) -> None:
+        """Wait for odometry, an image (with a camera) and a subscriber of ``cmd_vel`` (up to
+        ``connect_timeout_s`` from construction), then command zero velocity."""
+        self.odometry()
+        if self.config.image_topic:
+            self._image()
+        while self.cmd_vel_subscribers() == 0:
+            if time.monotonic() >= self._deadline:
+                raise RobotError(self._no_subscriber())
+            time.sleep(_POLL_S)
+        self.stop()
+
+    def command(self, v: float, omega: float) -> None:
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            self.stop()
+            raise ValueError(f"velocity command must be finite, got v={v}, omega={omega}")
+        cfg = self.config
+        self._publish(min(max(v, -cfg.max_v), cfg.max_v),
+                      min(max(omega, -cfg.max_omega), cfg.max_omega))
+
+    def stop(self) -> None:
+        self._publish(0.0, 0.0)
+
+    def odometry(self) -> Odometry:
+        topic = self.topics["odom"]
+        self._require_open()
+        got = self._odom.get(self._deadline)
+        if got is None:
+            raise RobotError(self._never("odometry", topic))
+        odo, arrived, fault = got
+        age = time.monotonic() - arrived
+        if age > self.config.odom_timeout_s:
+            raise RobotError(f"ros2: odometry on {topic} is stale: the latest arrived "
+                             f"{age:.2f} s ago (odom_timeout_s {self.config.odom_timeout_s:g}); "
+                             f"the base or its driver stopped publishing")
+        if fault is not None or odo is None:
+            raise RobotError(f"ros2: {fault}")
+        if not all(math.isfinite(getattr(odo, name))
+                   for name in ("t", "x", "y", "yaw", "v", "omega")):
+            raise RobotError(f"ros2: non-finite odometry on {topic}: {odo}")
+        return odo
+
+    def sense(self) -> dict[str, Any]:
+        """``{"rgb": HxWx3 uint8, "pose": Pose}`` from the newest image and odometry (no
+        ``rgb`` without a camera topic)."""
+        from livevln.world.sim import Pose
+
+        frame: dict[str, Any] = {}
+        if self.config.image_topic:
+            frame["rgb"] = self._image()
+        odo = self.odometry()
+        frame["pose"] = Pose(odo.x, odo.y, odo.yaw)
+        return frame
+
+    # ---- the rest --------------------------------------------------------------------------
+
+    def cmd_vel_subscribers(self) -> int:
+        """How many subscribers of ``cmd_vel`` with compatible QoS this writer has found."""
+        with self._lock:
+            self._require_open()
+            status = self._writer.get_publication_matched_status()  # type: ignore[no-untyped-call]
+            return int(status.current_count)
+
+    def close(self) -> None:
+        """Leave the DDS domain (deletes this adapter's readers and writer); idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        participant = getattr(self, "_participant", None)
+        if participant is not None:
+            participant.__del__()  # dds_delete: the readers' listeners stop before it returns
+
+    def __enter__(self) -> Ros2VelocityRobot:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _publish(self, v: float, omega: float) -> None:
+        from cyclonedds.core import DDSException
+
+        msgs = self._msgs
+        twist = msgs.Twist_(msgs.Vector3_(float(v), 0.0, 0.0), msgs.Vector3_(0.0, 0.0,
+                                                                            float(omega)))
+        sample: Any = twist
+        if self.config.cmd_vel_stamped:
+            now = time.time()
+            sec = math.floor(now)
+            sample = msgs.TwistStamped_(msgs.Header_(
+                msgs.Time_(sec, min(int((now - sec) * 1e9), 999_999_999)),
+                self.config.cmd_vel_frame_id), twist)
+        with self._lock:
+            self._require_open()
+            try:
+                self._writer.write(sample)
+            except DDSException as exc:
+                raise RobotError(f"ros2: publishing on {self.topics['cmd_vel']} failed: "
+                                 f"{exc}") from None
+            self.commands += 1
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise RobotError("ros2: the robot is closed")
+
+    def _image(self) -> np.ndarray:
+        from livevln.adapters.transport.codec import jpeg_decode
+        from livevln.core.errors import RemoteProtocolError
+
+        topic = self.topics["image"]
+        self._require_open()
+        got = self._frame.get(self._deadline)
+        if got is None:
+            raise RobotError(self._never("image", topic))
+        image, arrived, fault = got
+        age = time.monotonic() - arrived
+        if age > self.config.frame_timeout_s:
+            raise RobotError(f"ros2: the image on {topic} is stale: the latest arrived "
+                             f"{age:.2f} s ago (frame_timeout_s "
+                             f"{self.config.frame_timeout_s:g}); the camera stopped publishing")
+        if fault is not None or image is None:
+            raise RobotError(f"ros2: {fault}")
+        fmt, data = image
+        try:
+            rgb = jpeg_decode(data)
+        except RemoteProtocolError as exc:
+            raise RobotError(f"ros2: a corrupt image on {topic} (format {fmt!r}, "
+                             f"{len(data)} bytes): {exc}") from None
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.size == 0:
+            raise RobotError(f"ros2: the image on {topic} is not HxWx3: {rgb.shape}")
+        return rgb
+
+    def _never(self, what: str, topic: str) -> str:
+        return (f"ros2: no {what} on {topic} within connect_timeout_s "
+                f"{self.config.connect_timeout_s:g} s of starting: is the base publishing on "
+                f"DDS domain {self.config.domain_id} (ROS_DOMAIN_ID), over an interface "
+                f"CYCLONEDDS_URI allows, with compatible QoS?")
+
+    def _no_subscriber(self) -> str:
+        hint = ""
+        with contextlib.suppress(Exception):
+            status = self._writer.get_offered_incompatible_qos_status()  # type: ignore[no-untyped-call]
+            if status.total_count:
+                hint = (f"; {status.total_count} subscriber(s) asked for QoS this writer does "
+                        f"not offer (reliable, volatile, keep-last {DEFAULT_DEPTH}; DDS policy "
+                        f"id {status.last_policy_id})")
+        kind = "TwistStamped" if self.config.cmd_vel_stamped else "Twist"
+        return (f"ros2: nothing subscribes to {self.topics['cmd_vel']} ({kind}) on DDS domain "
+                f"{self.config.domain_id} within connect_timeout_s "
+                f"{self.config.connect_timeout_s:g} s{hint}: is the base's controller running "
+                f"(and does it want {'Twist' if self.config.cmd_vel_stamped else 'TwistStamped'}"
+                f" instead: cmd_vel_stamped)?")
