@@ -207,8 +207,9 @@ class RemoteNavigator:
                         steps_since_last=request.observation.steps_since_last,
                         instruction=request.instruction)
         try:
-            self._ws.send(encode(message))
-            sent = time.monotonic()
+            data = encode(message)
+            sent = time.monotonic()  # before the send: the server may answer before it returns
+            self._ws.send(data)
             while True:
                 left = deadline - time.monotonic()
                 if left <= 0:
