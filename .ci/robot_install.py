@@ -64,11 +64,12 @@ def _started(cmd: list[str], pattern: str, env: dict[str, str] | None = None
     raise SystemExit(f"{cmd[:3]} did not start: {proc.stderr.read() if proc.stderr else ''}")
 
 
-def _client(venv: Path, argv: list[str], out: Path) -> dict[str, object]:
+def _client(venv: Path, argv: list[str], out: Path, env: dict[str, str] | None = None
+            ) -> dict[str, object]:
     python = str(venv / "bin" / "python")
     started = time.monotonic()
     done = subprocess.run([python, "-c", CLIENT, *argv, "--out", str(out)],
-                          capture_output=True, text=True, timeout=180)
+                          capture_output=True, text=True, timeout=180, env=env)
     wall = time.monotonic() - started
     line = next((x for x in done.stdout.splitlines() if x.startswith("CLIENT ")), None)
     if done.returncode != 0 or line is None:
@@ -112,15 +113,17 @@ def main() -> int:
                            Path(tmp) / "http")
         print(f"HTTP motion API: {json.dumps(http)}")
         if os.environ.get("LIVEVLN_SKIP_DDS") != "1" and _has_dds_node():
+            from livevln.adapters.robots.ros2 import loopback_dds_config
+
             domain = 100 + os.getpid() % 100
-            env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
+            env = {**os.environ, "CYCLONEDDS_URI": loopback_dds_config()}
             node, _ = _started([sys.executable, "-m", "livevln.adapters.robots.ros2_node",
-                                "--time-scale", str(SCALE), "--domain-id", str(domain)],
-                               r"ready|publishing|listening", env=env)
+                                "--time-scale", str(SCALE), "--domain-id", str(domain),
+                                "--images"], r"^ready", env=env)
             procs.append(node)
             with tempfile.TemporaryDirectory() as tmp:
                 dds = _client(venv, [*common, "--robot", "ros2", "--ros2-domain", str(domain),
-                                     "--profile", "navida-g1"], Path(tmp) / "dds")
+                                     "--motion", "continuous"], Path(tmp) / "dds", env=env)
             print(f"ROS 2 over DDS: {json.dumps(dds)}")
     finally:
         for proc in procs:

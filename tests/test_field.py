@@ -126,3 +126,72 @@ def test_every_robot_failure_ends_the_run_with_the_reason(server: str, tmp_path:
     # The fault ends the run at once, not at a deadline: well under the run's 60 s.
     print(f"\n{call} fault -> exit {code} in {took:.2f} s: {err.strip().splitlines()[-1]}")
     assert took < 30
+
+
+# ---- the same over ROS 2 / DDS: the simulated base as a DDS node in its own process ------------
+
+
+def _dds_run(server: str, out: Path, domain: int, env: dict[str, str], *extra: str,
+             timeout: float = 60.0) -> subprocess.Popen[str]:
+    argv = ["run", "--server", server, "--robot", "ros2", "--ros2-domain", str(domain),
+            "--instruction", "follow the corridor", "--step-limit", "40", "--time-scale",
+            str(SCALE), "--motion", "continuous", "--out", str(out), *extra]
+    code = CLIENT.replace("HEAVY_MODULES", repr(sorted(HEAVY)))
+    return subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+
+
+@pytest.fixture
+def dds_env() -> tuple[int, dict[str, str]]:
+    pytest.importorskip("cyclonedds")
+    pytest.importorskip("mujoco")
+    import os
+
+    from livevln.adapters.robots.ros2 import loopback_dds_config
+
+    domain = 100 + (os.getpid() + time.monotonic_ns()) % 100
+    return domain, {**os.environ, "CYCLONEDDS_URI": loopback_dds_config()}
+
+
+def test_a_dds_node_killed_mid_episode_ends_it_with_the_reason(
+        server: str, tmp_path: Path, dds_env: tuple[int, dict[str, str]]) -> None:
+    from livevln.adapters.robots.ros2_node import NodeProcess
+
+    domain, env = dds_env
+    node = NodeProcess(["--time-scale", str(SCALE), "--domain-id", str(domain), "--images"],
+                       env={"CYCLONEDDS_URI": env["CYCLONEDDS_URI"]})
+    client = _dds_run(server, tmp_path / "run", domain, env)
+    try:
+        time.sleep(2.0)  # a few units into the episode (40 steps take longer than this)
+        assert client.poll() is None, client.communicate()
+        node.proc.kill()  # the robot computer dies: no more odometry
+        killed = time.monotonic()
+        out, err = client.communicate(timeout=60)
+        took = time.monotonic() - killed
+    finally:
+        node.kill()
+        if client.poll() is None:
+            client.kill()
+    assert client.returncode == 1, (out, err)
+    assert "odometry" in err and "Traceback" not in err, err
+    assert "IMPORTED-HEAVY []" in out
+    print(f"\nDDS node killed -> client exit 1 in {took:.2f} s: {err.strip().splitlines()[-1]}")
+    assert took < 10
+
+
+def test_a_dds_robot_without_a_camera_is_refused_at_reset(
+        server: str, tmp_path: Path, dds_env: tuple[int, dict[str, str]]) -> None:
+    from livevln.adapters.robots.ros2_node import NodeProcess
+
+    domain, env = dds_env
+    # The node publishes its camera on another topic: nothing on the one the client reads.
+    with NodeProcess(["--time-scale", str(SCALE), "--domain-id", str(domain),
+                      "--image-topic", "elsewhere/compressed"],
+                     env={"CYCLONEDDS_URI": env["CYCLONEDDS_URI"]}):
+        client = _dds_run(server, tmp_path / "run", domain, env)
+        started = time.monotonic()
+        out, err = client.communicate(timeout=60)
+        took = time.monotonic() - started
+    assert client.returncode == 1, (out, err)
+    assert "reset failed" in err and "image" in err and "Traceback" not in err, err
+    print(f"\nno camera -> exit 1 in {took:.2f} s: {err.strip().splitlines()[-1]}")

@@ -110,7 +110,8 @@ def test_command_then_odometry_shows_motion_and_stop_brings_it_to_rest(
     # 0.16 s ramping up at 2.5 m/s^2, then 0.14 s at 0.4 m/s: 0.088 m, to a physics step.
     assert moved == pytest.approx(0.5 * 0.4 * 0.16 + 0.4 * 0.14, abs=0.005)
     frame = robot.sense()
-    assert frame["pose"] == sim.world.pose and frame["bumped"] is False
+    pose = sim.world.pose
+    assert frame["pose"] == [pose.x, pose.y, pose.yaw] and frame["bumped"] is False
 
     robot.stop()
     assert sim.commanded == (0.0, 0.0)

@@ -281,6 +281,20 @@ def build_parser() -> argparse.ArgumentParser:
                           "DDS (see below) (default: sim)")
     run.add_argument("--robot-url", default="",
                      help="base URL of the robot's HTTP API (--robot http, velocity-http)")
+    ros2 = run.add_argument_group("ROS 2 (--robot ros2; docs/ros2.md)")
+    ros2.add_argument("--ros2-domain", type=int, default=None, metavar="ID",
+                      help="DDS domain id (default: $ROS_DOMAIN_ID, else 0); the network "
+                           "interface comes from $CYCLONEDDS_URI")
+    ros2.add_argument("--ros2-cmd-vel", default="cmd_vel", metavar="TOPIC",
+                      help="velocity command topic, geometry_msgs/Twist (default: cmd_vel)")
+    ros2.add_argument("--ros2-stamped", action="store_true",
+                      help="publish geometry_msgs/TwistStamped instead (Jazzy's "
+                           "diff_drive_controller)")
+    ros2.add_argument("--ros2-odom", default="odom", metavar="TOPIC",
+                      help="odometry topic, nav_msgs/Odometry (default: odom)")
+    ros2.add_argument("--ros2-image", default="camera/image_raw/compressed", metavar="TOPIC",
+                      help="camera topic, sensor_msgs/CompressedImage (JPEG); '' for none "
+                           "(default: camera/image_raw/compressed)")
     run.add_argument("--instruction", action="append", default=None, metavar="TEXT",
                      help="a real robot's instruction; repeat for several episodes")
     run.add_argument("--instructions", type=Path, default=None, metavar="FILE",
@@ -526,8 +540,12 @@ def _run(args: argparse.Namespace, command: str) -> int:
     instructions = tuple(args.instruction or ())
     if args.instructions is not None:
         instructions += load_instructions(args.instructions)
+    ros2: dict[str, Any] = {"cmd_vel_topic": args.ros2_cmd_vel, "odom_topic": args.ros2_odom,
+                            "image_topic": args.ros2_image, "cmd_vel_stamped": args.ros2_stamped}
+    if args.ros2_domain is not None:
+        ros2["domain_id"] = args.ros2_domain
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
-                            args.robot, args.robot_url, {}, args.seed, args.time_scale,
+                            args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             args.token, args.out, command, args.step_limit, args.motion,
                             fmt=args.fmt, quiet=args.quiet)
 

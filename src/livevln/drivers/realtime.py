@@ -110,6 +110,7 @@ class RealtimeDriver:
         self.join_timeout_s = join_timeout_s
         self.reply_timing: dict[int, dict[str, float]] = {}
         self.halt_failures: list[str] = []
+        self._commit_failed = False
         self._events: queue.Queue[Any] = queue.Queue()
         self._exec_q: queue.Queue[Any] = queue.Queue()
         self._sense_q: queue.Queue[Any] = queue.Queue()
@@ -260,12 +261,19 @@ class RealtimeDriver:
 
     def _poll(self, now: float) -> None:
         commands = self.runtime.poll(now)
-        if self._commit_aware is not None:
+        fault = None
+        if self._commit_aware is not None and not self._commit_failed:
             # Before the commands go out: a unit reaches the robot after what follows it.
-            self._commit_aware.commit(self.runtime.committed)
-        self._dispatch(commands)
+            try:
+                self._commit_aware.commit(self.runtime.committed)
+            except Exception as exc:  # the robot failed (its odometry, say): end the episode
+                self._commit_failed = True
+                fault = f"robot fault: {type(exc).__name__}: {exc}"
+        self._dispatch(commands)  # all of them, an End among them included
         self._sync()
         self._publish(now)
+        if fault is not None:
+            self._abort(fault)
 
     def _sync(self) -> None:
         if self.log is not None:

@@ -128,7 +128,8 @@ def open_robot(config: FieldConfig) -> tuple[FieldRobot, HttpRobot | OdometryTra
     else:
         from livevln.adapters.robots.ros2 import Ros2Config, Ros2VelocityRobot
 
-        base = Ros2VelocityRobot(Ros2Config(**config.ros2))
+        limits = {"max_v": model.forward.max_velocity, "max_omega": model.turn.max_velocity}
+        base = Ros2VelocityRobot(Ros2Config(**{**limits, **config.ros2}))
     trail = OdometryTrail(base, 1.0 / TRACE_HZ)
     return VelocityUnitRobot(trail, model, config.motion, time_scale=config.time_scale), trail
 

@@ -343,15 +343,13 @@ class Ros2VelocityRobot:
         return odo
 
     def sense(self) -> dict[str, Any]:
-        """``{"rgb": HxWx3 uint8, "pose": Pose}`` from the newest image and odometry (no
-        ``rgb`` without a camera topic)."""
-        from livevln.world.sim import Pose
-
+        """``{"rgb": HxWx3 uint8, "pose": [x, y, yaw]}`` from the newest image and odometry
+        (no ``rgb`` without a camera topic)."""
         frame: dict[str, Any] = {}
         if self.config.image_topic:
             frame["rgb"] = self._image()
         odo = self.odometry()
-        frame["pose"] = Pose(odo.x, odo.y, odo.yaw)
+        frame["pose"] = [odo.x, odo.y, odo.yaw]
         return frame
 
     # ---- the rest --------------------------------------------------------------------------

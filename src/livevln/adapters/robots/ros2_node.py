@@ -25,7 +25,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import IO, TYPE_CHECKING, Any, TextIO
@@ -204,7 +204,7 @@ class RosNode:
     """
 
     def __init__(self, robot: SimVelocityRobot, world: World, args: argparse.Namespace,
-                 domain_id: int, clock: Any) -> None:
+                 domain_id: int, clock: Callable[[], float]) -> None:
         from cyclonedds.core import Listener
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.pub import DataWriter
@@ -464,7 +464,7 @@ class NodeProcess:
         self.ready_line = line.strip()
 
     @staticmethod
-    def _pump(stream: IO[str], put: Any) -> None:
+    def _pump(stream: IO[str], put: Callable[[str], None]) -> None:
         def pump() -> None:
             for line in stream:
                 put(line)

@@ -486,13 +486,11 @@ class HttpVelocityRobot:
         self._call("POST", "/stop", {})
 
     def sense(self) -> dict[str, Any]:
-        """``{"pose": Pose}`` (and ``"bumped"`` where the base says it); no images."""
-        from livevln.world.sim import Pose
-
+        """``{"pose": [x, y, yaw]}`` (and ``"bumped"`` where the base says it); no images."""
         body = self._call("GET", "/frame")
         try:
             frame: dict[str, Any] = {
-                "pose": Pose(*(_number(body, name) for name in ("x", "y", "yaw")))}
+                "pose": [_number(body, name) for name in ("x", "y", "yaw")]}
         except ValueError as exc:
             raise RemoteProtocolError(f"GET /frame: bad frame {str(body)[:80]}: "
                                       f"{exc}") from None

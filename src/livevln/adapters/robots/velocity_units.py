@@ -294,7 +294,9 @@ class VelocityUnitRobot:
 
     def _check_failed(self) -> None:
         if self._error is not None:
-            raise RuntimeError("the velocity unit robot's control thread failed") from self._error
+            err = self._error
+            raise RuntimeError(f"the velocity unit robot's control thread failed: "
+                               f"{type(err).__name__}: {err}") from err
 
     # ---- the control loop ----------------------------------------------------------------
 
