@@ -85,3 +85,16 @@ def test_format_json_prints_only_the_tables_on_stdout(capsys: pytest.CaptureFixt
     continuity = next(t for t in tables if t["title"].startswith("Continuity"))
     assert {"blocking", "livevln"} <= {row[0] for row in continuity["rows"]}
     assert "episodes in" in captured.err  # the run's summary went to stderr
+
+
+def test_every_option_of_every_command_has_help() -> None:
+    import argparse
+
+    from livevln.cli.main import build_parser
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [f"{name} {'/'.join(action.option_strings) or action.dest}"
+               for name, sub in commands.choices.items() for action in sub._actions
+               if not isinstance(action, argparse._HelpAction) and not action.help]
+    assert missing == []

@@ -193,7 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="rebuild tables and the HTML report of a bench run folder",
         description="Rebuild tables.md, img/ and report.html from the JSON files in RUN_DIR.",
     )
-    report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a folder written by bench, demo, run or loopback (a killed run "
+                             "is read up to its last complete log line)")
     report.add_argument("--episode", type=int, default=0,
                         help="episode for the timeline and trajectory plots (default: 0)")
     report.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,

@@ -76,6 +76,10 @@ class FieldConfig:
                               "at rest)")
         if self.robot in VELOCITY_ROBOTS:
             self.profile.require_motion()
+        if self.robot in ("http", "ros2"):
+            require("PIL", f"--robot {self.robot} (its camera frames are JPEG)")
+        if self.robot == "ros2":
+            require("cyclonedds", "--robot ros2 (ROS 2 over DDS)")
         if not self.instructions:
             raise ConfigError("a real robot needs an instruction: --instruction TEXT or "
                               "--instructions FILE")
@@ -115,8 +119,6 @@ FieldRobot = HttpRobot | VelocityUnitRobot
 
 def open_robot(config: FieldConfig) -> tuple[FieldRobot, HttpRobot | OdometryTrail]:
     """The robot of the run, and who keeps its trajectory (its odometry)."""
-    if config.robot in ("http", "ros2"):
-        require("PIL", f"--robot {config.robot} (its camera frames are JPEG)")
     if config.robot == "http":
         http = HttpRobot(HttpRobotConfig(config.robot_url))
         return http, http
