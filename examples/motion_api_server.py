@@ -14,7 +14,8 @@ nothing of livevln, so it runs where only ``pip install 'livevln[robot]'`` was d
 
 Motions take their robot time times ``--time-scale`` of wall time (as livevln's own
 ``--time-scale``: 0.1 runs them 10 times faster). Faults for tests: ``--fail ENDPOINT:N`` (the
-N-th and every later call answers HTTP 500), ``--hang ENDPOINT:N`` (the N-th call never
+N-th and every later call answers HTTP 500), ``--trickle ENDPOINT:N`` (the N-th answer comes a
+byte a second), ``--hang ENDPOINT:N`` (the N-th call never
 answers), ``--bad-jpeg`` (frames that are not images). SIGINT or SIGTERM: exit 0.
 
 Run: ``python examples/motion_api_server.py --port 8080``, then ``livevln run --server
@@ -119,8 +120,10 @@ def frame_jpeg(pose: tuple[float, float, float]) -> bytes:
 class Faults:
     """Per-endpoint call counters and the injected faults."""
 
-    def __init__(self, fail: dict[str, int], hang: dict[str, int], bad_jpeg: bool) -> None:
+    def __init__(self, fail: dict[str, int], hang: dict[str, int], bad_jpeg: bool,
+                 trickle: dict[str, int] | None = None) -> None:
         self.fail, self.hang, self.bad_jpeg = fail, hang, bad_jpeg
+        self.trickle = trickle or {}
         self.calls = dict.fromkeys(ENDPOINTS, 0)
         self.released = threading.Event()  # set at shutdown: hung calls end with the server
         self._lock = threading.Lock()
@@ -161,6 +164,23 @@ def make_handler(base: Unicycle, faults: Faults) -> type[BaseHTTPRequestHandler]
                 return True
             if n >= faults.fail.get(endpoint, math.inf):
                 self._json(500, {"error": f"injected fault: {endpoint} call {n}"})
+                return True
+            if faults.trickle.get(endpoint) == n:
+                log.warning("trickling %s call %d, a byte a second", endpoint, n)
+                body = json.dumps({"ok": True, "note": "a slow answer" * 8}).encode()
+                self.send_response(200)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                for byte in body:
+                    if faults.released.wait(1.0):
+                        break
+                    try:
+                        self.wfile.write(bytes([byte]))
+                        self.wfile.flush()
+                    except OSError:  # the client gave up: what a deadline is for
+                        break
+                self.close_connection = True
                 return True
             return False
 
@@ -251,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
                         metavar="ENDPOINT:N",
                         help="the N-th call to ENDPOINT never answers (to test client "
                              "deadlines); repeatable")
+    parser.add_argument("--trickle", type=_fault, action="append", default=[],
+                        metavar="ENDPOINT:N",
+                        help="the N-th call to ENDPOINT answers 200 but sends its body a byte "
+                             "a second (a per-read timeout never fires); repeatable")
     parser.add_argument("--bad-jpeg", action="store_true",
                         help="answer GET /frame with bytes that are not a JPEG")
     parser.add_argument("--verbose", action="store_true",
@@ -263,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     base = Unicycle(args.speed, args.turn_rate, args.time_scale)
-    faults = Faults(dict(args.fail), dict(args.hang), args.bad_jpeg)
+    faults = Faults(dict(args.fail), dict(args.hang), args.bad_jpeg, dict(args.trickle))
     server = ThreadingHTTPServer((args.host, args.port), make_handler(base, faults))
     server.daemon_threads = True
     done = threading.Event()

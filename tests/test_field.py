@@ -104,7 +104,7 @@ def test_a_real_robot_follows_an_instruction_without_a_world(server: str, tmp_pa
     ("frame:2", "sense", "GET /frame: HTTP 500"),
     ("forward:2", "execute", "POST /forward: HTTP 500"),
     ("pose:4", "odometry", "GET /pose: HTTP 500"),
-    ("stop:1", "stop", "halt failed: RobotError: POST /stop: HTTP 500"),
+    ("stop:1", "stop", "halt failed: RobotError: the stop was not confirmed (3 tries"),
 ])
 def test_every_robot_failure_ends_the_run_with_the_reason(server: str, tmp_path: Path,
                                                           fault: str, call: str,
@@ -126,6 +126,39 @@ def test_every_robot_failure_ends_the_run_with_the_reason(server: str, tmp_path:
     # The fault ends the run at once, not at a deadline: well under the run's 60 s.
     print(f"\n{call} fault -> exit {code} in {took:.2f} s: {err.strip().splitlines()[-1]}")
     assert took < 30
+
+
+def test_a_trickled_answer_meets_the_whole_call_deadline() -> None:
+    """A motion API that sends its answer a byte a second never trips a per-read timeout
+    (urllib's): the HTTP robot's deadline covers the whole call."""
+    from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig, RobotError
+    from livevln.core.units import FORWARD
+
+    api, url = _motion_api("--trickle", "forward:1")
+    try:
+        robot = HttpRobot(HttpRobotConfig(url, motion_timeout_s=1.0))
+        started = time.monotonic()
+        with pytest.raises(RobotError, match=r"POST /forward: no complete answer within 1 s"):
+            robot.execute(FORWARD)
+        took = time.monotonic() - started
+    finally:
+        _calls(api)
+    assert took < 2.0, took
+
+
+def test_a_stop_that_goes_unanswered_is_tried_again() -> None:
+    from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
+
+    api, url = _motion_api("--hang", "stop:1", "--verbose")
+    try:
+        robot = HttpRobot(HttpRobotConfig(url, stop_timeout_s=1.5))
+        started = time.monotonic()
+        robot.halt()  # the first try meets its share of the budget, the second is answered
+        took = time.monotonic() - started
+    finally:
+        calls = _calls(api)
+    assert "hanging stop call 1" in calls and "POST /stop" in calls, calls  # then answered
+    assert 0.4 < took < 1.5, took
 
 
 # ---- the same over ROS 2 / DDS: the simulated base as a DDS node in its own process ------------

@@ -117,6 +117,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                             instruction=episode.instruction, log=log, label=label)
     if config.observer is not None:
         config.observer.start_episode(label, driver)
+    reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
     started = time.perf_counter()
     try:
         record = driver.run()
@@ -133,7 +134,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
     entry.update({
         "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
         "wall_s": wall,
-        "reconnects": getattr(navigator, "reconnects", 0),
+        "reconnects": getattr(navigator, "reconnects", 0) - reconnects,  # this episode's
         "prefix_mode": prefix_mode(runtime),
     })
     extra = {"metrics": metrics, "reconnects": entry["reconnects"],

@@ -160,6 +160,7 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
                             instruction=instruction, log=log, label=label)
     if config.observer is not None:
         config.observer.start_episode(label, driver)
+    reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
     started = time.perf_counter()
     record = driver.run()
     wall = time.perf_counter() - started
@@ -189,7 +190,7 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
         "trajectory": [[round(x, 3), round(y, 3)] for x, y in trail.trajectory],
         "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
         "wall_s": wall,
-        "reconnects": getattr(navigator, "reconnects", 0),
+        "reconnects": getattr(navigator, "reconnects", 0) - reconnects,  # this episode's
         "prefix_mode": prefix_mode(runtime),
         "robot_faults": faults,
     }

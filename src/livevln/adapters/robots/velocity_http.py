@@ -22,12 +22,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import http.client
-import io
 import json
 import logging
 import math
 import signal
-import socket
 import sys
 import threading
 import time
@@ -39,11 +37,11 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, TextIO
 from urllib.parse import urlsplit
 
+from livevln.adapters.robots.deadline_http import deadline_request
 from livevln.core.errors import ConfigError, RemoteProtocolError
 from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
 
 if TYPE_CHECKING:
-    from _typeshed import WriteableBuffer
 
     from livevln.adapters.robots.velocity_sim import SimVelocityRobot
 
@@ -323,70 +321,6 @@ class VelocityApiServer:
 # ---- the client ---------------------------------------------------------------------------
 
 
-def _remaining(deadline: float) -> float:
-    left = deadline - time.monotonic()
-    if left <= 0:
-        raise TimeoutError("deadline passed")
-    return left
-
-
-class _DeadlineReader(io.RawIOBase):
-    """The socket's reading side, each read bounded by what is left of the call's deadline."""
-
-    def __init__(self, sock: socket.socket, deadline: float) -> None:
-        super().__init__()
-        self._sock = sock
-        self._deadline = deadline
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer: WriteableBuffer) -> int:
-        self._sock.settimeout(_remaining(self._deadline))
-        return self._sock.recv_into(buffer)
-
-
-class _DeadlineSocket:
-    """What ``http.client`` uses of a socket, bounded by one deadline for the whole call."""
-
-    def __init__(self, sock: socket.socket, deadline: float) -> None:
-        self._sock = sock
-        self._deadline = deadline
-
-    def sendall(self, data: bytes) -> None:
-        self._sock.settimeout(_remaining(self._deadline))  # a total for sendall since 3.5
-        self._sock.sendall(data)
-
-    def makefile(self, mode: str = "rb") -> io.BufferedReader:
-        return io.BufferedReader(_DeadlineReader(self._sock, self._deadline))
-
-    def close(self) -> None:
-        # http.client closes the connection as soon as it has the headers of an answer that
-        # ends with the connection, and reads the body after: the owner closes the socket.
-        pass
-
-
-class _DeadlineConnection(http.client.HTTPConnection):
-    """One request under one deadline; ``release()`` closes the socket once done."""
-
-    def __init__(self, host: str, port: int, deadline: float) -> None:
-        super().__init__(host, port, timeout=_remaining(deadline))
-        self._deadline = deadline
-        self._raw: socket.socket | None = None
-
-    def connect(self) -> None:
-        self.timeout = _remaining(self._deadline)
-        super().connect()
-        self._raw = self.sock
-        self.sock = _DeadlineSocket(self.sock, self._deadline)
-
-    def release(self) -> None:
-        self.close()
-        if self._raw is not None:
-            self._raw.close()
-            self._raw = None
-
-
 class HttpVelocityRobot:
     """The VelocityRobot port over the HTTP velocity API of ``base_url`` (``http://HOST:PORT``).
 
@@ -425,15 +359,8 @@ class HttpVelocityRobot:
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
         headers = {} if data is None else {"Content-Type": "application/json"}
         try:
-            conn = _DeadlineConnection(self._host, self._port, deadline)
-            try:
-                conn.request(method, self._prefix + path, body=data, headers=headers)
-                reply = conn.getresponse()
-                raw = reply.read(MAX_REPLY_BYTES + 1)
-                status = reply.status
-            finally:
-                conn.release()
-            _remaining(deadline)
+            status, raw = deadline_request(self._host, self._port, method, self._prefix + path,
+                                           data, headers, deadline, MAX_REPLY_BYTES + 1)
         except TimeoutError:
             raise RemoteProtocolError(f"{where}: no answer within {self.timeout_s:g} s "
                                       f"from {self.base_url}") from None
