@@ -190,3 +190,93 @@ def test_an_interrupt_halts_the_robot_first() -> None:
     assert "interrupted" in runtime.record.reason
     time.sleep(0.05)
     assert not robot.moving and robot.halts >= 1
+
+
+# ---- robot faults on the core's thread and in the halt: the episode ends, nothing starts -----
+
+
+class CommitFailingRobot(TimedRobot):
+    """Plans across units (CommitAware); the third ``commit`` fails (its odometry read, say).
+    Keeps when each unit started, and when the fault came."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.commits = 0
+        self.starts: list[float] = []
+        self.fault_at: float | None = None
+
+    def commit(self, units) -> None:  # type: ignore[no-untyped-def]
+        self.commits += 1
+        if self.commits == 3:
+            self.fault_at = time.monotonic()
+            raise OSError("odometry stale")
+
+    def execute(self, unit) -> None:  # type: ignore[no-untyped-def]
+        self.starts.append(time.monotonic())
+        super().execute(unit)
+
+
+def _run_bounded(driver: RealtimeDriver, timeout: float = 20.0):  # type: ignore[no-untyped-def]
+    result: dict[str, object] = {}
+    worker = threading.Thread(target=lambda: result.update(record=driver.run()), daemon=True)
+    worker.start()
+    worker.join(timeout=timeout)
+    assert not worker.is_alive(), "the driver hung"
+    return result["record"]
+
+
+def test_a_fault_while_committing_ends_the_episode_and_starts_nothing_more() -> None:
+    profile = _steady()
+    episode = generate_route(0, 3, PRESETS["navida"])
+    robot = CommitFailingRobot(RouteRobot(), profile.for_episode(0, 3), SCALE)
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    driver = RealtimeDriver(runtime, RouteNavigator(episode.units, 3), robot, time_scale=SCALE)
+    record = _run_bounded(driver)
+    assert record.outcome is Outcome.ERROR
+    assert "robot fault: OSError: odometry stale" in record.reason
+    assert robot.fault_at is not None
+    assert all(t < robot.fault_at for t in robot.starts)  # no unit began after the fault
+    assert robot.halts >= 1 and not robot.moving
+
+
+class StuckBrakesRobot(TimedRobot):
+    """Its halt never works (the stop endpoint is gone)."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.halt_calls = 0
+
+    def halt(self) -> None:
+        self.halt_calls += 1
+        super().halt()
+        raise OSError("POST /stop: refused")
+
+
+def test_a_halt_that_fails_ends_the_episode_once_and_is_reported() -> None:
+    profile = _steady()
+    episode = generate_route(0, 3, PRESETS["navida"])
+    robot = StuckBrakesRobot(ExplodingRobot(), profile.for_episode(0, 3), SCALE)
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    driver = RealtimeDriver(runtime, RouteNavigator(episode.units, 3), robot, time_scale=SCALE)
+    record = _run_bounded(driver)
+    assert record.outcome is Outcome.ERROR and "motor driver fault" in record.reason
+    assert driver.halt_failures and all("POST /stop: refused" in f
+                                        for f in driver.halt_failures)
+    assert robot.halt_calls <= 4  # the fault's halt, End's, and the final ones: no cascade
+
+
+class ResetFailingRobot(RouteRobot):
+    def reset(self) -> None:
+        raise OSError("GET /pose: refused")
+
+
+def test_a_reset_that_fails_ends_the_episode_before_it_starts() -> None:
+    profile = _steady()
+    episode = generate_route(0, 3, PRESETS["navida"])
+    robot = TimedRobot(ResetFailingRobot(), profile.for_episode(0, 3), SCALE)
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    record = _run_bounded(RealtimeDriver(runtime, RouteNavigator(episode.units, 3), robot,
+                                         time_scale=SCALE))
+    assert record.outcome is Outcome.ERROR
+    assert record.reason == "robot fault: reset failed: OSError: GET /pose: refused"
+    assert robot.halts >= 1 and not record.units

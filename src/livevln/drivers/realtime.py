@@ -142,6 +142,8 @@ class RealtimeDriver:
             if item is _STOP:
                 return
             seq, unit = item
+            if self._ended:  # queued before the episode ended: never started
+                continue
             try:
                 self.robot.execute(unit)
             except Exception as exc:  # a robot fault ends the episode, it does not hang it
@@ -185,8 +187,7 @@ class RealtimeDriver:
         except Exception as exc:  # the episode ends before it starts, the robot halted
             self._t0 = self.clock()
             self._feed(Abort(f"robot fault: reset failed: {type(exc).__name__}: {exc}"), 0.0)
-            self._halt()
-            return self.runtime.record
+            return self.runtime.record  # the End it caused halted the robot
         threads = [threading.Thread(target=self._execution, name="livevln-exec", daemon=True),
                    threading.Thread(target=self._inference, name="livevln-infer", daemon=True)]
         for thread in threads:
@@ -208,15 +209,19 @@ class RealtimeDriver:
                 while pending and not self._ended:
                     pending = arrival_order([*pending, *self._drain()])
                     self._on_item(pending.pop(0))
-        except BaseException as exc:  # an interrupt or a bug: halt first, then record why
-            self._halt()
+        except BaseException as exc:  # an interrupt or a bug: record why, and halt (its End)
             self._abort("interrupted by the operator" if isinstance(exc, KeyboardInterrupt)
                         else f"driver error: {type(exc).__name__}: {exc}")
             raise
         finally:
+            self._ended = True
+            self._drain_queue(self._exec_q)  # units released but not started never start
             self._halt()
             self._exec_q.put(_STOP)
             self._sense_q.put(_STOP)
+            threads[0].join(timeout=0.1)
+            if threads[0].is_alive():  # it may have started a unit just as the episode ended
+                self._halt()
             # A request still in flight finishes (or meets its deadline) before the navigator
             # is used again for the next episode; its reply is dropped.
             for thread in threads:
@@ -234,14 +239,25 @@ class RealtimeDriver:
                 return items
 
     def _halt(self) -> None:
-        """Halt the robot; a halt that fails is kept in ``halt_failures`` and, while the
-        episode runs, ends it (the robot may still be moving: the operator must know)."""
+        """Halt the robot; a halt that fails is kept in ``halt_failures`` and, the first time
+        while the episode runs, ends it (the robot may still be moving: the operator must
+        know)."""
         try:
             self.robot.halt()
         except Exception as exc:
             reason = f"halt failed: {type(exc).__name__}: {exc}"
+            first = not self.halt_failures
             self.halt_failures.append(reason)
-            self._abort(f"robot fault: {reason}")
+            if first:
+                self._abort(f"robot fault: {reason}")
+
+    @staticmethod
+    def _drain_queue(items: queue.Queue[Any]) -> None:
+        while True:
+            try:
+                items.get_nowait()
+            except queue.Empty:
+                return
 
     def _abort(self, reason: str) -> None:
         if not self._ended:
@@ -261,19 +277,18 @@ class RealtimeDriver:
 
     def _poll(self, now: float) -> None:
         commands = self.runtime.poll(now)
-        fault = None
         if self._commit_aware is not None and not self._commit_failed:
             # Before the commands go out: a unit reaches the robot after what follows it.
             try:
                 self._commit_aware.commit(self.runtime.committed)
             except Exception as exc:  # the robot failed (its odometry, say): end the episode
                 self._commit_failed = True
-                fault = f"robot fault: {type(exc).__name__}: {exc}"
-        self._dispatch(commands)  # all of them, an End among them included
+                self._abort(f"robot fault: {type(exc).__name__}: {exc}")
+                # Nothing of this step starts on a failed robot; its halts and End still go.
+                commands = [c for c in commands if isinstance(c, Halt | End)]
+        self._dispatch(commands)
         self._sync()
         self._publish(now)
-        if fault is not None:
-            self._abort(fault)
 
     def _sync(self) -> None:
         if self.log is not None:
