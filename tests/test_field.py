@@ -228,3 +228,102 @@ def test_a_dds_robot_without_a_camera_is_refused_at_reset(
     assert client.returncode == 1, (out, err)
     assert "reset failed" in err and "image" in err and "Traceback" not in err, err
     print(f"\nno camera -> exit 1 in {took:.2f} s: {err.strip().splitlines()[-1]}")
+
+
+# ---- what stops a run between episodes: results kept, the reason said, exit 1 ----------------
+
+
+class _KillAfterFirstEpisode:
+    """Follows the run (the live status's place) and kills a process when episode 1 ends."""
+
+    def __init__(self, proc: subprocess.Popen[bytes] | subprocess.Popen[str]) -> None:
+        self.proc = proc
+
+    def start_episode(self, label: str, source: object) -> None:
+        pass
+
+    def connection(self, state: str, detail: str) -> None:
+        pass
+
+    def end_episode(self, record: object) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+
+def _field_config(server: str, robot: str, url: str, out: Path, observer: object,
+                  instructions: tuple[str, ...]):  # type: ignore[no-untyped-def]
+    from livevln.adapters.timemodel import load_profile
+    from livevln.experiments.field import FieldConfig
+
+    return FieldConfig(server=server, runtimes=("livevln",), profile=load_profile("navida-g1"),
+                       instructions=instructions, robot=robot, robot_url=url, out=out,
+                       time_scale=SCALE, step_limit=4, observer=observer)  # type: ignore[arg-type]
+
+
+def test_a_server_lost_between_episodes_stops_the_run_and_keeps_the_first(tmp_path: Path
+                                                                          ) -> None:
+    from livevln.experiments.field import run_field
+
+    proc, port = start_server_process("navida-g1", SCALE, navigator="null")
+    api, url = _motion_api()
+    try:
+        doc = run_field(_field_config(f"ws://127.0.0.1:{port}", "http", url, tmp_path,
+                                      _KillAfterFirstEpisode(proc), ("go", "come back")))
+    finally:
+        _calls(api)
+        if proc.poll() is None:
+            proc.kill()
+    assert [e["instruction"] for e in doc["runtimes"]["livevln"]["episodes"]] == ["go"]
+    assert len(doc["faults"]) == 1 and "episode 2 did not start: the server" in doc["faults"][0]
+    assert json.loads((tmp_path / "navida-g1.json").read_text())["faults"] == doc["faults"]
+
+
+def _velocity_base() -> tuple[subprocess.Popen[str], str]:
+    base = subprocess.Popen([sys.executable, "-m", "livevln.adapters.robots.velocity_http",
+                             "--time-scale", str(SCALE)], stdout=subprocess.PIPE, text=True,
+                            stderr=subprocess.DEVNULL)
+    assert base.stdout is not None
+    url = re.fullmatch(r"listening on (\S+)\n", base.stdout.readline())
+    if not url:
+        base.kill()
+        raise AssertionError("the velocity base did not start")
+    return base, url.group(1)
+
+
+def test_a_velocity_base_gone_at_the_end_is_a_fault_not_a_crash(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from livevln.adapters.navigators.served import build_factory
+    from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
+    from livevln.experiments.field import failed, run_field
+
+    # A navigator that reads the pose only: what a velocity base without a camera can serve.
+    preset, factory = build_factory("null", "navida")
+    navigator = NavigatorServer(ServerConfig("null", preset, factory, port=0, inputs=("pose",)))
+    base, url = _velocity_base()
+    try:
+        with ServerThread(navigator) as running:
+            doc = run_field(_field_config(running.url, "velocity-http", url, tmp_path,
+                                          _KillAfterFirstEpisode(base), ("go",)))
+    finally:
+        if base.poll() is None:
+            base.kill()
+    (episode,) = doc["runtimes"]["livevln"]["episodes"]
+    assert episode["outcome"] == "step_limit"  # the episode itself ran to its end, then
+    assert failed(episode)  # its last odometry read found the base gone
+    assert any("closing the robot failed" in f and "POST /stop" in f for f in doc["faults"])
+
+
+def test_a_navigator_that_needs_frames_is_refused_for_a_robot_without_a_camera(
+        server: str, tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from livevln.core.errors import ConfigError
+    from livevln.experiments.field import run_field
+
+    base, url = _velocity_base()
+    try:
+        with pytest.raises(ConfigError, match="needs camera frames and --robot velocity-http"):
+            run_field(_field_config(server, "velocity-http", url, tmp_path,
+                                    _KillAfterFirstEpisode(base), ("go",)))
+    finally:
+        base.kill()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -35,6 +36,7 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
 
     if navigator not in SERVED:
         raise ConfigError(f"unknown navigator {navigator!r}; servable: {', '.join(SERVED)}")
+    check_listen(host, port)
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"livevln serve: listening on {host}: every host that reaches it can drive "
               "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
@@ -61,9 +63,42 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                           workers=workers, delay=delay,
                                           inputs=INPUTS[navigator]))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    asyncio.run(server.serve())
+    try:
+        asyncio.run(server.serve())
+    except OSError as exc:  # the port was taken since check_listen
+        raise ConfigError(f"--host {host} --port {port}: cannot listen there "
+                          f"({_bind_error(exc, port)})") from None
     print("livevln serve: stopped", file=sys.stderr)
     return 0
+
+
+def check_listen(host: str, port: int) -> None:
+    """Bind ``host:port`` once and let go, as the server will (every address the host has), so
+    that an unknown host, an address of another machine or a busy port is one line before
+    anything starts."""
+    try:
+        addresses = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
+                                       flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise ConfigError(f"--host {host!r}: unknown host ({exc.strerror})") from None
+    for family, kind, proto, _, address in addresses:
+        with socket.socket(family, kind, proto) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio does
+            try:
+                sock.bind(address)
+            except OSError as exc:
+                raise ConfigError(f"--host {host} --port {port}: cannot listen there "
+                                  f"({_bind_error(exc, port)})") from None
+
+
+def _bind_error(exc: OSError, port: int) -> str:
+    if exc.errno == errno.EADDRINUSE:
+        return f"port {port} is in use, by another server?"
+    if exc.errno == errno.EADDRNOTAVAIL:
+        return "not an address of this machine"
+    if exc.errno == errno.EACCES:
+        return "permission denied: ports below 1024 need privileges"
+    return exc.strerror or str(exc)
 
 
 def _free_port() -> int:
@@ -114,10 +149,11 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     from livevln.experiments.motion import parse_mode
     from livevln.experiments.report import write_tables
     from livevln.experiments.tables import render_tables, tables_for
-    from livevln.world.episodes import load_episodes
+    from livevln.world.episodes import check_episodes, load_episodes
 
     profile = load_profile(profile_name)
     chosen = tuple(load_episodes(split)[:episodes])
+    check_episodes(chosen)  # before anything connects
     console = make_console(stderr=fmt != "table")
     with live_status(quiet) as live:
         config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
@@ -180,10 +216,12 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
     for e in bad:
         reason = e["reason"] or ""
         why = "; ".join([reason, *(f for f in e.get("robot_faults", []) if f not in reason)])
-        print(f"livevln run: episode {e['episode']} ({e['instruction'][:40]!r}) ended in "
-              f"error: {why}", file=sys.stderr)
+        print(f"livevln run: episode {e['episode'] + 1} ({e['instruction'][:40]!r}) ended "
+              f"in error: {why}", file=sys.stderr)
+    for fault in doc.get("faults", []):
+        print(f"livevln run: {fault}", file=sys.stderr)
     console.print(f"results and JSONL event logs in {out}/")
-    return 1 if bad else 0
+    return 1 if bad or doc.get("faults") else 0
 
 
 def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from websockets.exceptions import ConnectionClosed
+
 from livevln.adapters.extras import require
 from livevln.adapters.navigators.remote import RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
@@ -18,7 +20,7 @@ from livevln.adapters.robots.trail import OdometryTrail
 from livevln.adapters.robots.velocity_units import VelocityUnitRobot
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.metrics import continuity_metrics
 from livevln.drivers.eventlog import EventLog, summary_of
 from livevln.drivers.realtime import RealtimeDriver
@@ -29,6 +31,7 @@ from livevln.experiments.client import (
     episode_label,
     episode_log,
     episode_runtime,
+    needs_images,
     open_navigator,
     prefix_mode,
     unit_rows,
@@ -143,9 +146,8 @@ def path_length(points: list[tuple[float, float]]) -> float:
 def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instruction: str,
                       navigator: ClientNavigator, robot: FieldRobot,
                       trail: HttpRobot | OdometryTrail) -> dict[str, Any]:
-    """One episode; its event log and summary are written next to the run's JSON."""
-    if isinstance(navigator, RemoteNavigator):
-        navigator.start_episode(Reset(instruction=instruction, seed=config.seed, index=index))
+    """One episode (the server already told of it); its event log and summary are written
+    next to the run's JSON."""
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
                               supports_prefix(navigator))
     episode_id = f"field-{index}"
@@ -205,41 +207,81 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
 
 def run_field(config: FieldConfig) -> dict[str, Any]:
     """Every runtime on every instruction, one after the other, on one robot; returns the
-    bench-schema document (continuity and motion metrics, no task metrics). A robot that
-    fails ends its episode (halted, outcome ``error``) and the run: the next episode would
-    start from wherever the failure left the robot."""
+    bench-schema document (continuity and motion metrics, no task metrics).
+
+    An episode that ends in error ends the run: the next would start from wherever the
+    failure left the robot. What stopped the run outside an episode (the server lost before
+    one started, the robot failing to close) is in the document's ``"faults"``; the episodes
+    that ran are kept either way."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
                                config.observer.connection if config.observer else None)
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
+    faults: list[str] = []
     try:
         robot, trail = open_robot(config)
+        if needs_images(navigator) and not has_camera(config):
+            raise ConfigError(f"the server's navigator needs camera frames and --robot "
+                              f"{config.robot} sends none (velocity-http frames carry the pose "
+                              "only; ros2 needs --ros2-image)")
         try:
-            for name in config.runtimes:
-                for index, instruction in enumerate(config.instructions):
-                    entry = run_field_episode(config, name, index, instruction, navigator,
-                                              robot, trail)
-                    entries[name].append(entry)
-                    if failed(entry):
-                        raise _Stopped
-        except _Stopped:
-            pass
+            _episodes(config, navigator, robot, trail, entries, faults)
         finally:
-            if isinstance(robot, VelocityUnitRobot):
-                robot.close()
-            if isinstance(trail, OdometryTrail):
-                trail.close()
+            faults += _closed(robot, trail)
     finally:
         if isinstance(navigator, RemoteNavigator):
             navigator.close()
-    settings = {"runtimes": list(config.runtimes), "episodes": len(config.instructions),
+    ran = {k: v for k, v in entries.items() if v}
+    settings = {"runtimes": list(ran), "episodes": max((len(v) for v in ran.values()),
+                                                        default=0),
                 "seed": config.seed, "scenario": "field", "robot": config.robot,
                 "motion": config.motion.value, "time_scale": config.time_scale,
                 "server": config.server,
                 "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
-    doc = summarize(config.profile, settings, {k: v for k, v in entries.items() if v})
+    doc = summarize(config.profile, settings, ran)
+    doc["faults"] = faults
     config.out.mkdir(parents=True, exist_ok=True)
     (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))
     return doc
+
+
+def has_camera(config: FieldConfig) -> bool:
+    if config.robot == "velocity-http":
+        return False
+    return config.robot != "ros2" or bool(config.ros2.get("image_topic", "x"))
+
+
+def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot,
+              trail: HttpRobot | OdometryTrail, entries: dict[str, list[dict[str, Any]]],
+              faults: list[str]) -> None:
+    for name in config.runtimes:
+        for index, instruction in enumerate(config.instructions):
+            try:
+                if isinstance(navigator, RemoteNavigator):
+                    navigator.start_episode(Reset(instruction=instruction, seed=config.seed,
+                                                  index=index))
+            except (LiveVLNError, OSError, ConnectionClosed) as exc:  # the server is gone
+                faults.append(f"{name} episode {index + 1} did not start: the server: "
+                              f"{type(exc).__name__}: {exc}")
+                return
+            entry = run_field_episode(config, name, index, instruction, navigator, robot,
+                                      trail)
+            entries[name].append(entry)
+            if failed(entry):
+                return
+
+
+def _closed(robot: FieldRobot, trail: HttpRobot | OdometryTrail) -> list[str]:
+    """Close the robot's control thread and its base; what failed on the way."""
+    faults = []
+    for what, close in (("robot", getattr(robot, "close", None)),
+                        ("base", getattr(trail, "close", None))):
+        if not callable(close):
+            continue
+        try:
+            close()
+        except Exception as exc:  # the base may still be moving: the operator must know
+            faults.append(f"closing the {what} failed: {type(exc).__name__}: {exc}")
+    return faults
 
 
 def failed(entry: dict[str, Any]) -> bool:
@@ -247,5 +289,3 @@ def failed(entry: dict[str, Any]) -> bool:
     return entry["outcome"] == "error" or bool(entry.get("robot_faults"))
 
 
-class _Stopped(Exception):
-    """A robot failure ended the run."""
