@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import re
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -39,29 +41,24 @@ sys.exit(code)
 """
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _started(cmd: list[str], pattern: str, env: dict[str, str] | None = None
-             ) -> tuple[subprocess.Popen[str], re.Match[str]]:
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)
+def _motion_api(python: Path) -> tuple[subprocess.Popen[str], str]:
+    """examples/motion_api_server.py from ``python``, once it says where it listens (a
+    deadline on the wait: a child that never prints must not hang ``make test``)."""
+    proc = subprocess.Popen([str(python), str(ROOT / "examples" / "motion_api_server.py"),
+                             "--port", "0", "--time-scale", str(SCALE)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    lines: queue.Queue[str] = queue.Queue()
     assert proc.stdout is not None
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        match = re.search(pattern, line)
-        if match:
-            return proc, match
-    proc.kill()
-    raise SystemExit(f"{cmd[:3]} did not start: {proc.stderr.read() if proc.stderr else ''}")
+    stdout = proc.stdout
+    threading.Thread(target=lambda: lines.put(stdout.readline()), daemon=True).start()
+    try:
+        found = re.search(r"listening on (http://\S+)", lines.get(timeout=60))
+    except queue.Empty:
+        found = None
+    if not found:
+        proc.kill()
+        raise SystemExit("the motion API server did not start")
+    return proc, found.group(1)
 
 
 def _client(venv: Path, argv: list[str], out: Path, env: dict[str, str] | None = None
@@ -91,39 +88,32 @@ def main() -> int:
     venv = Path(sys.argv[1]).resolve()
     size = subprocess.run(["du", "-sm", str(venv)], capture_output=True, text=True).stdout
     print(f"robot venv {venv.name}: {size.split()[0]} MB (pip install -e '.[robot]')")
-    port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "livevln.cli.main", "serve", "--navigator",
-                               "null", "--profile", "navida-g1", "--time-scale", str(SCALE),
-                               "--port", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+    from livevln.cli.deploy import start_server_process
+
+    server, port = start_server_process("navida-g1", SCALE, navigator="null")
     procs: list[subprocess.Popen[str]] = []
     try:
-        from livevln.cli.deploy import wait_healthy
-
-        wait_healthy(port)
         common = ["run", "--server", f"ws://127.0.0.1:{port}", "--instruction",
                   "go down the corridor and stop", "--step-limit", "8", "--time-scale",
                   str(SCALE)]
-        api, found = _started([str(venv / "bin" / "python"),
-                               str(ROOT / "examples" / "motion_api_server.py"), "--port", "0",
-                               "--time-scale", str(SCALE)], r"listening on (http://\S+)")
+        api, url = _motion_api(venv / "bin" / "python")
         procs.append(api)
         with tempfile.TemporaryDirectory() as tmp:
-            http = _client(venv, [*common, "--robot", "http", "--robot-url", found.group(1)],
+            http = _client(venv, [*common, "--robot", "http", "--robot-url", url],
                            Path(tmp) / "http")
         print(f"HTTP motion API: {json.dumps(http)}")
         if os.environ.get("LIVEVLN_SKIP_DDS") != "1" and _has_dds_node():
             from livevln.adapters.robots.ros2 import loopback_dds_config
+            from livevln.adapters.robots.ros2_node import NodeProcess
 
             domain = 100 + os.getpid() % 100
-            env = {**os.environ, "CYCLONEDDS_URI": loopback_dds_config()}
-            node, _ = _started([sys.executable, "-m", "livevln.adapters.robots.ros2_node",
-                                "--time-scale", str(SCALE), "--domain-id", str(domain),
-                                "--images"], r"^ready", env=env)
-            procs.append(node)
-            with tempfile.TemporaryDirectory() as tmp:
+            uri = loopback_dds_config()
+            with NodeProcess(["--time-scale", str(SCALE), "--domain-id", str(domain),
+                              "--images"], env={"CYCLONEDDS_URI": uri}), \
+                    tempfile.TemporaryDirectory() as tmp:
                 dds = _client(venv, [*common, "--robot", "ros2", "--ros2-domain", str(domain),
-                                     "--motion", "continuous"], Path(tmp) / "dds", env=env)
+                                     "--motion", "continuous"], Path(tmp) / "dds",
+                              env={**os.environ, "CYCLONEDDS_URI": uri})
             print(f"ROS 2 over DDS: {json.dumps(dds)}")
     finally:
         for proc in procs:
