@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +25,7 @@ from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import Profile, parse_profile
 from livevln.core import Runtime, make_config
 from livevln.core.config import PrefixMode
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, RobotError
 from livevln.core.events import Outcome
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
@@ -35,6 +37,7 @@ from livevln.motion.chain import ChainMotion, MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import Navigator, NavReply, NavRequest
 from livevln.ports.robot import CommitAware
+from livevln.ports.velocity import Odometry
 from livevln.world.sim import Pose, World
 
 SCALE = 0.2  # robot seconds run 5x faster than wall seconds
@@ -202,6 +205,91 @@ def test_a_miss_never_moves_the_robot_past_the_guard(world: World) -> None:
     last_motion = max(t for t, v, w in real.base.speeds if v != 0.0 or w != 0.0)
     assert last_motion < real.t_end - 1.0
     assert real.base.speeds[-1][1:] == (0.0, 0.0)
+
+
+# ---- a base whose odometry clock stops -----------------------------------------------------------
+
+
+class FrozenClock:
+    """The VelocityRobot port over a simulated base whose odometry clock stops at ``freeze_t``
+    (an unstamped bridge, a paused /clock, a clock jump): the base still moves as commanded, but
+    on the clock units end by, no time passes."""
+
+    def __init__(self, base: SimVelocityRobot) -> None:
+        self.base = base
+        self.freeze_t = math.inf
+        self.stops = 0
+
+    @property
+    def cmd_timeout_s(self) -> float:
+        return self.base.cmd_timeout_s
+
+    def reset(self) -> None:
+        self.base.reset()
+
+    def command(self, v: float, omega: float) -> None:
+        self.base.command(v, omega)
+
+    def stop(self) -> None:
+        self.stops += 1
+        self.base.stop()
+
+    def odometry(self) -> Odometry:
+        odo = self.base.odometry()
+        return dataclasses.replace(odo, t=min(odo.t, self.freeze_t))
+
+    def sense(self) -> Any:
+        return self.base.sense()
+
+
+def test_execute_gives_up_on_a_frozen_odometry_clock_and_stops_the_base(world: World) -> None:
+    model = _profile().require_motion()
+    sim = SimVelocityRobot(world, _start(world, (F,) * 4), velocity_limits(model),
+                           cmd_timeout_s=0.5)
+    base = FrozenClock(sim)
+    robot = VelocityUnitRobot(base, model, MotionMode.DISCRETE, time_scale=SCALE)
+    # 4 x (rest to rest + braking from full speed) + 2.5 s of robot time, on the wall clock.
+    predicted = model.discrete_s(F) + model.braking_s
+    limit = (4 * predicted + 2.5) * SCALE
+    outcome: list[BaseException | None] = []
+
+    def execute() -> None:
+        try:
+            robot.execute(F)
+            outcome.append(None)
+        except BaseException as exc:
+            outcome.append(exc)
+
+    sim.start_realtime(SCALE)
+    try:
+        robot.reset()
+        base.freeze_t = sim.odometry().t + 0.3  # the clock stops as the base accelerates
+        issued = time.monotonic()
+        thread = threading.Thread(target=execute, daemon=True)
+        thread.start()
+        thread.join(limit + 2.0)
+        elapsed = time.monotonic() - issued
+        if thread.is_alive():  # the bug: it waits for an end that never comes
+            robot.halt()
+            thread.join(5)
+            pytest.fail(f"execute() still waiting {elapsed:.2f} s after the unit was issued "
+                        f"(limit {limit:.2f} s)")
+        assert robot.time_limit_s(F) == pytest.approx(limit)
+        error = outcome[0]
+        assert isinstance(error, RobotError), error
+        assert re.fullmatch(
+            rf"velocity units: forward 25 cm did not end within {limit:.3g} s of the wall clock "
+            rf"\(4 x its predicted {predicted:.3g} s \+ 2\.5 s of robot time, at time_scale "
+            rf"0\.2\); the base was told to stop\. Does the base's odometry clock advance "
+            rf"\(odometry\(\)\.t\), and can the base reach the model's speeds\?",
+            str(error)), str(error)
+        assert limit - 0.01 <= elapsed <= limit + 0.5, (elapsed, limit)
+        assert base.stops == 1
+        time.sleep(0.05)  # the control thread streams zero from now on
+        assert sim.commanded == (0.0, 0.0)
+    finally:
+        robot.close()
+        sim.close()
 
 
 # ---- wiring ------------------------------------------------------------------------------------

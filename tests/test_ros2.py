@@ -21,7 +21,6 @@ from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
 
 import pytest
 
-from livevln.adapters.robots.http import RobotError
 from livevln.adapters.robots.ros2 import (
     ROBOT_EXTRA_HINT,
     Ros2Config,
@@ -29,7 +28,7 @@ from livevln.adapters.robots.ros2 import (
     domain_id_from_env,
     loopback_dds_config,
 )
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, RobotError
 from livevln.ports.velocity import VelocityLimits, VelocityRobot
 
 T = TypeVar("T")
@@ -229,6 +228,8 @@ class FakeBase:
                               qos=qos("reliable", 10)) if cmd_vel else None
         self._streaming = threading.Event()
         self._thread: threading.Thread | None = None
+        self._stamp_lock = threading.Lock()
+        self._stamp = (2.5, 0.01)  # the streamed odometry's next stamp and its step
 
     def config(self, prefix: str, **fields: Any) -> Ros2Config:
         topics = {"cmd_vel_topic": f"{prefix}/cmd_vel", "odom_topic": f"{prefix}/odom",
@@ -246,20 +247,34 @@ class FakeBase:
     def send_image(self, data: bytes) -> None:
         self.image.write(self.m.CompressedImage_(format="jpeg", data=data))
 
-    def stream_odom(self) -> None:
-        """Good odometry at 100 Hz until ``close``."""
+    def stream_odom(self, t: float = 2.5, step: float = 0.01) -> None:
+        """Odometry at 100 Hz until ``close``, stamped from ``t`` on, ``step`` later each time
+        (0: a constant stamp)."""
+        self.restamp(t, step)
+
         def loop() -> None:
             while not self._streaming.wait(0.01):
-                self.send_odom()
+                with self._stamp_lock:
+                    t, step = self._stamp
+                    self._stamp = (t + step, step)
+                self.send_odom(t=t)
 
         self._thread = threading.Thread(target=loop, daemon=True)
         self._thread.start()
+
+    def restamp(self, t: float, step: float = 0.01) -> None:
+        """The streamed odometry's next stamp is ``t``, then ``step`` later each time."""
+        with self._stamp_lock:
+            self._stamp = (t, step)
 
     def twists(self) -> list[tuple[float, float]]:
         assert self.cmd is not None
         return [(s.linear.x, s.angular.z) for s in self.cmd.take(100) if s.sample_info.valid_data]
 
     def close(self) -> None:
+        """Stop streaming and leave the domain; idempotent."""
+        if self._streaming.is_set():
+            return
         self._streaming.set()
         if self._thread is not None:
             self._thread.join()
@@ -288,7 +303,7 @@ def test_the_adapter_reads_odometry_and_images_and_clips_commands_on_the_wire() 
         base.send_image(_jpeg())
         robot.reset()  # odometry, an image and a subscriber: then zero velocity
         odo = robot.odometry()
-        assert (odo.t, odo.x, odo.y, odo.v, odo.omega) == (2.5, 1.0, 2.0, 0.0, 0.1)
+        assert odo.t >= 2.5 and (odo.x, odo.y, odo.v, odo.omega) == (1.0, 2.0, 0.0, 0.1)
         assert odo.yaw == pytest.approx(0.5)
         frame = robot.sense()
         assert frame["rgb"].shape == (24, 32, 3) and frame["rgb"].dtype.name == "uint8"
@@ -347,11 +362,11 @@ def test_bad_samples_raise_robot_error_naming_the_topic() -> None:
                                           connect_timeout_s=1.0))
     try:
         _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "discovery")
-        base.send_odom(x=float("nan"))
+        base.send_odom(x=float("nan"), t=2.5)
         _poll(lambda: robot._odom.count, lambda n: n >= 1, 5, "the NaN odometry")
         with pytest.raises(RobotError, match=r"non-finite odometry on rt/f/odom"):
             robot.odometry()
-        base.send_odom(x=3.0)
+        base.send_odom(x=3.0, t=2.6)
         odo = _poll(_try(robot.odometry), lambda o: o is not None, 5, "good odometry again")
         assert odo is not None and odo.x == 3.0
         # The latest image decides: corrupt, then good, then stale.
@@ -362,7 +377,7 @@ def test_bad_samples_raise_robot_error_naming_the_topic() -> None:
             robot.sense()
         base.send_image(_jpeg())
         _poll(lambda: robot._frame.count, lambda n: n >= 2, 5, "the good image")
-        base.send_odom()
+        base.send_odom(t=2.7)
         assert robot.sense()["rgb"].shape == (24, 32, 3)
         time.sleep(0.35)
         started = time.monotonic()
@@ -385,6 +400,103 @@ def _try(read: Callable[[], T]) -> Callable[[], T | None]:
             return None
 
     return attempt
+
+
+def _error(read: Callable[[], object]) -> Callable[[], str | None]:
+    """``read``'s RobotError as text, or None when it returns."""
+    def attempt() -> str | None:
+        try:
+            read()
+        except RobotError as exc:
+            return str(exc)
+        return None
+
+    return attempt
+
+
+def test_odometry_whose_stamps_stop_or_go_back_raises_robot_error() -> None:
+    """VelocityUnitRobot ends units on the stamps' clock: stamps that never advance (an
+    unstamped bridge, a paused /clock) or jump back must not pass as odometry."""
+    pytest.importorskip("cyclonedds")
+    base = FakeBase(_domain(), "c")
+    base.stream_odom(t=0.0, step=0.0)  # a bridge that leaves header.stamp at 0
+    robot = Ros2VelocityRobot(base.config("c", image_topic="", odom_timeout_s=0.3))
+    try:
+        first = _poll(_try(robot.odometry), lambda o: o is not None, 5, "the first odometry")
+        assert first is not None and first.t == 0.0
+        began = time.monotonic()
+        error = _poll(_error(robot.odometry), lambda e: e is not None, 2.0,
+                      "constant stamps to raise")
+        elapsed = time.monotonic() - began
+        assert error is not None and re.fullmatch(
+            r"ros2: the odometry stamps on rt/c/odom do not advance: samples keep arriving, but "
+            r"header\.stamp has stayed at 0\.000 s for 0\.3\d s \(odom_timeout_s 0\.3\); does "
+            r"the base stamp its odometry \(a bridge that leaves the stamp 0, a paused /clock\)\?",
+            error), error
+        assert 0.2 <= elapsed <= 0.3 + 0.15, elapsed
+        assert robot._odom.count > 20  # samples kept coming: not the stale-odometry fault
+
+        base.restamp(10.0)  # the stamps advance again: good odometry
+        odo = _poll(_try(robot.odometry), lambda o: o is not None, 5, "advancing stamps")
+        assert odo is not None and odo.t >= 10.0
+
+        base.restamp(1.0)  # the clock jumps back, then advances from there
+        error = _poll(_error(robot.odometry), lambda e: e is not None, 5, "the jump back")
+        assert error is not None and re.fullmatch(
+            r"ros2: the odometry stamps on rt/c/odom went backwards, from 10\.\d{3} s to "
+            r"1\.000 s of the base's clock \(it jumped back: a restarted simulator or "
+            r"/clock\?\); reset\(\) accepts the new clock", error), error
+        time.sleep(0.05)
+        assert _error(robot.odometry)() == error  # kept: this episode's clock is broken
+        robot.reset()  # a new episode on the new clock
+        odo = robot.odometry()
+        assert 1.0 < odo.t < 10.0
+    finally:
+        robot.close()
+        base.close()
+
+
+def test_reset_waits_connect_timeout_s_again_for_a_restarted_base() -> None:
+    """connect_timeout_s counts from each reset(), not from construction: a base restarted
+    between episodes gets the same time to come back as at the start."""
+    pytest.importorskip("cyclonedds")
+    domain = _domain()
+    base = FakeBase(domain, "r")
+    base.stream_odom()
+    robot = Ros2VelocityRobot(base.config("r", image_topic="", odom_timeout_s=0.3,
+                                          connect_timeout_s=1.0))
+    restarted: list[FakeBase] = []
+    try:
+        robot.reset()
+        base.close()  # the base goes down between episodes ...
+        time.sleep(1.1)  # ... past connect_timeout_s from construction
+
+        def restart() -> None:
+            time.sleep(0.3)
+            again = FakeBase(domain, "r")
+            restarted.append(again)
+            again.stream_odom(t=0.0)  # its clock starts over
+
+        thread = threading.Thread(target=restart)
+        thread.start()
+        began = time.monotonic()
+        robot.reset()  # waits for the base to come back
+        waited = time.monotonic() - began
+        thread.join()
+        assert 0.25 <= waited < 1.0, waited
+        assert 0.0 <= robot.odometry().t < 1.0  # the new clock, accepted by reset()
+        assert robot.cmd_vel_subscribers() == 1
+
+        restarted[0].close()  # gone for good: reset() gives up connect_timeout_s later
+        time.sleep(0.35)  # its last odometry is stale by now
+        began = time.monotonic()
+        with pytest.raises(RobotError, match=r"odometry on rt/r/odom is stale"):
+            robot.reset()
+        assert 0.95 <= time.monotonic() - began < 1.5
+    finally:
+        robot.close()
+        for peer in (base, *restarted):
+            peer.close()
 
 
 def test_nothing_on_the_topics_raises_once_the_connect_timeout_passed() -> None:

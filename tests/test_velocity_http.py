@@ -22,6 +22,7 @@ from typing import IO, Any, TypeVar
 
 import pytest
 
+from livevln.adapters.robots.trail import OdometryTrail
 from livevln.adapters.robots.velocity_http import (
     MAX_BODY_BYTES,
     HttpVelocityRobot,
@@ -29,7 +30,7 @@ from livevln.adapters.robots.velocity_http import (
     serve_main,
 )
 from livevln.adapters.robots.velocity_sim import SimVelocityRobot
-from livevln.core.errors import ConfigError, RemoteProtocolError
+from livevln.core.errors import ConfigError, LiveVLNError, RemoteProtocolError, RobotError
 from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
 from livevln.world.episodes import load_episodes
 from livevln.world.sim import World
@@ -91,7 +92,7 @@ def test_client_implements_the_port_and_checks_health(api: VelocityApiServer) ->
     status, text = _raw(api.port, "GET", "/healthz")
     assert status == 200
     assert json.loads(text) == {"who": "test", "ok": True, "cmd_timeout_s": 0.5}
-    with pytest.raises(RemoteProtocolError, match=r"GET /healthz: .*cmd_timeout_s is 0\.5"):
+    with pytest.raises(RobotError, match=r"GET /healthz: .*cmd_timeout_s is 0\.5"):
         HttpVelocityRobot(api.url, cmd_timeout_s=0.3).reset()
 
 
@@ -242,7 +243,7 @@ def test_a_failing_robot_gets_json_errors_and_no_traceback() -> None:
         assert _assert_one_line_error(text) == "internal error (RuntimeError)"
         status, text = _raw(server.port, "POST", "/cmd_vel", b'{"v": 0.1, "omega": 0}')
         assert status == 400 and "refuses" in _assert_one_line_error(text)
-        with pytest.raises(RemoteProtocolError, match=r"GET /odom: HTTP 500: internal error"):
+        with pytest.raises(RobotError, match=r"GET /odom: HTTP 500: internal error"):
             HttpVelocityRobot(server.url).odometry()
 
 
@@ -260,7 +261,7 @@ def test_unknown_paths_404_and_wrong_methods_405(api: VelocityApiServer) -> None
 
 def test_the_client_reports_http_errors_with_the_endpoint(api: VelocityApiServer) -> None:
     robot = HttpVelocityRobot(api.url + "/nowhere")
-    with pytest.raises(RemoteProtocolError, match=r"GET /odom: HTTP 404: no such endpoint"):
+    with pytest.raises(RobotError, match=r"GET /odom: HTTP 404: no such endpoint"):
         robot.odometry()
 
 
@@ -332,7 +333,7 @@ def test_the_deadline_bounds_the_whole_call(answer: Callable[[socket.socket], No
     try:
         robot = HttpVelocityRobot(f"http://127.0.0.1:{peer.port}", timeout_s=0.3)
         began = time.monotonic()
-        with pytest.raises(RemoteProtocolError, match=r"GET /odom: no answer within 0\.3 s"):
+        with pytest.raises(RobotError, match=r"GET /odom: no answer within 0\.3 s"):
             robot.odometry()
         elapsed = time.monotonic() - began
         assert 0.29 <= elapsed < 0.3 + 0.2, elapsed
@@ -348,7 +349,7 @@ def test_the_deadline_bounds_the_whole_call(answer: Callable[[socket.socket], No
 def test_bad_answers_raise_with_the_endpoint(body: bytes, endpoint: str) -> None:
     peer = _Peer(_reply(body))
     try:
-        with pytest.raises(RemoteProtocolError, match=endpoint):
+        with pytest.raises(RobotError, match=endpoint):
             HttpVelocityRobot(f"http://127.0.0.1:{peer.port}").odometry()
     finally:
         peer.close()
@@ -358,10 +359,44 @@ def test_a_base_that_is_gone_raises_with_the_endpoint() -> None:
     with socket.create_server(("127.0.0.1", 0)) as sock:
         port = sock.getsockname()[1]
     robot = HttpVelocityRobot(f"http://127.0.0.1:{port}")
-    with pytest.raises(RemoteProtocolError, match=r"POST /cmd_vel: ConnectionRefusedError"):
+    with pytest.raises(RobotError, match=r"POST /cmd_vel: ConnectionRefusedError"):
         robot.command(0.1, 0.0)
-    with pytest.raises(RemoteProtocolError, match=r"POST /stop"):
+    with pytest.raises(RobotError, match=r"POST /stop"):
         robot.stop()
+
+
+def test_robot_failures_are_core_robot_errors() -> None:
+    """One RobotError for every robot adapter, in core/errors.py; the HTTP adapter's name for it
+    still works."""
+    from livevln.adapters.robots import http
+
+    assert http.RobotError is RobotError and issubclass(RobotError, LiveVLNError)
+    assert not issubclass(RobotError, RemoteProtocolError)
+    with socket.create_server(("127.0.0.1", 0)) as sock:
+        port = sock.getsockname()[1]
+    with pytest.raises(RobotError) as exc_info:
+        HttpVelocityRobot(f"http://127.0.0.1:{port}").odometry()
+    assert type(exc_info.value) is RobotError
+    assert str(exc_info.value).startswith("GET /odom: ConnectionRefusedError")
+
+
+def test_a_trail_whose_base_is_gone_keeps_no_path_of_the_previous_episode(
+        sim: SimVelocityRobot) -> None:
+    server = VelocityApiServer(sim)
+    server.serve_in_thread()
+    trail = OdometryTrail(HttpVelocityRobot(server.url))
+    try:
+        trail.reset()  # the first episode: the base answers and moves
+        for _ in range(5):
+            trail.command(0.4, 0.0)
+            sim.advance(0.2)
+            trail.odometry()
+        assert len(trail.trajectory) > 3 and len(trail.speeds) > 3
+    finally:
+        server.close()  # the robot computer is gone before the next episode
+    with pytest.raises(RobotError, match=r"GET /healthz: ConnectionRefusedError"):
+        trail.reset()
+    assert trail.trajectory == [] and trail.speeds == []  # not the first episode's path
 
 
 def test_the_client_imports_without_heavy_packages() -> None:
@@ -440,7 +475,7 @@ CONTROL_PERIOD = 0.1  # the client streams at 10 Hz of robot time; the trace sam
 CLIENT = textwrap.dedent("""
     import sys, time
     from livevln.adapters.robots.velocity_http import HttpVelocityRobot
-    from livevln.core.errors import RemoteProtocolError
+    from livevln.core.errors import RobotError
 
     url, scale, speed = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
     robot = HttpVelocityRobot(url)
@@ -451,7 +486,7 @@ CLIENT = textwrap.dedent("""
     while True:
         try:
             robot.command(speed, 0.0)
-        except RemoteProtocolError as exc:
+        except RobotError as exc:
             print(exc, file=sys.stderr, flush=True)
         tick = max(tick + period, time.monotonic())
         time.sleep(max(0.0, tick - time.monotonic()))

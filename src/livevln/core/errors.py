@@ -13,6 +13,10 @@ class RemoteProtocolError(LiveVLNError):
     """A peer (navigator, server, robot) sent something that breaks its contract."""
 
 
+class RobotError(LiveVLNError):
+    """A robot's call failed or did not answer in time; the episode ends with the robot halted."""
+
+
 class ConfigError(LiveVLNError):
     """A configuration or profile is invalid; the message names the offending field."""
 

@@ -13,7 +13,8 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from livevln.adapters.robots.deadline_http import deadline_request
-from livevln.core.errors import ConfigError, LiveVLNError, RemoteProtocolError
+from livevln.core.errors import ConfigError, RemoteProtocolError
+from livevln.core.errors import RobotError as RobotError  # re-exported: it used to live here
 from livevln.core.units import ActionUnit, Kind, StepSizes
 from livevln.core.validation import require_finite
 from livevln.ports.robot import InProgress
@@ -22,10 +23,6 @@ log = logging.getLogger("livevln.robot")
 
 MAX_BODY_BYTES = 16 * 1024 * 1024  # a camera frame (JPEG) or a pose, as the client reads them
 STOP_TRIES = 3
-
-
-class RobotError(LiveVLNError):
-    """The motion API failed or did not answer in time; the episode ends, the robot halted."""
 
 
 @dataclass(frozen=True, slots=True)

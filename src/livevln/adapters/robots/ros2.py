@@ -20,8 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
-from livevln.adapters.robots.http import RobotError
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, RobotError
 from livevln.core.validation import require_finite
 from livevln.ports.velocity import Odometry
 
@@ -106,14 +105,19 @@ class Ros2Config:
     to ``ROS_DOMAIN_ID`` (0 when unset); the network interface is Cyclone's configuration
     (``CYCLONEDDS_URI``, see docs/ros2.md). ``odom_qos`` and ``image_qos`` are the readers'
     reliability: ``best_effort`` matches both kinds of publisher, ``reliable`` only reliable
-    ones. ``cmd_vel_stamped`` sends ``TwistStamped`` (Jazzy's diff_drive_controller), stamped
-    with this computer's clock in ``cmd_vel_frame_id``.
+    ones. ``cmd_vel_stamped`` sends ``TwistStamped``, stamped with this computer's clock in
+    ``cmd_vel_frame_id``: what diff_drive_controller reads on ``~/cmd_vel`` (Humble and Iron by
+    default, ``use_stamped_vel: true``; Jazzy always); a plain ``Twist`` only with
+    ``use_stamped_vel: false``, on ``~/cmd_vel_unstamped``.
 
     Commands are clipped to ``max_v`` (m/s) and ``max_omega`` (rad/s). ``cmd_timeout_s`` is the
     base's own watchdog (its ``cmd_vel_timeout``), which this adapter reports but cannot set.
     Faults, in seconds of this computer's clock: the latest odometry older than
-    ``odom_timeout_s``, or the latest image older than ``frame_timeout_s``; before the first
-    sample each may take ``connect_timeout_s`` from construction (DDS discovery).
+    ``odom_timeout_s``, odometry whose header stamp stayed the same for longer than that while
+    samples kept coming (an unstamped bridge, a paused clock) or went backwards, or the latest
+    image older than ``frame_timeout_s``. The first sample may take ``connect_timeout_s`` from
+    construction (DDS discovery), and ``reset`` waits up to that long again for fresh ones (a
+    base restarted between episodes).
     """
 
     cmd_vel_topic: str = "cmd_vel"
@@ -204,15 +208,61 @@ class _Latest(Generic[T]):
             self.count += 1
             self._cond.notify_all()
 
-    def get(self, deadline: float) -> tuple[T | None, float, str | None] | None:
-        """(value, arrival, fault), or None when nothing came by ``deadline``."""
+    def get(self, deadline: float, fresh_s: float = math.inf
+            ) -> tuple[T | None, float, str | None] | None:
+        """(value, arrival, fault), waiting until ``deadline`` for one that arrived at most
+        ``fresh_s`` ago (after that, the newest, however old); None when nothing ever came."""
         with self._cond:
-            while self._arrived is None:
+            while self._arrived is None or time.monotonic() - self._arrived > fresh_s:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    return None
+                    break
                 self._cond.wait(left)
+            if self._arrived is None:
+                return None
             return self._value, self._arrived, self._fault
+
+
+class _Stamps:
+    """The odometry's header stamps as the listener thread sees them: the newest, when it was
+    first seen (``time.monotonic()``), and the first step backwards, kept until ``forgive``."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last: float | None = None
+        self._since = 0.0
+        self._backwards: tuple[float, float] | None = None  # (from, to)
+
+    def see(self, t: float) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if self._last is not None and t < self._last and self._backwards is None:
+                self._backwards = (self._last, t)
+            if t != self._last:
+                self._last, self._since = t, now
+
+    def forgive(self) -> None:
+        """Accept the clock as it is now (a base whose clock restarted between episodes)."""
+        with self._lock:
+            self._backwards = None
+
+    def fault(self, topic: str, timeout_s: float) -> str | None:
+        """What is wrong with the stamps on ``topic``, or None."""
+        with self._lock:
+            if self._backwards is not None:
+                before, after = self._backwards
+                return (f"ros2: the odometry stamps on {topic} went backwards, from "
+                        f"{before:.3f} s to {after:.3f} s of the base's clock (it jumped back: "
+                        f"a restarted simulator or /clock?); reset() accepts the new clock")
+            if self._last is None:
+                return None
+            frozen = time.monotonic() - self._since
+            if frozen <= timeout_s:
+                return None
+            return (f"ros2: the odometry stamps on {topic} do not advance: samples keep "
+                    f"arriving, but header.stamp has stayed at {self._last:.3f} s for "
+                    f"{frozen:.2f} s (odom_timeout_s {timeout_s:g}); does the base stamp its "
+                    f"odometry (a bridge that leaves the stamp 0, a paused /clock)?")
 
 
 class Ros2VelocityRobot:
@@ -221,11 +271,13 @@ class Ros2VelocityRobot:
     ``command`` and ``stop`` publish one Twist each at once (latest wins; the base's own
     ``cmd_vel_timeout`` stops it when they stop coming); ``odometry`` and ``sense`` return the
     newest sample a listener thread received, never waiting except for the first one (up to
-    ``connect_timeout_s`` from construction). ``odometry().t`` is the header stamp, on the
-    base's clock. Stale or never-received odometry or images, non-finite odometry and images
-    that do not decode raise ``RobotError`` naming the topic. ``reset`` waits for odometry, an
-    image and the base's ``cmd_vel`` subscriber, then commands zero velocity; it does not move
-    the base. Thread-safe; ``close()`` (or ``with``) leaves the DDS domain.
+    ``connect_timeout_s`` from construction or from the latest ``reset``). ``odometry().t`` is
+    the header stamp, on the base's clock. Stale or never-received odometry or images,
+    non-finite odometry, odometry stamps that stop advancing or go backwards, and images that
+    do not decode raise ``RobotError`` naming the topic. ``reset`` waits up to
+    ``connect_timeout_s`` for fresh odometry, a fresh image and the base's ``cmd_vel``
+    subscriber, then commands zero velocity; it does not move the base. Thread-safe;
+    ``close()`` (or ``with``) leaves the DDS domain.
     """
 
     def __init__(self, config: Ros2Config | None = None) -> None:
@@ -243,7 +295,8 @@ class Ros2VelocityRobot:
         self._closed = False
         self._odom: _Latest[Odometry] = _Latest()
         self._frame: _Latest[tuple[str, bytes]] = _Latest()
-        self._deadline = time.monotonic() + config.connect_timeout_s
+        self._stamps = _Stamps()
+        self._deadline = time.monotonic() + config.connect_timeout_s  # reset() restarts it
         self.commands = 0
         """Commands published so far (zero-velocity ones included)."""
         self.topics = {"cmd_vel": dds_topic(config.cmd_vel_topic),
@@ -264,7 +317,7 @@ class Ros2VelocityRobot:
                 p, cmd_topic, qos=qos("reliable", DEFAULT_DEPTH, writer=True))
             self._readers: list[DataReader[Any]] = []
             self._subscribe(Topic(p, self.topics["odom"], msgs.Odometry_), config.odom_qos,
-                            DEFAULT_DEPTH, self._odom, odometry_of)
+                            DEFAULT_DEPTH, self._odom, self._odometry_of)
             if config.image_topic:
                 self._subscribe(Topic(p, self.topics["image"], msgs.CompressedImage_),
                                 config.image_qos, SENSOR_DEPTH, self._frame,
@@ -301,10 +354,17 @@ class Ros2VelocityRobot:
         return self.config.cmd_timeout_s
 
     def reset(self) -> None:
-        """Wait for odometry, an image (with a camera) and a subscriber of ``cmd_vel`` (up to
-        ``connect_timeout_s`` from construction), then command zero velocity."""
+        """Wait for fresh odometry, a fresh image (with a camera) and a subscriber of
+        ``cmd_vel``, up to ``connect_timeout_s`` from now, then command zero velocity. A clock
+        that went backwards before is accepted as it is now."""
+        cfg = self.config
+        self._require_open()
+        self._deadline = time.monotonic() + cfg.connect_timeout_s
+        self._odom.get(self._deadline, cfg.odom_timeout_s)  # fresh odometry: checked below
+        self._stamps.forgive()  # after the wait: a restarted base's clock may have started over
         self.odometry()
-        if self.config.image_topic:
+        if cfg.image_topic:
+            self._frame.get(self._deadline, cfg.frame_timeout_s)
             self._image()
         while self.cmd_vel_subscribers() == 0:
             if time.monotonic() >= self._deadline:
@@ -340,6 +400,9 @@ class Ros2VelocityRobot:
         if not all(math.isfinite(getattr(odo, name))
                    for name in ("t", "x", "y", "yaw", "v", "omega")):
             raise RobotError(f"ros2: non-finite odometry on {topic}: {odo}")
+        stamps = self._stamps.fault(topic, self.config.odom_timeout_s)
+        if stamps is not None:
+            raise RobotError(stamps)
         return odo
 
     def sense(self) -> dict[str, Any]:
@@ -398,6 +461,12 @@ class Ros2VelocityRobot:
                 raise RobotError(f"ros2: publishing on {self.topics['cmd_vel']} failed: "
                                  f"{exc}") from None
             self.commands += 1
+
+    def _odometry_of(self, sample: Any) -> Odometry:
+        """The listener's conversion of an odometry sample, watching its stamp."""
+        odo = odometry_of(sample)
+        self._stamps.see(odo.t)
+        return odo
 
     def _require_open(self) -> None:
         if self._closed:

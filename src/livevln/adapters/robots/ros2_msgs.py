@@ -70,7 +70,9 @@ class Twist_(IdlStruct, typename="geometry_msgs::msg::dds_::Twist_"):
 @dataclass
 class TwistStamped_(IdlStruct, typename="geometry_msgs::msg::dds_::TwistStamped_"):
     """geometry_msgs/msg/TwistStamped: ``std_msgs/Header header``, ``Twist twist`` (what
-    Jazzy's diff_drive_controller reads on ``cmd_vel``)."""
+    diff_drive_controller reads on ``~/cmd_vel``: on Humble and Iron by default,
+    ``use_stamped_vel: true``, a plain Twist on ``~/cmd_vel_unstamped`` only with
+    ``use_stamped_vel: false``; on Jazzy always)."""
 
     header: Header_ = field(default_factory=Header_)
     twist: Twist_ = field(default_factory=Twist_)

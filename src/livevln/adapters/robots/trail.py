@@ -16,7 +16,8 @@ class OdometryTrail:
 
     On a real robot no world knows the path: the controller reads odometry at its control rate,
     and this keeps a point every ``STEP_M`` of travel (``trajectory``) and (t, v, omega) at most
-    every ``sample_s`` of robot time (``speeds``). ``reset`` starts both afresh. Thread-safe.
+    every ``sample_s`` of robot time (``speeds``). ``reset`` starts both afresh (before it resets
+    the base). Thread-safe.
     """
 
     def __init__(self, base: VelocityRobot, sample_s: float = 0.05) -> None:
@@ -31,10 +32,12 @@ class OdometryTrail:
         return self.base.cmd_timeout_s
 
     def reset(self) -> None:
-        self.base.reset()
+        """Start the trail afresh, then reset the base: an episode whose reset fails reports
+        no path rather than the previous episode's."""
         with self._lock:
             self.trajectory = []
             self.speeds = []
+        self.base.reset()
         self.odometry()
 
     def command(self, v: float, omega: float) -> None:

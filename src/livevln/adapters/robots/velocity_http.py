@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from urllib.parse import urlsplit
 
 from livevln.adapters.robots.deadline_http import deadline_request
-from livevln.core.errors import ConfigError, RemoteProtocolError
+from livevln.core.errors import ConfigError, RobotError
 from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
 
 if TYPE_CHECKING:
@@ -326,7 +326,7 @@ class HttpVelocityRobot:
 
     Every call is one request with a deadline on its whole duration (connect, send, answer):
     ``timeout_s`` wall seconds, so ``command``, ``stop`` and ``odometry`` return within that.
-    Failures, refusals and late answers raise ``RemoteProtocolError`` naming the endpoint.
+    Failures, refusals and late answers raise ``RobotError`` naming the endpoint.
     ``cmd_timeout_s`` is what this client states the base's watchdog to be; ``reset`` checks
     it against the base's ``/healthz``. Thread-safe: each call has its own connection.
     """
@@ -353,7 +353,7 @@ class HttpVelocityRobot:
         self._prefix = parts.path.rstrip("/")
 
     def _call(self, method: str, path: str, body: Mapping[str, Any] | None = None) -> Any:
-        """One request; the parsed JSON answer of a 200, else ``RemoteProtocolError``."""
+        """One request; the parsed JSON answer of a 200, else ``RobotError``."""
         where = f"{method} {path}"
         deadline = time.monotonic() + self.timeout_s
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
@@ -362,19 +362,19 @@ class HttpVelocityRobot:
             status, raw = deadline_request(self._host, self._port, method, self._prefix + path,
                                            data, headers, deadline, MAX_REPLY_BYTES + 1)
         except TimeoutError:
-            raise RemoteProtocolError(f"{where}: no answer within {self.timeout_s:g} s "
-                                      f"from {self.base_url}") from None
+            raise RobotError(f"{where}: no answer within {self.timeout_s:g} s "
+                             f"from {self.base_url}") from None
         except (OSError, http.client.HTTPException) as exc:
-            raise RemoteProtocolError(f"{where}: {type(exc).__name__}: {exc} "
-                                      f"({self.base_url})") from None
+            raise RobotError(f"{where}: {type(exc).__name__}: {exc} "
+                             f"({self.base_url})") from None
         if len(raw) > MAX_REPLY_BYTES:
-            raise RemoteProtocolError(f"{where}: answer over {MAX_REPLY_BYTES} bytes")
+            raise RobotError(f"{where}: answer over {MAX_REPLY_BYTES} bytes")
         if status != 200:
-            raise RemoteProtocolError(f"{where}: HTTP {status}: {_error_text(raw)}")
+            raise RobotError(f"{where}: HTTP {status}: {_error_text(raw)}")
         try:
             return json.loads(raw)
         except ValueError:
-            raise RemoteProtocolError(f"{where}: answer is not JSON: {raw[:80]!r}") from None
+            raise RobotError(f"{where}: answer is not JSON: {raw[:80]!r}") from None
 
     # ---- the VelocityRobot port --------------------------------------------------------
 
@@ -387,16 +387,16 @@ class HttpVelocityRobot:
         The base is not moved back to a start pose: the API has no reset."""
         health = self._call("GET", "/healthz")
         if not (isinstance(health, dict) and health.get("ok") is True):
-            raise RemoteProtocolError(f"GET /healthz: the base is not ok: {str(health)[:80]}")
+            raise RobotError(f"GET /healthz: the base is not ok: {str(health)[:80]}")
         theirs = health.get("cmd_timeout_s")
         if isinstance(theirs, int | float) and abs(theirs - self._cmd_timeout_s) > 1e-9:
-            raise RemoteProtocolError(f"GET /healthz: the base's cmd_timeout_s is {theirs}, "
-                                      f"this client was told {self._cmd_timeout_s}")
+            raise RobotError(f"GET /healthz: the base's cmd_timeout_s is {theirs}, "
+                             f"this client was told {self._cmd_timeout_s}")
         self.stop()
 
     def command(self, v: float, omega: float) -> None:
         if not (math.isfinite(v) and math.isfinite(omega)):
-            with contextlib.suppress(RemoteProtocolError):  # the watchdog stops it otherwise
+            with contextlib.suppress(RobotError):  # the watchdog stops it otherwise
                 self.stop()
             raise ValueError(f"velocity command must be finite, got v={v}, omega={omega}")
         self._call("POST", "/cmd_vel", {"v": float(v), "omega": float(omega)})
@@ -406,8 +406,7 @@ class HttpVelocityRobot:
         try:
             return Odometry(*(_number(body, name) for name in _ODOM_FIELDS))
         except ValueError as exc:
-            raise RemoteProtocolError(f"GET /odom: bad odometry {str(body)[:80]}: "
-                                      f"{exc}") from None
+            raise RobotError(f"GET /odom: bad odometry {str(body)[:80]}: {exc}") from None
 
     def stop(self) -> None:
         self._call("POST", "/stop", {})
@@ -419,8 +418,7 @@ class HttpVelocityRobot:
             frame: dict[str, Any] = {
                 "pose": [_number(body, name) for name in ("x", "y", "yaw")]}
         except ValueError as exc:
-            raise RemoteProtocolError(f"GET /frame: bad frame {str(body)[:80]}: "
-                                      f"{exc}") from None
+            raise RobotError(f"GET /frame: bad frame {str(body)[:80]}: {exc}") from None
         if isinstance(body.get("bumped"), bool):
             frame["bumped"] = body["bumped"]
         return frame

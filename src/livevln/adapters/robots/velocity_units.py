@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from livevln.core.errors import RobotError
 from livevln.core.units import ActionUnit, Kind
 from livevln.motion.chain import ChainMotion, MotionMode
 from livevln.motion.model import MotionModel
@@ -26,6 +27,11 @@ STALL_S = 0.5
 the base is blocked (it hit something), and it is brought to rest."""
 GAIN = 3.0
 """Proportional correction, in 1/s: commanded speed per unit of position error."""
+EXECUTE_FACTOR = 4.0
+EXECUTE_MARGIN_S = 2.0
+"""``execute`` waits at most ``EXECUTE_FACTOR`` times a unit's predicted duration plus
+``EXECUTE_MARGIN_S`` (robot seconds, on the wall clock): a unit ends by odometry on the robot's
+clock, so one whose clock stopped (unstamped odometry, a frozen /clock) would never end."""
 
 
 def velocity_limits(model: MotionModel) -> VelocityLimits:
@@ -59,8 +65,13 @@ class VelocityUnitRobot:
     command path (the run goes on into it when it was committed); after a halt a unit starts
     ``dispatch_s`` later. Between units and while halted it streams zero velocity.
 
-    ``time_scale`` is wall seconds per robot second (it only paces the thread and the capture);
-    ``capture_s`` draws the robot seconds a frame takes to capture and send.
+    ``time_scale`` is wall seconds per robot second (it paces the thread and the capture, and
+    scales ``execute``'s limit); ``capture_s`` draws the robot seconds a frame takes to capture
+    and send.
+
+    ``execute`` waits at most ``time_limit_s(unit)`` of the wall clock: past it (the base's
+    odometry clock stopped, or the base cannot follow the model at all) the base is stopped and
+    ``RobotError`` names the unit and the limit.
 
     ``stepped``: no control thread; a virtual-time driver runs the same control law itself,
     ``begin`` a unit, then ``step`` (one control step) until ``unit_done``, advancing the base
@@ -139,11 +150,46 @@ class VelocityUnitRobot:
             raise RuntimeError("execute() on a stepped VelocityUnitRobot: it has no control "
                                "thread; drive it with begin(), step() and unit_done()")
         self._ensure_running()
+        limit = self.time_limit_s(unit)
         finished = self._issue(unit)
         self._wake.set()
-        finished.wait()
+        if not finished.wait(limit):
+            self._time_out(unit, finished, limit)
         with self._lock:
             self._check_failed()
+
+    def time_limit_s(self, unit: ActionUnit) -> float:
+        """The wall seconds ``execute`` waits for ``unit``: ``EXECUTE_FACTOR`` times its
+        predicted duration (from rest to rest, ``model.discrete_s``, plus braking from full
+        speed, for a unit issued while the base still brakes) plus ``EXECUTE_MARGIN_S`` and the
+        stall check's ``STALL_S``, robot seconds times ``time_scale``."""
+        margin = EXECUTE_MARGIN_S + STALL_S
+        return (EXECUTE_FACTOR * self._predicted_s(unit) + margin) * self.time_scale
+
+    def _predicted_s(self, unit: ActionUnit) -> float:
+        """Robot seconds ``unit`` takes at most as planned: from rest to rest, after braking."""
+        return self.model.discrete_s(unit) + self.model.braking_s
+
+    def _time_out(self, unit: ActionUnit, finished: threading.Event, limit: float) -> None:
+        """``unit`` ran past its limit: stop the base, end the unit, raise."""
+        with self._lock:
+            if finished.is_set():  # it ended as the wait gave up
+                return
+            try:
+                self.base.stop()  # first: nothing below may keep the base moving
+                stopped = "the base was told to stop"
+            except Exception as exc:
+                stopped = f"stopping the base failed too ({type(exc).__name__}: {exc})"
+            finally:  # the control thread streams zero from now on
+                self._phase, self._unit, self._next, self._streaming = (_Phase.IDLE, None, None,
+                                                                        False)
+                self._release()
+        raise RobotError(
+            f"velocity units: {unit} did not end within {limit:.3g} s of the wall clock "
+            f"({EXECUTE_FACTOR:g} x its predicted {self._predicted_s(unit):.3g} s + "
+            f"{EXECUTE_MARGIN_S + STALL_S:g} s of robot time, at time_scale "
+            f"{self.time_scale:g}); {stopped}. Does the base's odometry clock advance "
+            f"(odometry().t), and can the base reach the model's speeds?")
 
     def halt(self) -> None:
         """Command zero velocity now; a unit that runs is cut short."""
