@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import math
+import re
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+import urllib.parse
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,36 +39,164 @@ example (two machines):
 """
 
 
+# ---- option types: argparse refuses a bad value in one line that names the option ----
+
+
 def _runtime_list(text: str) -> tuple[str, ...]:
-    names = tuple(VARIANTS) if text == "all" else tuple(n.strip() for n in text.split(",") if n)
+    names = tuple(VARIANTS) if text.strip() == "all" else _names("runtime")(text)
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise argparse.ArgumentTypeError(
             f"unknown runtime(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}"
         )
-    if not names:
-        raise argparse.ArgumentTypeError("no runtime given")
     return names
 
 
-def _positive(text: str) -> int:
+def _names(what: str) -> Callable[[str], tuple[str, ...]]:
+    """A comma-separated list of names (blank items skipped) that is not empty."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        names = tuple(n.strip() for n in text.split(",") if n.strip())
+        if not names:
+            raise argparse.ArgumentTypeError(f"no {what} given in {text!r}")
+        return names
+
+    parse.__name__ = f"{what} list"
+    return parse
+
+
+def _whole(text: str, least: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"expected a number >= {least}, got {value}")
     return value
 
 
-def _port(text: str) -> int:
+def _positive(text: str) -> int:
+    return _whole(text, 1)
+
+
+def _index(text: str) -> int:
+    """An episode index or a count that may be 0; its upper bound is checked with the data."""
+    return _whole(text, 0)
+
+
+def _bounded(least: int, most: int, what: str) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not least <= value <= most:
+            raise argparse.ArgumentTypeError(f"{what} is in {least}..{most}, got {value}")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
+_port = _bounded(0, 65535, "a port")
+MAX_PIXELS = 8192  # the largest offscreen framebuffer side MuJoCo's GL back ends all allow
+_pixels = _bounded(1, MAX_PIXELS, "an image side in pixels")
+_domain_id = _bounded(0, 232, "a DDS domain id")  # ros2.domain_id's range
+
+
+def _finite(text: str) -> float:
     try:
-        value = int(text)
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is in 0..65535, got {value}")
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
+
+
+def _scale(text: str) -> float:
+    """``--noise-scale``: a finite factor >= 0."""
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+MAX_TIME_SCALE = 100.0  # beyond, an episode of a minute takes hours: a typo, not a wish
+
+
+def _time_scale(text: str) -> float:
+    """``--time-scale``: wall seconds per profile second, in (0, MAX_TIME_SCALE]."""
+    value = _finite(text)
+    if not 0 < value <= MAX_TIME_SCALE:
+        raise argparse.ArgumentTypeError(
+            f"expected a number > 0 and <= {MAX_TIME_SCALE:g}, got {text!r}")
+    return value
+
+
+_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+
+
+def _host(text: str) -> str:
+    """An IP address or a host name (RFC 1123), checked without a name lookup."""
+    try:
+        ipaddress.ip_address(text)
+        return text
+    except ValueError:
+        pass
+    labels = text.rstrip(".").split(".")
+    if all(label.isdigit() for label in labels):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an IPv4 address")
+    if not text or len(text) > 253 or not all(_HOST_LABEL.fullmatch(x) for x in labels):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an IP address or a host name (letters, digits, '-' and '.'; "
+            "0.0.0.0 listens on every interface)")
+    return text
+
+
+SERVER_SCHEMES = ("ws", "wss", "streamvln+http", "streamvln+https", "livevln-demo+http",
+                  "livevln-demo+https")
+
+
+def _server_url(text: str) -> str:
+    """``--server``: a URL of a known scheme with a host and, if given, a valid port."""
+    parts = urllib.parse.urlsplit(text)
+    if parts.scheme not in SERVER_SCHEMES or not parts.netloc:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected ws://host:port, wss://host:port, streamvln+http://host:port "
+            "or livevln-demo+http://host:port")
+    try:
+        parts.port  # noqa: B018  (parsing it is the check)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the port must be a number in "
+                                         "0..65535") from None
+    if not parts.hostname:
+        raise argparse.ArgumentTypeError(f"{text!r}: no host")
+    return text
+
+
+MAX_SCENE = 99_999  # scene ids are apt-NNNNN
+
+
+def _scene_seeds(text: str) -> list[int]:
+    """``--scenes``: seeds and inclusive ranges, e.g. ``0-19`` or ``3,5,8-10``."""
+    seeds: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        lo, dash, hi = part.partition("-")
+        if not lo.isdigit() or (dash and not hi.isdigit()):
+            raise argparse.ArgumentTypeError(
+                f"{part!r} is not a seed or a range LO-HI of seeds >= 0")
+        first, last = int(lo), int(hi) if dash else int(lo)
+        if first > last:
+            raise argparse.ArgumentTypeError(f"range {part!r} is empty (LO > HI)")
+        if last > MAX_SCENE:
+            raise argparse.ArgumentTypeError(f"scene seeds are in 0..{MAX_SCENE}, got {last}")
+        seeds.extend(range(first, last + 1))
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"no scene seed given in {text!r}")
+    return seeds
 
 
 def _runtimes_epilog() -> str:
@@ -126,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sim.add_argument("--profile", "--profiles", dest="profile", default="navida-g1",
+    sim.add_argument("--profile", "--profiles", dest="profile", type=_names("profile"),
+                     default="navida-g1",
                      help="profile name(s) or .toml path(s), comma-separated (default: navida-g1)")
     sim.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
                      default=tuple(VARIANTS),
@@ -158,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
                        default=tuple(VARIANTS),
                        help="comma-separated runtimes, or 'all' (default: all)")
-    bench.add_argument("--profile", "--profiles", dest="profiles",
+    bench.add_argument("--profile", "--profiles", dest="profiles", type=_names("profile"),
                        default="navida-g1,streamvln-g1",
                        help="comma-separated profile names or .toml paths "
                             "(default: navida-g1,streamvln-g1)")
@@ -172,11 +305,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="worker processes (default: 1)")
     bench.add_argument("--out", type=Path, default=Path("runs/bench"),
                        help="run folder (default: runs/bench)")
-    bench.add_argument("--noise-scale", type=float, default=1.0, metavar="F",
+    bench.add_argument("--noise-scale", type=_scale, default=1.0, metavar="F",
                        help="multiply every noise (pose estimate, goal grounding, actuation) by "
-                            "F; 0 is a noiseless oracle (default: 1)")
+                            "F >= 0; 0 is a noiseless oracle (default: 1)")
     _format_option(bench)
-    bench.add_argument("--report-episode", type=int, default=0, metavar="N",
+    bench.add_argument("--report-episode", type=_index, default=0, metavar="N",
                        help="episode shown in the report's timeline and trajectory (default: 0)")
     _motion_options(bench, "committed units are crossed at speed; with --base velocity the "
                            "corner cut of --blend-turns and any collision are measured",
@@ -191,12 +324,17 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser(
         "report",
         help="rebuild tables and the HTML report of a bench run folder",
-        description="Rebuild tables.md, img/ and report.html from the JSON files in RUN_DIR.",
+        description=(
+            "Rebuild tables.md, img/ and report.html from the JSON files in RUN_DIR. A run cut "
+            "at any point is read as far as it goes (a profile without its JSON from the event "
+            "logs); what could not be read is said on stderr. Exits 0 when a report was built, "
+            "2 when nothing of RUN_DIR could be read."
+        ),
     )
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                         help="a folder written by bench, demo, run or loopback (a killed run "
                              "is read up to its last complete log line)")
-    report.add_argument("--episode", type=int, default=0,
+    report.add_argument("--episode", type=_index, default=0,
                         help="episode for the timeline and trajectory plots (default: 0)")
     report.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
                         default=None,
@@ -208,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="generate R2R-style episodes on generated apartments (VLN-CE json.gz)",
         description="Generate episodes: PER_SCENE episodes on each scene seed, saved as json.gz.",
     )
-    episodes.add_argument("--scenes", default="0-19",
+    episodes.add_argument("--scenes", type=_scene_seeds, default="0-19",
                           help="scene seeds, e.g. 0-19 or 3,5,8 (default: 0-19)")
     episodes.add_argument("--per-scene", type=_positive, default=5,
                           help="episodes per scene (default: 5)")
@@ -233,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "processor")
     srv.add_argument("--preset", default="navida", choices=("navida", "streamvln"),
                      help="unit grammar and horizon the navigator answers in (default: navida)")
-    srv.add_argument("--host", default="127.0.0.1",
+    srv.add_argument("--host", type=_host, default="127.0.0.1",
                      help="address to listen on; 0.0.0.0 for robots on other machines (then "
                           "set --token) (default: 127.0.0.1)")
     srv.add_argument("--port", type=_port, default=8765,
@@ -243,8 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulate the model time of this profile (network + inference); "
                           "without it the oracle and null navigators answer at once, which no "
                           "robot's server does (a warning says so)")
-    srv.add_argument("--time-scale", type=float, default=1.0,
-                     help="multiply simulated times by this (default: 1)")
+    srv.add_argument("--time-scale", type=_time_scale, default=1.0,
+                     help="multiply simulated times by this, > 0 and at most 100 (default: 1)")
     srv.add_argument("--max-frame-bytes", type=_positive, default=4 * 1024 * 1024,
                      metavar="BYTES",
                      help="largest message a client may send (default: 4194304, 4 MiB)")
@@ -272,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_runtimes_epilog() + "\n\n" + ROBOTS_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    run.add_argument("--server", required=True,
+    run.add_argument("--server", required=True, type=_server_url,
                      help="ws://host:port (wss:// for TLS) of `livevln serve`, or a proxy to an "
                           "existing server: streamvln+http://host:5801 (StreamVLN's /eval_vln) "
                           "or livevln-demo+http://host:5802 (the LiveVLN demo's /get_action); "
@@ -284,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--robot-url", default="",
                      help="base URL of the robot's HTTP API (--robot http, velocity-http)")
     ros2 = run.add_argument_group("ROS 2 (--robot ros2; docs/ros2.md)")
-    ros2.add_argument("--ros2-domain", type=int, default=None, metavar="ID",
+    ros2.add_argument("--ros2-domain", type=_domain_id, default=None, metavar="ID",
                       help="DDS domain id (default: $ROS_DOMAIN_ID, else 0); the network "
                            "interface comes from $CYCLONEDDS_URI")
     ros2.add_argument("--ros2-cmd-vel", default="cmd_vel", metavar="TOPIC",
@@ -313,9 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--episodes", type=_positive, default=3,
                      help="--robot sim: the first N episodes of the split (default: 3)")
     run.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
-    run.add_argument("--time-scale", type=float, default=1.0,
+    run.add_argument("--time-scale", type=_time_scale, default=1.0,
                      help="wall seconds per profile second: below 1 runs faster than real "
-                          "time, for simulated robots and tests (default: 1, real speed)")
+                          "time, for simulated robots and tests; at most 100 (default: 1, real "
+                          "speed)")
     run.add_argument("--token", default="", help="the token the server requires, if any")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
@@ -343,8 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--episodes", type=_positive, default=3,
                       help="val_unseen episodes per runtime (default: 3)")
     loop.add_argument("--seed", type=int, default=0, help="noise and timing seed (default: 0)")
-    loop.add_argument("--time-scale", type=float, default=0.2,
-                      help="shorten every duration by this factor (default: 0.2)")
+    loop.add_argument("--time-scale", type=_time_scale, default=0.2,
+                      help="shorten every duration by this factor, > 0 and at most 100 "
+                           "(default: 0.2)")
     _quiet_option(loop)
     loop.add_argument("--out", type=Path, default=Path("runs/loopback"),
                       help="run folder (default: runs/loopback)")
@@ -361,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     tiny.add_argument("--out", type=Path, required=True, help="folder to write the model to")
-    tiny.add_argument("--train-steps", type=int, default=0,
+    tiny.add_argument("--train-steps", type=_index, default=0,
                       help="teaching steps on the NaVIDA grammar (default: 0, random weights)")
     tiny.add_argument("--seed", type=int, default=0, help="weights seed (default: 0)")
 
@@ -371,9 +511,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Render the start view of one episode (RGB, and depth scaled 0-5 m).",
     )
     render.add_argument("--split", default="val_unseen", help="split (default: val_unseen)")
-    render.add_argument("--episode", type=int, default=0, help="episode index (default: 0)")
-    render.add_argument("--width", type=_positive, default=640, help="pixels (default: 640)")
-    render.add_argument("--height", type=_positive, default=480, help="pixels (default: 480)")
+    render.add_argument("--episode", type=_index, default=0, help="episode index (default: 0)")
+    render.add_argument("--width", type=_pixels, default=640,
+                        help=f"pixels, 1..{MAX_PIXELS} (default: 640)")
+    render.add_argument("--height", type=_pixels, default=480,
+                        help=f"pixels, 1..{MAX_PIXELS} (default: 480)")
     render.add_argument("--out", type=Path, default=Path("runs/frames"),
                         help="output folder (default: runs/frames)")
 
@@ -396,38 +538,107 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# ---- output paths: checked before any work starts, nothing created -------------------------
+
+
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or the nearest of its parents that exists (the rest is created when written)."""
+    probe = path
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    return probe
+
+
+def _probe_write(folder: Path, option: str, shown: Path) -> None:
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{option} {shown}: cannot write in {folder} "
+                          f"({exc.strerror or exc})") from None
+
+
+def check_folder(path: Path, option: str) -> None:
+    """``path`` is a folder this process can write into, or can create."""
+    probe = _nearest_existing(path)
+    if not probe.is_dir():
+        which = "" if probe == path else f"{probe} "
+        raise ConfigError(f"{option} {path}: {which}is a file, not a folder")
+    _probe_write(probe, option, path)
+
+
+def check_file(path: Path, option: str, kind: str, ours: Callable[[bytes], bool]) -> None:
+    """``path`` is a file this process can write, and not a file of another kind (``ours``
+    tells one from the first bytes; an empty file is anyone's)."""
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder, not a file")
+    if path.is_file():
+        try:
+            with path.open("rb") as fh:
+                head = fh.read(64)
+        except OSError as exc:
+            raise ConfigError(f"{option} {path}: cannot read it ({exc.strerror})") from None
+        if head and not ours(head):
+            raise ConfigError(f"{option} {path}: exists and is not {kind}; refusing to "
+                              "overwrite it")
+    probe = _nearest_existing(path.parent)
+    if not probe.is_dir():
+        raise ConfigError(f"{option} {path}: {probe} is a file, not a folder")
+    _probe_write(probe, option, path)
+
+
+def _is_json(head: bytes) -> bool:
+    return head.lstrip()[:1] in (b"{", b"[")
+
+
+def _is_gzip(head: bytes) -> bool:
+    return head[:2] == b"\x1f\x8b"
+
+
+OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every path a command writes, checked at once: a bad one fails before any work."""
+    if args.command in OUT_FOLDERS:
+        check_folder(args.out, "--out")
+    elif args.command == "simulate" and args.json is not None:
+        check_file(args.json, "--json", "a JSON file", _is_json)
+    elif args.command == "episodes":
+        check_file(args.out, "--out", "a gzip episode file", _is_gzip)
+    elif args.command == "report":
+        if not args.run_dir.is_dir():
+            what = "is a file" if args.run_dir.exists() else "does not exist"
+            raise ConfigError(f"RUN_DIR {args.run_dir} {what}: expected a run folder written "
+                              "by bench, demo, run or loopback")
+        check_folder(args.run_dir, "RUN_DIR")
+
+
 DEMO_RUNTIMES = ("blocking", "blocking-more-rounds", "livevln", "livevln-no-tail",
                  "livevln-fixed", "lerobot-async", "rtc-freeze", "livevln-ours")
-
-
-def _seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            out.append(int(part))
-    if not out:
-        raise ConfigError(f"no scene seeds in {text!r}")
-    return out
 
 
 def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
     import numpy as np
     from PIL import Image
 
-    from livevln.world.episodes import load_episodes
+    from livevln.world.episodes import check_start, load_episodes
     from livevln.world.sim import World
 
     episodes = load_episodes(split)
     if not 0 <= index < len(episodes):
-        raise ConfigError(f"--episode must be in 0..{len(episodes) - 1}, got {index}")
+        raise ConfigError(f"--episode must be in 0..{len(episodes) - 1} (the episodes of "
+                          f"{split}), got {index}")
     episode = episodes[index]
     world = World.from_seed(episode.scene_seed, width=width, height=height)
+    import mujoco  # only now: importing livevln.world chose its OpenGL platform first
+
     try:
+        check_start(episode, world)
         rgb, depth = world.render(episode.start)
+    except mujoco.FatalError as exc:  # the GL back end refused the framebuffer
+        raise ConfigError(f"--width {width} --height {height}: cannot render at this size "
+                          f"here ({exc})") from None
     finally:
         world.close()
     out.mkdir(parents=True, exist_ok=True)
@@ -452,16 +663,19 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
     from livevln.experiments.report import build_report
     from livevln.experiments.tables import render_tables, tables_for
     from livevln.experiments.world_runner import scaled_noise
-    from livevln.world.episodes import load_episodes
+    from livevln.world.episodes import check_episodes, load_episodes
 
-    if not 0 <= noise_scale < math.inf:
-        raise ConfigError(f"--noise-scale must be >= 0, got {noise_scale}")
+    chosen = load_episodes(split)[: episodes]
+    n_eps = len(chosen)
+    if report_episode >= n_eps:
+        raise ConfigError(f"--report-episode must be in 0..{n_eps - 1} (the episodes run), "
+                          f"got {report_episode}")
+    check_episodes(chosen)
     console = make_console(stderr=fmt != "table")
     config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
                          episodes=episodes, seed=seed, workers=workers, blend_turns=blend_turns,
                          world=scaled_noise(noise_scale), motion=parse_mode(motion),
                          base=base)
-    n_eps = len(load_episodes(split)[: episodes])
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("bench", total=len(runtimes) * len(profiles) * n_eps)
 
@@ -476,7 +690,7 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
                            "blend_turns": blend_turns, "base": base}}
     write_run(out, docs, timing, manifest)
     render_tables([t for doc in docs.values() for t in tables_for(doc)], fmt, make_console())
-    html_path = build_report(out, docs, manifest, episode=min(report_episode, n_eps - 1))
+    html_path = build_report(out, docs, manifest, episode=report_episode)
     console.print(
         f"{timing['episodes']:.0f} episodes in {timing['wall_s']:.1f} s with {workers} "
         f"worker(s): {timing['episodes_per_s']:.2f} episodes/s, "
@@ -484,6 +698,42 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
     console.print(f"results in {out}/ (JSON per profile, episodes.csv, tables.md); "
                   f"report: {html_path}")
     return 0
+
+
+def _report(run_dir: Path, episode: int, runtimes: tuple[str, ...] | None) -> int:
+    """``livevln report``: what can be read of the run is rebuilt and what cannot is said (on
+    stderr); 0 when a report was built, 2 (an error) when nothing of the run can be read."""
+    from livevln.experiments.bench import load_run
+    from livevln.experiments.report import build_report
+
+    docs, manifest = load_run(run_dir)
+    indices = sorted({ep["episode"] for doc in docs.values()
+                      for entry in doc["runtimes"].values() for ep in entry["episodes"]})
+    if indices and episode not in indices:
+        raise ConfigError(f"--episode must be one of the run's episodes "
+                          f"({_spans(indices)}), got {episode}")
+    ran = {name for doc in docs.values() for name in doc["runtimes"]}
+    if runtimes is not None and not ran & set(runtimes):
+        raise ConfigError(f"--runtimes: none of {', '.join(runtimes)} is in the run (it has "
+                          f"{', '.join(sorted(ran))})")
+    figures: list[str] = []
+    path = build_report(run_dir, docs, manifest, episode=episode, runtimes=runtimes,
+                        notes=figures)
+    for note in [*manifest.get("notes", []), *figures]:
+        print(f"livevln report: note: {note}", file=sys.stderr)
+    print(f"report rebuilt: {path}")
+    return 0
+
+
+def _spans(indices: list[int]) -> str:
+    """0,1,2,5 as '0..2, 5'."""
+    spans: list[list[int]] = []
+    for i in indices:
+        if spans and i == spans[-1][1] + 1:
+            spans[-1][1] = i
+        else:
+            spans.append([i, i])
+    return ", ".join(f"{a}..{b}" if b > a else f"{a}" for a, b in spans)
 
 
 def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
@@ -572,13 +822,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
     try:
+        check_outputs(args)
         if args.command == "simulate":
-            profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
-            return _simulate(profiles, args.runtimes, args.episodes, args.seed, args.lengths,
+            return _simulate(args.profile, args.runtimes, args.episodes, args.seed, args.lengths,
                              args.json, args.motion, args.blend_turns, args.fmt)
         if args.command == "bench":
-            profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
-            return _bench(args.runtimes, profiles, args.split, args.episodes, args.seed,
+            return _bench(args.runtimes, args.profiles, args.split, args.episodes, args.seed,
                           args.workers, args.out, args.report_episode,
                           command, args.noise_scale, args.motion, args.base,
                           args.blend_turns, args.fmt)
@@ -586,21 +835,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _bench(DEMO_RUNTIMES, ("navida-g1",), "val_unseen", args.episodes, args.seed,
                           args.workers, args.out, 0, "livevln demo")
         if args.command == "report":
-            from livevln.experiments.bench import load_run
-            from livevln.experiments.report import build_report
-
-            docs, manifest = load_run(args.run_dir)
-            path = build_report(args.run_dir, docs, manifest, episode=args.episode,
-                                runtimes=args.runtimes)
-            for note in manifest.get("notes", []):
-                print(f"note: {note}")
-            print(f"report rebuilt: {path}")
-            return 0
+            return _report(args.run_dir, args.episode, args.runtimes)
         if args.command in ("serve", "run", "loopback"):
             from livevln.cli import deploy
 
-            if not 0 < getattr(args, "time_scale", 1.0) < math.inf:
-                raise ConfigError(f"--time-scale must be > 0, got {args.time_scale}")
             if args.command == "serve":
                 return deploy.serve(args.navigator, args.preset, args.host, args.port,
                                     args.token, args.profile, args.time_scale,
@@ -622,12 +860,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "episodes":
             from livevln.world.episodes import generate_split, save_episodes
 
-            made = generate_split(_seeds(args.scenes), args.per_scene, args.seed)
+            made = generate_split(args.scenes, args.per_scene, args.seed)
             save_episodes(made, args.out)
             print(f"{len(made)} episodes written to {args.out}")
             return 0
-    except (LiveVLNError, FileNotFoundError) as exc:
+    except LiveVLNError as exc:
         print(f"livevln: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or folder the checks could not foresee (a full disk, say)
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"livevln: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:  # an optional package this command needs
         from livevln.adapters.extras import EXTRAS, missing_extra

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, load_profile
+from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import unit_rows
 from livevln.experiments.motion import blended
@@ -160,56 +161,194 @@ def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, floa
     return written
 
 
+REPORT_METRICS = ("t_wait", "eta_wait", "n_round", "n_pause")
+"""Episode means every table and the report's waiting figure read: a document without them is
+not one."""
+TASK_METRICS = ("ne", "os", "sr", "spl", "ndtw", "sdtw", "path_length")
+"""The task table's means: every runtime of a document has all of them, or none has any."""
+NOT_PROFILES = ("manifest.json", "comparison.json")
+
+
 def load_run(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
-    """The documents and manifest a bench or a real-time run wrote into ``run_dir``; a run
-    killed before writing them is rebuilt from its JSONL event logs."""
+    """The documents and manifest a bench or a real-time run wrote into ``run_dir``, read as far
+    as they go (a run may have been killed at any point): a profile whose ``<profile>.json`` is
+    missing or cut is rebuilt from the run's event logs when it has them, and left out
+    otherwise; a missing manifest is replaced by what the files say. ``manifest["notes"]``
+    says what was incomplete or left out; ``ConfigError`` when nothing can be read."""
+    notes: list[str] = []
+    manifest: dict[str, Any] = {}
     manifest_path = run_dir / "manifest.json"
-    if not manifest_path.is_file() and (run_dir / "logs").is_dir():
-        return docs_from_logs(run_dir)
+    if manifest_path.is_file():
+        loaded, why = _read_json(manifest_path)
+        if isinstance(loaded, dict):
+            manifest = loaded
+        else:
+            notes.append(f"manifest.json: {why or 'not an object'}; the run's command and "
+                         "timing are unknown")
+    names = manifest.get("profiles")
+    if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+        names = sorted(p.stem for p in run_dir.glob("*.json") if p.name not in NOT_PROFILES)
+    docs: dict[str, dict[str, Any]] = {}
+    unread: dict[str, str] = {}
+    for name in names:
+        path = run_dir / f"{name}.json"
+        loaded, why = _read_json(path) if path.is_file() else (None, "missing")
+        why = why or _unusable(loaded)
+        if why is None and isinstance(loaded, dict):
+            docs[name], dropped = _task_metrics_whole(loaded)
+            if dropped:
+                notes.append(f"{name}.json: task metrics missing for {', '.join(dropped)}; "
+                             "the task table is left out")
+        else:
+            unread[name] = why or "not a bench document"
+    if (run_dir / "logs").is_dir():
+        rebuilt, log_notes = docs_from_logs(run_dir, skip=set(docs))
+        docs.update(rebuilt)
+        notes += log_notes
+        notes += [f"{name}.json: {why}; rebuilt from the event logs" for name, why in
+                  unread.items() if name in rebuilt]
+    notes += [f"{name}.json: {why}; left out" for name, why in unread.items()
+              if name not in docs]
+    if not docs:
+        found = "; ".join(notes) or "no manifest.json, no <profile>.json, no logs/"
+        raise ConfigError(f"{run_dir} is not a bench run folder, or nothing of it can be "
+                          f"read: {found}")
     if not manifest_path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not a bench run folder (no manifest.json)")
-    manifest = json.loads(manifest_path.read_text())
-    docs = {}
-    for name in manifest["profiles"]:
-        docs[name] = json.loads((run_dir / f"{name}.json").read_text())
+        notes.insert(0, "no manifest.json (the run did not finish): its command and timing "
+                        "are unknown")
+    if not manifest:
+        from_logs = (run_dir / "logs").is_dir()
+        manifest = {"command": "(rebuilt from event logs)" if from_logs else "(unknown)"}
+    manifest = {**manifest, "profiles": list(docs), "notes": [*manifest.get("notes", []),
+                                                              *notes]}
     return docs, manifest
 
 
-def docs_from_logs(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
-    """Rebuild per-profile documents from event logs, up to each log's last complete line."""
+def _read_json(path: Path) -> tuple[Any, str | None]:
+    """A JSON file's contents, or None and why not (cut, not JSON, unreadable)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8")), None
+    except json.JSONDecodeError as exc:
+        return None, f"cut or not JSON ({exc})"
+    except (OSError, UnicodeDecodeError) as exc:
+        return None, f"unreadable ({exc})"
+
+
+def _unusable(doc: Any) -> str | None:
+    """Why ``doc`` is not a bench document the tables and the report can read (None: it is)."""
+    if not isinstance(doc, dict) or not isinstance(doc.get("runtimes"), dict) \
+            or not isinstance(doc.get("config"), dict):
+        return "not a bench document (no 'config' and 'runtimes')"
+    config = doc["config"]
+    if not isinstance(config.get("profile"), dict) or not isinstance(
+            config["profile"].get("name"), str) or not isinstance(config.get("episodes"), int):
+        return "not a bench document ('config' lacks the profile name or 'episodes')"
+    if not doc["runtimes"]:
+        return "no runtime in it"
+    for runtime, entry in doc["runtimes"].items():
+        means = entry.get("episode_mean") if isinstance(entry, dict) else None
+        ci95 = entry.get("ci95") if isinstance(entry, dict) else None
+        missing = [k for k in REPORT_METRICS if not isinstance(means, dict)
+                   or not isinstance(means.get(k), int | float)]
+        if missing or not isinstance(ci95, dict) or "t_wait" not in ci95 \
+                or not isinstance(entry.get("episodes"), list):
+            what = ", ".join(missing) if missing else "ci95.t_wait or its episodes"
+            return f"runtime {runtime} lacks {what}"
+        if not all(isinstance(e, dict) and isinstance(e.get("episode"), int)
+                   for e in entry["episodes"]):
+            return f"runtime {runtime} has an episode without its index"
+    return None
+
+
+def _task_metrics_whole(doc: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """``doc``, with the task metrics removed from every runtime's means when one runtime
+    lacks any of them (the task table reads all of them of every runtime); the runtimes that
+    lacked them."""
+    runtimes = doc["runtimes"]
+    if not any("sr" in e["episode_mean"] for e in runtimes.values()):
+        return doc, []
+    short = [name for name, e in runtimes.items()
+             if not all(isinstance(e["episode_mean"].get(k), int | float) for k in TASK_METRICS)]
+    if not short:
+        return doc, []
+    cut = {name: {**e, "episode_mean": {k: v for k, v in e["episode_mean"].items()
+                                        if k not in TASK_METRICS}}
+           for name, e in runtimes.items()}
+    return {**doc, "runtimes": cut}, short
+
+
+def docs_from_logs(run_dir: Path, skip: set[str] | frozenset[str] = frozenset()
+                   ) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Rebuild per-profile documents (those not in ``skip``) from the event logs of
+    ``run_dir``, each log up to its last complete line, and notes on what was incomplete.
+
+    Per runtime, the complete episodes make the tables; when a runtime has none, its cut
+    episodes do (continuity metrics up to the kill). Every episode of a document then keeps the
+    metrics all of them have, so that a cut episode never leaves a mean half-made."""
     from livevln.core.metrics import continuity_metrics
     from livevln.drivers.eventlog import read_log, record_from_log
 
-    grouped: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    # profile -> runtime -> (complete episodes, cut episodes), in the logs' order
+    grouped: dict[str, dict[str, tuple[list[dict[str, Any]], list[dict[str, Any]]]]] = {}
     notes: list[str] = []
     for path in sorted((run_dir / "logs").glob("*.jsonl")):
-        contents = read_log(path)
-        record = record_from_log(contents)
-        meta = contents.meta
-        profile = str(meta.get("profile", "navida-g1"))
+        try:
+            contents = read_log(path)
+            meta = contents.meta
+            if not meta:
+                notes.append(f"{path.name}: no episode line (cut at its start); left out")
+                continue
+            record = record_from_log(contents)
+            profile_name = str(meta.get("profile", "navida-g1"))
+            if profile_name in skip:
+                continue
+            summary_metrics = (contents.summary or {}).get("metrics")
+            entry = {
+                "episode": int(meta.get("episode", 0)),
+                "episode_id": meta.get("episode_id", path.stem),
+                "outcome": record.outcome.value if record.outcome else None,
+                "reason": record.reason,
+                "metrics": dict(summary_metrics or continuity_metrics(record)),
+                "rounds": [r.to_dict() for r in record.rounds],
+                "units": unit_rows(record),
+            }
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError,
+                AttributeError) as exc:  # a log another program wrote, or damaged
+            notes.append(f"{path.name}: unreadable ({type(exc).__name__}: {exc}); left out")
+            continue
         runtime = str(meta.get("runtime", "?"))
-        entry = {
-            "episode": int(meta.get("episode", 0)),
-            "episode_id": meta.get("episode_id", path.stem),
-            "outcome": record.outcome.value if record.outcome else None,
-            "reason": record.reason,
-            "metrics": (contents.summary or {}).get("metrics") or continuity_metrics(record),
-            "rounds": [r.to_dict() for r in record.rounds],
-            "units": unit_rows(record),
-        }
         if contents.summary is None:
-            notes.append(f"{path.name}: incomplete, read up to round "
-                         f"{record.rounds[-1].round if record.rounds else '-'}")
-        grouped.setdefault(profile, {}).setdefault(runtime, []).append(entry)
-    docs = {}
-    for profile_name, entries in grouped.items():
+            last = record.rounds[-1].round if record.rounds else "-"
+            notes.append(f"{path.name}: incomplete, read up to round {last}")
+        done, cut = grouped.setdefault(profile_name, {}).setdefault(runtime, ([], []))
+        (done if contents.summary is not None else cut).append(entry)
+    docs: dict[str, dict[str, Any]] = {}
+    for profile_name, runtimes in grouped.items():
+        entries = {runtime: done or cut for runtime, (done, cut) in runtimes.items()}
+        left = [f"{profile_name}_{runtime}_ep{e['episode']}"
+                for runtime, (done, cut) in runtimes.items() if done for e in cut]
+        if left:
+            notes.append(f"left out of the tables (incomplete, beside complete episodes of "
+                         f"the same runtime): {', '.join(left)}")
+        keys = set.intersection(*(set(e["metrics"]) for eps in entries.values() for e in eps))
+        dropped = {k for eps in entries.values() for e in eps for k in e["metrics"]} - keys
+        if dropped & set(TASK_METRICS):
+            notes.append(f"{profile_name}: task metrics left out (a runtime has only "
+                         "incomplete episodes)")
+        missing = [k for k in REPORT_METRICS if k not in keys]
+        try:
+            profile = load_profile(profile_name)
+        except LiveVLNError as exc:
+            notes.append(f"{profile_name}: cannot rebuild from the logs ({exc}); left out")
+            continue
+        if missing:
+            notes.append(f"{profile_name}: the logs lack {', '.join(missing)}; left out")
+            continue
         for eps in entries.values():
             eps.sort(key=lambda e: e["episode"])
+            for e in eps:
+                e["metrics"] = {k: v for k, v in e["metrics"].items() if k in keys}
         settings = {"runtimes": list(entries), "episodes": max(len(v) for v in entries.values()),
                     "scenario": "realtime (from logs)", "split": "val_unseen"}
-        docs[profile_name] = summarize(load_profile(profile_name), settings, entries)
-    if not docs:
-        raise FileNotFoundError(f"{run_dir}/logs holds no event logs")
-    manifest = {"command": "(rebuilt from event logs)", "profiles": list(docs), "notes": notes}
-    return docs, manifest
-
+        docs[profile_name] = summarize(profile, settings, entries)
+    return docs, notes

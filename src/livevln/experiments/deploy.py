@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,8 @@ class RunConfig:
     motion: MotionMode = MotionMode.DISCRETE  # continuous: the sim robot as a velocity base
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.time_scale) and self.time_scale > 0):  # NaN would hang
+            raise ConfigError(f"time_scale must be a finite number > 0, got {self.time_scale}")
         if self.motion is MotionMode.CONTINUOUS and self.robot == "http":
             raise ConfigError("continuous motion needs a velocity robot: use --robot sim "
                               "(velocity HTTP robots come later)")

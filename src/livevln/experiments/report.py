@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import html
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from livevln.core.errors import LiveVLNError
 from livevln.experiments.tables import tables_for, to_html, to_markdown
 
 STYLE = """
@@ -39,9 +41,14 @@ def _episode(doc: dict[str, Any], runtime: str, index: int) -> dict[str, Any] | 
 
 
 def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[str, Any],
-                 episode: int = 0, runtimes: tuple[str, ...] | None = None) -> Path:
-    """Write tables.md, img/*.png and report.html into ``run_dir``; returns the HTML path."""
+                 episode: int = 0, runtimes: tuple[str, ...] | None = None,
+                 notes: list[str] | None = None) -> Path:
+    """Write tables.md, img/*.png and report.html into ``run_dir``; returns the HTML path.
+    A figure that cannot be drawn (the run's split or profile is gone, say) is left out, and
+    why is appended to ``notes`` and said on the page beside ``manifest["notes"]``."""
     from livevln.experiments.plots import timeline, waiting_bars
+
+    left_out: list[str] = [] if notes is None else notes
 
     img = run_dir / "img"
     img.mkdir(parents=True, exist_ok=True)
@@ -55,17 +62,17 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
     waiting_bars(bars, img / "waiting_ratio.png")
     for profile, doc in docs.items():
         chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
-        figs = []
+        figs: list[tuple[str, Path]] = []
+        where = f"profile {profile}, episode {episode}"
         if chosen:
-            tl = timeline(chosen, img / f"timeline_{profile}_ep{episode}.png")
-            figs.append(("Per-round timeline, episode "
-                         f"{chosen[0][1].get('episode_id', episode)}", tl))
+            _figure(figs, left_out, where,
+                    f"Per-round timeline, episode {chosen[0][1].get('episode_id', episode)}",
+                    timeline, chosen, img / f"timeline_{profile}_ep{episode}.png")
             if "trajectory" in chosen[0][1]:
-                figs.append(("Trajectories", _trajectory_plot(doc, chosen, img, profile,
-                                                              episode)))
-            speeds = _speed_figure(doc, chosen, img, profile, episode, manifest)
-            if speeds is not None:
-                figs.append(("Speed against time, discrete vs continuous motion", speeds))
+                _figure(figs, left_out, where, "Trajectories", _trajectory_plot, doc, chosen,
+                        img, profile, episode)
+            _figure(figs, left_out, where, "Speed against time, discrete vs continuous motion",
+                    _speed_figure, doc, chosen, img, profile, episode, manifest)
         tables = "".join(to_html(t) for t in tables_for(doc))
         pictures = "".join(
             f"<h3>{html.escape(title)}</h3><img src='img/{p.name}' alt='{html.escape(title)}'>"
@@ -78,7 +85,8 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
 <h1>livevln bench</h1>
 <p>Command: <code>{html.escape(manifest.get("command", ""))}</code><br>
 livevln {html.escape(str(manifest.get("livevln_version", "")))}; {html.escape(facts)}</p>
-{"".join(f"<p><b>note:</b> {html.escape(n)}</p>" for n in manifest.get("notes", []))}
+{"".join(f"<p><b>note:</b> {html.escape(n)}</p>"
+         for n in [*manifest.get("notes", []), *left_out])}
 <h2>Waiting ratio</h2><img src="img/waiting_ratio.png" alt="waiting ratio per runtime">
 {"".join(sections)}
 </body></html>
@@ -86,6 +94,19 @@ livevln {html.escape(str(manifest.get("livevln_version", "")))}; {html.escape(fa
     path = run_dir / "report.html"
     path.write_text(page)
     return path
+
+
+def _figure(figs: list[tuple[str, Path]], notes: list[str], where: str, title: str,
+            draw: Callable[..., Path | None], *args: Any) -> None:
+    """Draw one figure of a document read from disk into ``figs``; one that cannot be drawn
+    from it (the run's split or profile gone, a field missing) leaves a note instead."""
+    try:
+        path = draw(*args)
+    except (LiveVLNError, OSError, LookupError, TypeError, ValueError) as exc:
+        notes.append(f"{where}: figure '{title}' left out ({type(exc).__name__}: {exc})")
+        return
+    if path is not None:
+        figs.append((title, path))
 
 
 def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]], img: Path,
@@ -100,7 +121,8 @@ def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]
     world = World.from_seed(ep.scene_seed, width=64, height=48)
     try:
         return trajectories(world.scene, world.grid, ep.reference_path, ep.goal,
-                            {name: e["trajectory"] for name, e in chosen},
+                            {name: e["trajectory"] for name, e in chosen
+                             if "trajectory" in e},
                             img / f"trajectory_{profile}_ep{episode}.png", ep.instruction)
     finally:
         world.close()

@@ -6,6 +6,8 @@ import gzip
 import json
 import math
 import random
+import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -207,88 +209,164 @@ def save_episodes(episodes: list[Episode], path: Path) -> None:
         fh.write(text)  # mtime=0: the same episodes give the same bytes
 
 
-def _need(entry: dict[str, Any], key: str, where: str) -> Any:
-    if not isinstance(entry, dict) or key not in entry:
+def _need(entry: Any, key: str, where: str) -> Any:
+    if not isinstance(entry, dict):
+        raise EpisodeError(f"{where}: must be an object with field '{key}', got {entry!r:.60}")
+    if key not in entry:
         raise EpisodeError(f"{where}: field '{key}' is missing")
     return entry[key]
 
 
+def _finite(value: Any) -> bool:
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _number(value: Any, where: str, name: str, *, above: float | None = None,
+            least: float | None = None) -> float:
+    """A finite number (a bool is not one), above ``above`` or at least ``least``."""
+    if not _finite(value):
+        raise EpisodeError(f"{where}: field '{name}' must be a finite number, got {value!r:.60}")
+    if above is not None and not value > above:
+        raise EpisodeError(f"{where}: field '{name}' must be > {above:g}, got {value!r}")
+    if least is not None and not value >= least:
+        raise EpisodeError(f"{where}: field '{name}' must be >= {least:g}, got {value!r}")
+    return float(value)
+
+
 def _point(value: Any, where: str, name: str) -> list[float]:
-    if (not isinstance(value, list) or len(value) != 3
-            or not all(isinstance(v, int | float) and math.isfinite(v) for v in value)):
-        raise EpisodeError(f"{where}: field '{name}' must be [x, y, z] numbers, got {value!r}")
+    if not isinstance(value, list) or len(value) != 3 or not all(map(_finite, value)):
+        raise EpisodeError(f"{where}: field '{name}' must be [x, y, z] finite numbers, got "
+                           f"{value!r:.60}")
     return [float(v) for v in value]
 
 
-def parse_episode(entry: dict[str, Any], source: str, index: int) -> Episode:
+def _rotation(value: Any, where: str) -> float:
+    """The heading of a ``start_rotation`` quaternion [x, y, z, w], which must turn about the
+    vertical (habitat's y) axis only: another quaternion has no heading of its own."""
+    if not isinstance(value, list) or len(value) != 4 or not all(map(_finite, value)):
+        raise EpisodeError(f"{where}: field 'start_rotation' must be [x, y, z, w] finite "
+                           f"numbers, got {value!r:.60}")
+    if math.hypot(*value) < 1e-6:
+        raise EpisodeError(f"{where}: field 'start_rotation' must be a unit quaternion, got "
+                           f"{value!r} (norm 0)")
+    if math.hypot(value[1], value[3]) < 1e-6:
+        raise EpisodeError(f"{where}: field 'start_rotation' {value!r} is not a rotation "
+                           "about the vertical axis")
+    return quat_to_yaw(value)
+
+
+def _text(value: Any, where: str, name: str) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise EpisodeError(f"{where}: field '{name}' must be a non-empty string, got "
+                           f"{value!r:.60}")
+    return value
+
+
+def parse_episode(entry: Any, source: str, index: int) -> Episode:
+    """One VLN-CE episode entry, every field checked: a bad one is an ``EpisodeError`` naming
+    the episode and the field (free space is checked against the scene by ``check_start``)."""
     where = f"{source}: episode #{index}"
-    if isinstance(entry, dict) and "episode_id" in entry:
-        where = f"{source}: episode {entry['episode_id']!r}"
-    episode_id = str(_need(entry, "episode_id", where))
+    if not isinstance(entry, dict):
+        raise EpisodeError(f"{where}: must be an object, got {entry!r:.60}")
+    episode_id = _need(entry, "episode_id", where)
+    if isinstance(episode_id, bool) or not isinstance(episode_id, str | int) \
+            or not str(episode_id).strip():
+        raise EpisodeError(f"{where}: field 'episode_id' must be a non-empty string or a "
+                           f"whole number, got {episode_id!r:.60}")
+    where = f"{source}: episode {str(episode_id)!r}"
     sid = _need(entry, "scene_id", where)
-    try:
-        scene_seed = seed_of(str(sid))
-    except ValueError as exc:
-        raise EpisodeError(f"{where}: field 'scene_id': {exc}") from None
+    if not isinstance(sid, str) or not sid.startswith("apt-") or not sid[4:].isdigit():
+        raise EpisodeError(f"{where}: field 'scene_id' must name a generated apartment "
+                           f"(apt-NNNNN), got {sid!r:.60}")
+    scene_seed = seed_of(sid)
     start = _point(_need(entry, "start_position", where), where, "start_position")
-    rot = _need(entry, "start_rotation", where)
-    if (not isinstance(rot, list) or len(rot) != 4
-            or not all(isinstance(v, int | float) for v in rot)):
-        raise EpisodeError(f"{where}: field 'start_rotation' must be [x, y, z, w], got {rot!r}")
+    yaw = _rotation(_need(entry, "start_rotation", where), where)
     goals = _need(entry, "goals", where)
     if not isinstance(goals, list) or not goals:
         raise EpisodeError(f"{where}: field 'goals' must be a non-empty list")
     goal = _point(_need(goals[0], "position", f"{where} goals[0]"), where, "goals[0].position")
-    radius = float(goals[0].get("radius", SUCCESS_DISTANCE))
+    radius = _number(goals[0].get("radius", SUCCESS_DISTANCE), where, "goals[0].radius",
+                     above=0.0)
     info = _need(entry, "info", where)
-    geo = _need(info, "geodesic_distance", f"{where} info")
+    geo = _number(_need(info, "geodesic_distance", f"{where} info"), where,
+                  "info.geodesic_distance", least=0.0)
     instr = _need(entry, "instruction", where)
-    text = _need(instr, "instruction_text", f"{where} instruction")
+    text = _text(_need(instr, "instruction_text", f"{where} instruction"), where,
+                 "instruction.instruction_text")
     ref = _need(entry, "reference_path", where)
     if not isinstance(ref, list) or len(ref) < 2:
         raise EpisodeError(f"{where}: field 'reference_path' must list at least 2 points")
-    path = tuple(from_habitat(_point(p, where, "reference_path[]")) for p in ref)
+    path = tuple(from_habitat(_point(p, where, f"reference_path[{i}]"))
+                 for i, p in enumerate(ref))
     sx, sy = from_habitat(start)
     return Episode(
-        episode_id=episode_id,
+        episode_id=str(episode_id),
         scene_seed=scene_seed,
-        start=Pose(sx, sy, quat_to_yaw(rot)),
+        start=Pose(sx, sy, yaw),
         goal=from_habitat(goal),
         goal_radius=radius,
-        geodesic_distance=float(geo),
-        instruction=str(text),
+        geodesic_distance=geo,
+        instruction=text,
         reference_path=path,
     )
 
 
 def load_episodes(path_or_split: str | Path) -> list[Episode]:
-    """Load a shipped split (``val_seen``, ``val_unseen``) or a VLN-CE json.gz file."""
+    """Load a shipped split (``val_seen``, ``val_unseen``) or a VLN-CE json.gz (or .json)
+    file; a file that cannot be read, is not one, holds no episode or has a bad field is an
+    ``EpisodeError`` naming the file, the episode and the field."""
     name = str(path_or_split)
     if name in SPLITS:
         res = resources.files("livevln.world") / "data" / f"{name}.json.gz"
         raw, source = res.read_bytes(), f"{name}.json.gz"
     else:
         path = Path(name)
+        if path.is_dir():
+            raise EpisodeError(f"episode file {name!r} is a folder")
         if not path.is_file():
             raise EpisodeError(f"episode file {name!r} does not exist (shipped splits: "
                                f"{', '.join(SPLITS)})")
-        raw, source = path.read_bytes(), str(path)
+        try:
+            raw, source = path.read_bytes(), str(path)
+        except OSError as exc:
+            raise EpisodeError(f"episode file {name!r}: cannot read it "
+                               f"({exc.strerror or exc})") from None
     try:
         text = gzip.decompress(raw).decode("utf-8") if raw[:2] == b"\x1f\x8b" else raw.decode()
         doc = json.loads(text)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise EpisodeError(f"{source}: not a VLN-CE episode file ({exc})") from None
+    except (OSError, EOFError, zlib.error, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        why = "truncated gzip" if isinstance(exc, EOFError) else str(exc)
+        raise EpisodeError(f"{source}: not a VLN-CE episode file ({why})") from None
     entries = _need(doc, "episodes", source)
     if not isinstance(entries, list):
         raise EpisodeError(f"{source}: field 'episodes' must be a list")
+    if not entries:
+        raise EpisodeError(f"{source}: field 'episodes' is an empty list: no episode to run")
     return [parse_episode(e, source, i) for i, e in enumerate(entries)]
 
 
 def check_start(episode: Episode, world: World) -> None:
-    """A start pose inside a wall or furniture is an error naming the episode and the field."""
-    if not world.grid.is_free(episode.start.x, episode.start.y):
-        raise EpisodeError(
-            f"episode {episode.episode_id!r}: field 'start_position' "
-            f"({episode.start.x:.2f}, {episode.start.y:.2f}) is inside an obstacle of "
-            f"{episode.scene_id}"
-        )
+    """The start and the goal of an episode must lie in the free space of its scene (``world``
+    is that scene): a point inside a wall or furniture, or outside the apartment, is an error
+    naming the episode and the field."""
+    points = (("start_position", (episode.start.x, episode.start.y)),
+              ("goals[0].position", episode.goal))
+    for name, (x, y) in points:
+        if not world.grid.is_free(x, y):
+            raise EpisodeError(
+                f"episode {episode.episode_id!r}: field '{name}' ({x:.2f}, {y:.2f}) is inside "
+                f"an obstacle of {episode.scene_id} or outside it"
+            )
+
+
+def check_episodes(episodes: Sequence[Episode]) -> None:
+    """``check_start`` for every episode, before any runs: one small world per scene."""
+    for seed in sorted({ep.scene_seed for ep in episodes}):
+        world = World.from_seed(seed, width=16, height=12)
+        try:
+            for episode in episodes:
+                if episode.scene_seed == seed:
+                    check_start(episode, world)
+        finally:
+            world.close()
