@@ -98,6 +98,13 @@ def test_a_real_robot_follows_an_instruction_without_a_world(server: str, tmp_pa
     assert "POST /forward" in calls and "POST /stop" in calls
     log = (tmp_path / "run" / "logs" / "navida-g1_livevln_ep0.jsonl").read_text()
     assert log.splitlines()[0].startswith("{") and "walk down the hall" in log
+    # The report draws the odometry alone: no world is built for a real robot's run.
+    report = subprocess.run([sys.executable, "-c", CLIENT.replace(
+        "HEAVY_MODULES", repr(["mujoco", "skfmm"])), "report", str(tmp_path / "run")],
+        capture_output=True, text=True, timeout=120)
+    assert report.returncode == 0, report.stderr
+    assert "IMPORTED-HEAVY []" in report.stdout
+    assert (tmp_path / "run" / "img" / "trajectory_navida-g1_ep0.png").stat().st_size > 1000
 
 
 @pytest.mark.parametrize(("fault", "call", "words"), [

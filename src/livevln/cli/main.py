@@ -239,13 +239,22 @@ def _quiet_option(parser: argparse.ArgumentParser) -> None:
                              "when the server is lost and back); errors are still printed")
 
 
+class _NoAbbrevParser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
+        allow_abbrev=False,
         prog="livevln",
         description="LiveVLN runtime: keep a VLN robot moving while the next plan is computed.",
     )
     parser.add_argument("--version", action="version", version=f"livevln {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # No abbreviations: "--tok SECRET" would pass the manifest's redaction of --token.
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=_NoAbbrevParser)
 
     sim = sub.add_parser(
         "simulate",
@@ -428,8 +437,11 @@ def build_parser() -> argparse.ArgumentParser:
     ros2.add_argument("--ros2-cmd-vel", default="cmd_vel", metavar="TOPIC",
                       help="velocity command topic, geometry_msgs/Twist (default: cmd_vel)")
     ros2.add_argument("--ros2-stamped", action="store_true",
-                      help="publish geometry_msgs/TwistStamped instead (Jazzy's "
-                           "diff_drive_controller)")
+                      help="publish geometry_msgs/TwistStamped instead, stamped with this "
+                           "computer's clock: what diff_drive_controller reads on ~/cmd_vel "
+                           "(Humble and Iron by default, use_stamped_vel: true; Jazzy always); "
+                           "plain Twist only with use_stamped_vel: false, on "
+                           "~/cmd_vel_unstamped")
     ros2.add_argument("--ros2-odom", default="odom", metavar="TOPIC",
                       help="odometry topic, nav_msgs/Odometry (default: odom)")
     ros2.add_argument("--ros2-image", default="camera/image_raw/compressed", metavar="TOPIC",

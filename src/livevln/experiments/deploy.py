@@ -67,8 +67,8 @@ class RunConfig:
         if not (math.isfinite(self.time_scale) and self.time_scale > 0):  # NaN would hang
             raise ConfigError(f"time_scale must be a finite number > 0, got {self.time_scale}")
         if self.motion is MotionMode.CONTINUOUS and self.robot == "http":
-            raise ConfigError("continuous motion needs a velocity robot: use --robot sim "
-                              "(velocity HTTP robots come later)")
+            raise ConfigError("continuous motion needs a velocity robot: the simulated one "
+                              "here, or a real robot's with --robot velocity-http or ros2")
 
 
 EpisodeRobot = TimedRobot | HttpRobot | VelocityUnitRobot

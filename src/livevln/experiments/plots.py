@@ -97,6 +97,29 @@ def trajectories(scene: Any, grid: Any, reference: Sequence[tuple[float, float]]
     return path
 
 
+def odometry_paths(paths: dict[str, Sequence[Sequence[float]]], path: Path, title: str = ""
+                   ) -> Path:
+    """Each runtime's path from the robot's odometry, with no map: a real robot's run, where
+    nothing knows the scene or the goal."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for name, pts in paths.items():
+        if not pts:
+            continue
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], linewidth=1.4, label=name)
+        ax.plot(pts[0][0], pts[0][1], "o", color="k", markersize=6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, odometry)")
+    ax.set_ylabel("y (m, odometry)")
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(textwrap.fill(title, 80), fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
     """eta_wait per runtime, one group of bars per profile."""
     plt = _pyplot()

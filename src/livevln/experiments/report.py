@@ -111,6 +111,13 @@ def _figure(figs: list[tuple[str, Path]], notes: list[str], where: str, title: s
 
 def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]], img: Path,
                      profile: str, episode: int) -> Path:
+    out = img / f"trajectory_{profile}_ep{episode}.png"
+    paths = {name: e["trajectory"] for name, e in chosen if "trajectory" in e}
+    if doc["config"].get("scenario") == "field":  # a real robot: its odometry, no world
+        from livevln.experiments.plots import odometry_paths
+
+        instruction = next((e.get("instruction", "") for _, e in chosen), "")
+        return odometry_paths(paths, out, f"{instruction} (odometry, measured)")
     from livevln.experiments.plots import trajectories
     from livevln.world.episodes import load_episodes
     from livevln.world.sim import World
@@ -120,10 +127,8 @@ def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]
     ep = episodes[episode]
     world = World.from_seed(ep.scene_seed, width=64, height=48)
     try:
-        return trajectories(world.scene, world.grid, ep.reference_path, ep.goal,
-                            {name: e["trajectory"] for name, e in chosen
-                             if "trajectory" in e},
-                            img / f"trajectory_{profile}_ep{episode}.png", ep.instruction)
+        return trajectories(world.scene, world.grid, ep.reference_path, ep.goal, paths, out,
+                            ep.instruction)
     finally:
         world.close()
 
