@@ -127,10 +127,11 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
     cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator", navigator,
            "--preset", preset, "--port", str(port), "--profile", profile,
            "--time-scale", str(time_scale)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     if token:
-        cmd += ["--token", token]
+        env["LIVEVLN_TOKEN"] = token  # not on the command line, where `ps` shows it
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env=env)
     try:
         wait_healthy(port)
     except ConfigError:

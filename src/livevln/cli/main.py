@@ -6,6 +6,7 @@ import argparse
 import ipaddress
 import json
 import math
+import os
 import re
 import sys
 import tempfile
@@ -232,6 +233,42 @@ def _format_option(parser: argparse.ArgumentParser) -> None:
                              "other messages then go to stderr (default: table)")
 
 
+TOKEN_ENV = "LIVEVLN_TOKEN"
+
+
+def _token_options(parser: argparse.ArgumentParser, what: str) -> None:
+    group = parser.add_argument_group(
+        "token", f"{what}; from --token-file, else ${TOKEN_ENV}, else --token (which any "
+                 "user of this machine can read in `ps`). It is never written to manifests "
+                 "or logs.")
+    group.add_argument("--token-file", type=Path, default=None, metavar="PATH",
+                       help="read the token from the first line of PATH (keep it mode 600)")
+    group.add_argument("--token", default="", metavar="TOKEN",
+                       help=f"the token itself (visible in `ps`: prefer --token-file or "
+                            f"${TOKEN_ENV})")
+
+
+def _token(args: argparse.Namespace) -> str:
+    """The token from --token-file, else $LIVEVLN_TOKEN, else --token ("" for none)."""
+    if args.token_file is not None:
+        try:
+            lines = args.token_file.read_text(encoding="utf-8").splitlines()
+        except OSError as exc:
+            raise ConfigError(f"--token-file {args.token_file}: cannot read it "
+                              f"({exc.strerror or exc})") from None
+        token = lines[0].strip() if lines else ""
+        if not token:
+            raise ConfigError(f"--token-file {args.token_file}: its first line is empty")
+        return token
+    env = os.environ.get(TOKEN_ENV, "").strip()
+    if env:
+        return env
+    if args.token:
+        print(f"livevln: warning: --token is visible to every user of this machine in `ps`; "
+              f"pass it with --token-file or ${TOKEN_ENV}", file=sys.stderr)
+    return str(args.token)
+
+
 def _quiet_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true",
                         help="no live status on stderr (the one line per episode: round, "
@@ -385,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "set --token) (default: 127.0.0.1)")
     srv.add_argument("--port", type=_port, default=8765,
                      help="TCP port, 0 picks a free one (default: 8765)")
-    srv.add_argument("--token", default="", help="require this token in every client's hello")
+    _token_options(srv, "require this token in every client's hello")
     srv.add_argument("--profile", default=None,
                      help="simulate the model time of this profile (network + inference); "
                           "without it the oracle and null navigators answer at once, which no "
@@ -467,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="wall seconds per profile second: below 1 runs faster than real "
                           "time, for simulated robots and tests; at most 100 (default: 1, real "
                           "speed)")
-    run.add_argument("--token", default="", help="the token the server requires, if any")
+    _token_options(run, "the token the server requires, if any")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
     _format_option(run)
@@ -796,7 +833,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
                               "http, velocity-http or ros2): the simulated robot runs the "
                               "episodes of --split")
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
-                          args.seed, args.time_scale, args.token, args.out, command,
+                          args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
                           quiet=args.quiet)
     from livevln.experiments.field import load_instructions
@@ -810,7 +847,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
         ros2["domain_id"] = args.ros2_domain
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
-                            args.token, args.out, command, args.step_limit, args.motion,
+                            _token(args), args.out, command, args.step_limit, args.motion,
                             fmt=args.fmt, quiet=args.quiet)
 
 
@@ -853,7 +890,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             if args.command == "serve":
                 return deploy.serve(args.navigator, args.preset, args.host, args.port,
-                                    args.token, args.profile, args.time_scale,
+                                    _token(args), args.profile, args.time_scale,
                                     args.max_frame_bytes, args.workers, args.model)
             if args.command == "run":
                 return _run(args, command)
