@@ -308,7 +308,7 @@ def test_continuous_motion_with_an_http_robot_is_refused() -> None:
     from livevln.cli.main import build_parser
     from livevln.experiments.deploy import RunConfig
 
-    with pytest.raises(ConfigError, match="velocity HTTP robots come later"):
+    with pytest.raises(ConfigError, match="continuous motion needs a velocity robot"):
         RunConfig(server="ws://127.0.0.1:1", runtimes=("livevln",),
                   profile=load_profile("navida-g1"), episodes=(), robot="http",
                   motion=CONTINUOUS)

@@ -51,8 +51,10 @@ INFER = Infer(round=0, t=0.0, frame={"pose": [EPISODE.start.x, EPISODE.start.y,
 @pytest.fixture(scope="module")
 def server():
     preset, factory = build_factory("oracle", "navida")
+    # Every client here comes from 127.0.0.1: no backoff after the wrong tokens tried on
+    # purpose (the backoff has its own tests in test_hardening.py).
     srv = NavigatorServer(ServerConfig("oracle", preset, factory, port=0, token="t0k",
-                                       max_frame_bytes=64 * 1024))
+                                       max_frame_bytes=64 * 1024, auth_backoff_s=0.0))
     with ServerThread(srv) as running:
         yield running
 

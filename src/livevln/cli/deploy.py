@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 def serve(navigator: str, preset: str, host: str, port: int, token: str,
           profile: str | None, time_scale: float, max_frame_bytes: int, workers: int,
-          model: str | None = None) -> int:
+          model: str | None = None, cert: Path | None = None, key: Path | None = None) -> int:
     import asyncio
 
     from livevln.adapters.navigators.served import INPUTS, SERVED, build_factory
@@ -60,6 +60,7 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
 
     server = NavigatorServer(ServerConfig(navigator, nav_preset, factory, host=host, port=port,
                                           token=token, max_frame_bytes=max_frame_bytes,
+                                          tls_cert=cert, tls_key=key,
                                           workers=workers, delay=delay,
                                           inputs=INPUTS[navigator]))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -143,7 +144,7 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
-        fmt: str = "table", quiet: bool = False) -> int:
+        fmt: str = "table", quiet: bool = False, ca: Path | None = None) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.deploy import RunConfig, run_realtime
@@ -160,7 +161,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
                            seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                            robot_url=robot_url, step_limit=step_limit,
-                           motion=parse_mode(motion), observer=live)
+                           motion=parse_mode(motion), observer=live, ca_file=ca)
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
@@ -193,7 +194,7 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
               step_limit: int = 500, motion: str = "discrete", fmt: str = "table",
-              quiet: bool = False) -> int:
+              quiet: bool = False, ca: Path | None = None) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.field import FieldConfig, failed
@@ -208,7 +209,8 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
                              profile=load_profile(profile_name), instructions=instructions,
                              robot=robot, robot_url=robot_url, ros2=ros2, seed=seed,
                              time_scale=time_scale, token=token, out=out,
-                             step_limit=step_limit, motion=parse_mode(motion), observer=live)
+                             step_limit=step_limit, motion=parse_mode(motion), observer=live,
+                             ca_file=ca)
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})

@@ -423,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--port", type=_port, default=8765,
                      help="TCP port, 0 picks a free one (default: 8765)")
     _token_options(srv, "require this token in every client's hello")
+    tls = srv.add_argument_group("TLS (wss://)", "both or neither; clients then use wss:// "
+                                 "and --ca when the certificate is not in their trust store")
+    tls.add_argument("--cert", type=Path, default=None, metavar="PEM",
+                     help="the server's certificate chain (PEM)")
+    tls.add_argument("--key", type=Path, default=None, metavar="PEM",
+                     help="the certificate's private key (PEM; keep it mode 600)")
     srv.add_argument("--profile", default=None,
                      help="simulate the model time of this profile (network + inference); "
                           "without it the oracle and null navigators answer at once, which no "
@@ -505,6 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "time, for simulated robots and tests; at most 100 (default: 1, real "
                           "speed)")
     _token_options(run, "the token the server requires, if any")
+    run.add_argument("--ca", type=Path, default=None, metavar="PEM",
+                     help="wss:// only: verify the server against this CA bundle (a "
+                          "self-signed server's own certificate) instead of the system's "
+                          "trust store")
     run.add_argument("--step-limit", type=_positive, default=500,
                      help="primitive steps after which an episode is ended (default: 500)")
     _format_option(run)
@@ -835,7 +845,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
-                          quiet=args.quiet)
+                          quiet=args.quiet, ca=args.ca)
     from livevln.experiments.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -848,7 +858,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             _token(args), args.out, command, args.step_limit, args.motion,
-                            fmt=args.fmt, quiet=args.quiet)
+                            fmt=args.fmt, quiet=args.quiet, ca=args.ca)
 
 
 def _redacted(argv: Sequence[str]) -> str:
@@ -891,7 +901,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.command == "serve":
                 return deploy.serve(args.navigator, args.preset, args.host, args.port,
                                     _token(args), args.profile, args.time_scale,
-                                    args.max_frame_bytes, args.workers, args.model)
+                                    args.max_frame_bytes, args.workers, args.model,
+                                    cert=args.cert, key=args.key)
             if args.command == "run":
                 return _run(args, command)
             return deploy.loopback(args.runtimes, args.profile, args.episodes, args.seed,

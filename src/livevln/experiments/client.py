@@ -38,8 +38,8 @@ def episode_label(runtime: str, index: int, total: int) -> str:
 
 
 def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0,
-                   on_connection: Callable[[str, str], None] | None = None
-                   ) -> ClientNavigator:
+                   on_connection: Callable[[str, str], None] | None = None,
+                   ca_file: Path | None = None) -> ClientNavigator:
     """``ws://`` (or ``wss://``) is a livevln server; ``streamvln+http://`` and
     ``livevln-demo+http://`` are proxies to those projects' own servers (skip mode: they know
     nothing of prefixes). A livevln server is connected to at once (raises when it cannot be)."""
@@ -51,7 +51,8 @@ def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0,
         raise ConfigError(f"--server {server!r}: expected ws://host:port, wss://host:port, "
                           "streamvln+http://... or livevln-demo+http://...")
     remote = RemoteNavigator(RemoteConfig(server, token=token,
-                                          request_timeout_s=request_timeout_s),
+                                          request_timeout_s=request_timeout_s,
+                                          ca_file=ca_file),
                              on_connection=on_connection)
     try:
         remote.connect()

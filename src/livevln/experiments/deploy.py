@@ -61,6 +61,7 @@ class RunConfig:
     robot_url: str = ""
     step_limit: int = 500
     observer: Observer | None = None  # follows the run (the CLI's live status)
+    ca_file: Path | None = None  # wss://: the CA to verify the server against
     motion: MotionMode = MotionMode.DISCRETE  # continuous: the sim robot as a velocity base
 
     def __post_init__(self) -> None:
@@ -190,7 +191,8 @@ def speed_metrics(base: SimVelocityRobot, profile: Profile) -> dict[str, float]:
 def run_realtime(config: RunConfig) -> dict[str, Any]:
     """Every runtime on every episode in real time; returns the bench-schema document."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
-                               config.observer.connection if config.observer else None)
+                               config.observer.connection if config.observer else None,
+                               config.ca_file)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     try:

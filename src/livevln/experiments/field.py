@@ -66,6 +66,7 @@ class FieldConfig:
     request_timeout_s: float = 5.0
     step_limit: int = 500
     observer: Observer | None = None  # follows the run (the CLI's live status)
+    ca_file: Path | None = None  # wss://: the CA to verify the server against
     motion: MotionMode = MotionMode.DISCRETE
 
     def __post_init__(self) -> None:
@@ -214,7 +215,8 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     one started, the robot failing to close) is in the document's ``"faults"``; the episodes
     that ran are kept either way."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
-                               config.observer.connection if config.observer else None)
+                               config.observer.connection if config.observer else None,
+                               config.ca_file)
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     faults: list[str] = []
     try:

@@ -1,23 +1,32 @@
-"""The Navigator port over the network: a client of ``livevln serve``, with deadlines, retries."""
+"""The Navigator port over the network: a client of ``livevln serve``, with deadlines, retries.
+
+``wss://`` URLs are verified against ``RemoteConfig.ca_file`` (a PEM CA bundle) or, without
+one, the system's trust store; a TLS failure is a :class:`ServerError` that says what to fix.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import ssl
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidMessage, InvalidURI
+from websockets.protocol import State
 from websockets.sync.client import ClientConnection, connect
 
 from livevln.adapters.transport.protocol import (
+    DEFAULT_LIMITS,
     MAX_FRAME_BYTES,
     Error,
     Hello,
     Infer,
+    Limits,
     Ready,
     Reply,
     Reset,
@@ -27,7 +36,7 @@ from livevln.adapters.transport.protocol import (
     units_from_wire,
     units_to_wire,
 )
-from livevln.core.errors import LiveVLNError, RemoteProtocolError
+from livevln.core.errors import ConfigError, LiveVLNError, RemoteProtocolError
 from livevln.core.validation import require_finite
 from livevln.ports.navigator import NavReply, NavRequest
 
@@ -63,9 +72,41 @@ class RemoteConfig:
     connect_timeout_s: float = 3.0
     backoff_s: float = 0.2  # first reconnect delay, doubled up to backoff_max_s
     backoff_max_s: float = 2.0
+    # wss:// only: verify the server against this CA bundle (PEM) instead of the system's
+    # trust store (a self-signed server certificate is its own CA).
+    ca_file: str | Path | None = None
 
     def __post_init__(self) -> None:
         require_finite(self, "remote")
+        if self.ca_file is not None and not self.url.startswith("wss://"):
+            raise ConfigError(f"remote.ca_file is for wss:// servers; {self.url!r} is not one "
+                              "(use wss://host:port with a server that has a certificate)")
+
+
+def client_ssl_context(config: RemoteConfig) -> ssl.SSLContext | None:
+    """The TLS context of a wss:// URL (None for ws://): TLS 1.2 or later, the server's
+    certificate and host name verified against ``ca_file`` or the system's trust store."""
+    if not config.url.startswith("wss://"):
+        return None
+    try:
+        context = ssl.create_default_context(
+            cafile=None if config.ca_file is None else str(config.ca_file))
+    except (OSError, ssl.SSLError) as exc:
+        raise ConfigError(f"remote.ca_file: cannot load {config.ca_file}: "
+                          f"{getattr(exc, 'strerror', None) or exc}") from None
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    return context
+
+
+def tls_failure(url: str, exc: ssl.SSLError) -> str:
+    """What a failed TLS handshake means, in the words an operator needs."""
+    if isinstance(exc, ssl.SSLCertVerificationError):
+        return (f"TLS failed: the server's certificate is not trusted "
+                f"({exc.verify_message or exc.reason}); pass the CA that signed it "
+                "(RemoteConfig.ca_file, --ca) or install it in the system's trust store")
+    plain = url.replace("wss://", "ws://", 1)
+    return (f"TLS failed ({exc.reason or type(exc).__name__}): the server does not speak "
+            f"wss:// (one without a certificate serves ws://: {plain})")
 
 
 class RemoteNavigator:
@@ -94,6 +135,8 @@ class RemoteNavigator:
         self.reconnects = 0
         self.failures: list[str] = []
         self._lock = threading.RLock()  # one call on the socket at a time
+        self._ssl = client_ssl_context(config)  # built once: a bad ca_file fails here
+        self._limits = DEFAULT_LIMITS  # sized from the server's welcome once it comes
 
     # ---- connection ----------------------------------------------------------------------
 
@@ -103,11 +146,20 @@ class RemoteNavigator:
         try:
             # A long-lived connection: enter the context ourselves (close() leaves it).
             ws = connect(self.config.url, open_timeout=self.config.connect_timeout_s,
-                         max_size=4 * MAX_FRAME_BYTES, compression=None).__enter__()
+                         max_size=4 * MAX_FRAME_BYTES, compression=None,
+                         ssl=self._ssl).__enter__()
+        except ssl.SSLError as exc:
+            raise ServerError(f"cannot open {self.config.url}: "
+                              f"{tls_failure(self.config.url, exc)}") from None
+        except InvalidMessage as exc:
+            hint = (" (a TLS server? use wss://)" if self.config.url.startswith("ws://")
+                    else "")
+            raise ServerError(f"cannot open {self.config.url}: {exc}{hint}") from None
         except (InvalidURI, InvalidHandshake) as exc:
             raise ServerError(f"cannot open {self.config.url}: {exc}") from None
-        try:
+        with contextlib.suppress(ConnectionClosed):  # refused at once: the reason is queued
             ws.send(encode(Hello(token=self.config.token)))
+        try:
             answer = decode(self._recv(ws, self.config.connect_timeout_s))
         except (ConnectionClosed, TimeoutError, RemoteProtocolError) as exc:
             ws.close()
@@ -119,8 +171,23 @@ class RemoteNavigator:
             ws.close()
             raise ServerError(f"expected welcome, got {type(answer).__name__}")
         self._ws, self.welcome = ws, answer
+        self._limits = Limits(max_frame_bytes=max(answer.max_frame_bytes, MAX_FRAME_BYTES),
+                              horizon=answer.horizon)
         self._backoff = self.config.backoff_s
         return answer
+
+    def _decode(self, data: bytes) -> Any:
+        return decode(data, self._limits)
+
+    def _drop_if_closed(self) -> None:
+        """Forget a connection the server closed normally (1000: the session was idle past
+        the server's idle_timeout_s), so that the next call reconnects before it sends. A
+        connection lost any other way still fails the call that finds it gone."""
+        ws = self._ws
+        if ws is not None and ws.state is State.CLOSED and ws.close_code == 1000:
+            log.info("server %s closed the idle session (%s): reconnecting", self.config.url,
+                     ws.close_reason or "no reason given")
+            self.close()
 
     @staticmethod
     def _recv(ws: ClientConnection, timeout: float) -> bytes:
@@ -139,6 +206,7 @@ class RemoteNavigator:
         """Tell the server which episode comes next (kept, and replayed after a reconnect)."""
         with self._lock:
             self._reset = reset
+            self._drop_if_closed()
             if self._ws is None:
                 self.connect()
             self._send_reset()
@@ -148,7 +216,7 @@ class RemoteNavigator:
         self._ws.send(encode(self._reset))
         deadline = time.monotonic() + max(self.config.request_timeout_s, 10.0)
         while True:
-            answer = decode(self._recv(self._ws, max(0.01, deadline - time.monotonic())))
+            answer = self._decode(self._recv(self._ws, max(0.01, deadline - time.monotonic())))
             if isinstance(answer, Ready):
                 return
             if isinstance(answer, Error):
@@ -157,6 +225,7 @@ class RemoteNavigator:
     def _ensure(self, deadline: float) -> bool:
         """Reconnect (replaying the episode's reset) with exponential backoff until the
         call's deadline; False when the server stayed unreachable."""
+        self._drop_if_closed()
         while self._ws is None:
             now = time.monotonic()
             if now < self._next_attempt:
@@ -214,7 +283,7 @@ class RemoteNavigator:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TimeoutError
-                answer = decode(self._recv(self._ws, left))
+                answer = self._decode(self._recv(self._ws, left))
                 if isinstance(answer, Reply) and answer.round == request.round:
                     received = time.monotonic()
                     if self.connection == "lost":  # lost to a deadline, never disconnected

@@ -1,17 +1,63 @@
-"""Wire messages of the livevln protocol (version 1) and the table that encodes and decodes them."""
+"""Wire messages of the livevln protocol (version 1) and the table that encodes and decodes them.
+
+Every field of every message is checked when a frame is decoded (:data:`SCHEMA`): its type, its
+range and its length, sized from the frame limit and the navigator's horizon (:class:`Limits`).
+A frame that breaks the contract is a :class:`FieldError` naming the field (``infer.pending``,
+``reset.seed``) before any of its values reaches a navigator, a profile or an allocation.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from livevln.adapters.transport.codec import pack, unpack
+from livevln.adapters.transport.codec import Bounds, pack, unpack
+from livevln.adapters.transport.codec import FieldError as FieldError  # re-exported
 from livevln.core.errors import RemoteProtocolError
-from livevln.core.units import ActionUnit, Kind
+from livevln.core.units import MAX_STEPS, ActionUnit, Kind
 
 PROTOCOL_VERSION = 1
 MAX_FRAME_BYTES = 4 * 1024 * 1024
+HELLO_FRAME_BYTES = 64 * 1024  # the first frame's limit: a hello is a few dozen bytes
+
+MAX_TOKEN_CHARS = 1_024
+MAX_NAME_CHARS = 256  # a client's or navigator's name, a session id, an error code
+MAX_TEXT_CHARS = 8_192  # an instruction, an error message
+MAX_REPLY_TEXT_CHARS = 65_536  # a model's raw answer
+MAX_T_S = 1e7  # |t|: seconds since the episode started (115 days)
+MAX_STEPS_SINCE_LAST = 1_000_000
+MAX_FRAME_KEYS = 32
+MAX_TIMING_KEYS = 64
+MAX_COORDINATE = 1e9  # |x|, |y|, |yaw| of a pose
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """What a decoder accepts: the frame limit, the navigator's horizon (a request's pending
+    prefix and a reply's units hold at most ``2 * horizon`` units) and the objects one frame
+    may hold in all."""
+
+    max_frame_bytes: int = MAX_FRAME_BYTES
+    horizon: int = 64
+    max_objects: int = 16_384
+
+    @property
+    def max_units(self) -> int:
+        return 2 * self.horizon
+
+    def bounds(self) -> Bounds:
+        return Bounds(max_objects=self.max_objects, max_depth=32,
+                      max_str_len=min(self.max_frame_bytes, 4 * MAX_REPLY_TEXT_CHARS),
+                      max_bin_len=self.max_frame_bytes,
+                      max_array_len=min(4_096, self.max_objects), max_map_len=256)
+
+
+DEFAULT_LIMITS = Limits()
+HELLO_LIMITS = Limits(max_frame_bytes=HELLO_FRAME_BYTES, horizon=1, max_objects=64)
 
 
 def units_to_wire(units: tuple[ActionUnit, ...]) -> list[list[Any]]:
@@ -89,9 +135,9 @@ class Reply:
 
 @dataclass(frozen=True, slots=True)
 class Error:
-    """A typed error for this client only; never a traceback."""
+    """A typed error for this client only; never a traceback (codes: docs/deployment.md)."""
 
-    code: str  # bad_token | version | malformed | frame_too_large | no_episode | internal
+    code: str
     message: str
     round: int | None = None
 
@@ -105,6 +151,191 @@ TYPES: dict[str, type] = {
 NAMES = {cls: name for name, cls in TYPES.items()}
 
 
+# ---- field checks --------------------------------------------------------------------------
+
+Check = Callable[[Any, str, Limits], Any]
+"""(value, where, limits) -> the value to use (numbers normalized), or a FieldError."""
+
+
+def _short(value: Any) -> str:
+    """A peer's value in an error message: its repr, cut short (never a whole frame)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _kind(value: Any) -> str:
+    return type(value).__name__
+
+
+def _int(lo: int, hi: int) -> Check:
+    def check(value: Any, where: str, limits: Limits) -> int:
+        if type(value) is not int:  # bool is an int to Python, never to the protocol
+            raise FieldError(where, f"must be an integer, got {_kind(value)}")
+        if not lo <= value <= hi:
+            raise FieldError(where, f"must be in {lo}..{hi}, got {_short(value)}")
+        return value
+
+    return check
+
+
+def _number(value: Any, where: str, lo: float, hi: float) -> float:
+    if type(value) not in (int, float):
+        raise FieldError(where, f"must be a number, got {_kind(value)}")
+    if type(value) is int and not -2**63 <= value < 2**63:
+        raise FieldError(where, f"must be in {lo:g}..{hi:g}, got {_short(value)}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise FieldError(where, f"must be a finite number, got {number}")
+    if not lo <= number <= hi:
+        raise FieldError(where, f"must be in {lo:g}..{hi:g}, got {number:g}")
+    return number
+
+
+def _float(lo: float, hi: float) -> Check:
+    def check(value: Any, where: str, limits: Limits) -> float:
+        return _number(value, where, lo, hi)
+
+    return check
+
+
+def _bool(value: Any, where: str, limits: Limits) -> bool:
+    if type(value) is not bool:
+        raise FieldError(where, f"must be true or false, got {_kind(value)}")
+    return value
+
+
+def _str(max_chars: int) -> Check:
+    def check(value: Any, where: str, limits: Limits) -> str:
+        if type(value) is not str:
+            raise FieldError(where, f"must be a string, got {_kind(value)}")
+        if len(value) > max_chars:
+            raise FieldError(where, f"{len(value)} characters, more than {max_chars}")
+        return value
+
+    return check
+
+
+def _optional(inner: Check) -> Check:
+    def check(value: Any, where: str, limits: Limits) -> Any:
+        return None if value is None else inner(value, where, limits)
+
+    return check
+
+
+def _units(value: Any, where: str, limits: Limits) -> list[list[Any]]:
+    if type(value) is not list:
+        raise FieldError(where, f"must be an array of [kind, steps], got {_kind(value)}")
+    if len(value) > limits.max_units:
+        raise FieldError(where, f"{len(value)} units, more than {limits.max_units} "
+                                f"(twice the navigator's horizon of {limits.horizon})")
+    for i, unit in enumerate(value):
+        if (type(unit) is not list or len(unit) != 2 or type(unit[0]) is not str
+                or type(unit[1]) is not int):
+            raise FieldError(f"{where}[{i}]", f"must be [kind, steps], got {_short(unit)}")
+        kind, steps = unit
+        if kind not in _KINDS:
+            raise FieldError(f"{where}[{i}]", f"unknown kind {_short(kind)}; "
+                                              f"expected one of {', '.join(_KINDS)}")
+        if not 0 <= steps <= MAX_STEPS:
+            raise FieldError(f"{where}[{i}]", f"steps must be in 0..{MAX_STEPS}, got "
+                                              f"{_short(steps)}")
+        if steps == 0 and kind != Kind.STOP.value:
+            raise FieldError(f"{where}[{i}]", f"a {kind} unit needs 1..{MAX_STEPS} steps")
+    return value
+
+
+_KINDS = tuple(k.value for k in Kind)
+
+
+def _keys(value: dict[Any, Any], where: str, max_keys: int) -> None:
+    if len(value) > max_keys:
+        raise FieldError(where, f"{len(value)} keys, more than {max_keys}")
+    for key in value:
+        if type(key) is not str or len(key) > MAX_NAME_CHARS:
+            raise FieldError(where, f"keys must be strings of up to {MAX_NAME_CHARS} "
+                                    f"characters, got {_short(key)}")
+
+
+def _map(value: Any, where: str, limits: Limits) -> dict[str, Any]:
+    """A map of string keys whose content its user checks (a VLN-CE episode entry)."""
+    if type(value) is not dict:
+        raise FieldError(where, f"must be a map, got {_kind(value)}")
+    _keys(value, where, 256)
+    return value
+
+
+def _frame(value: Any, where: str, limits: Limits) -> dict[str, Any]:
+    if type(value) is not dict:
+        raise FieldError(where, f"must be a map, got {_kind(value)}")
+    _keys(value, where, MAX_FRAME_KEYS)
+    out = dict(value)
+    if "pose" in out:
+        pose = out["pose"]
+        if type(pose) is not list or len(pose) != 3:
+            raise FieldError(f"{where}.pose", f"must be [x, y, yaw], got {_short(pose)}")
+        out["pose"] = [_number(v, f"{where}.pose[{i}]", -MAX_COORDINATE, MAX_COORDINATE)
+                       for i, v in enumerate(pose)]
+    if "rgb_jpeg" in out:
+        jpeg = out["rgb_jpeg"]
+        if type(jpeg) is not bytes:
+            raise FieldError(f"{where}.rgb_jpeg", f"must be bytes, got {_kind(jpeg)}")
+        if len(jpeg) > limits.max_frame_bytes:
+            raise FieldError(f"{where}.rgb_jpeg", f"{len(jpeg)} bytes, more than "
+                                                  f"{limits.max_frame_bytes}")
+    if "bumped" in out:
+        _bool(out["bumped"], f"{where}.bumped", limits)
+    return out
+
+
+def _timing(value: Any, where: str, limits: Limits) -> dict[str, float]:
+    if type(value) is not dict:
+        raise FieldError(where, f"must be a map, got {_kind(value)}")
+    _keys(value, where, MAX_TIMING_KEYS)
+    return {k: _number(v, f"{where}.{k}", -1e9, 1e9) for k, v in value.items()}
+
+
+def _names(value: Any, where: str, limits: Limits) -> list[str]:
+    if type(value) is not list or len(value) > 16:
+        raise FieldError(where, f"must be an array of up to 16 names, got {_short(value)}")
+    return [_str(MAX_NAME_CHARS)(v, f"{where}[{i}]", limits) for i, v in enumerate(value)]
+
+
+_NAME = _str(MAX_NAME_CHARS)
+_VERSION = _int(0, 2**31 - 1)
+_ROUND = _int(0, INT64_MAX)
+
+SCHEMA: dict[type, dict[str, Check]] = {
+    Hello: {"protocol_version": _VERSION, "token": _str(MAX_TOKEN_CHARS), "client": _NAME},
+    Reset: {"instruction": _str(MAX_TEXT_CHARS), "episode": _map,
+            "seed": _int(INT64_MIN, INT64_MAX), "index": _int(0, 2**32 - 1)},
+    Infer: {"round": _ROUND, "t": _float(-MAX_T_S, MAX_T_S), "frame": _frame,
+            "pending": _units, "progress": _float(0.0, 1.0),
+            "steps_since_last": _int(0, MAX_STEPS_SINCE_LAST),
+            "instruction": _str(MAX_TEXT_CHARS)},
+    Welcome: {"protocol_version": _VERSION, "session": _NAME, "navigator": _NAME,
+              "grammar": _NAME, "horizon": _int(1, 1_024),
+              "max_frame_bytes": _int(1, 2**31 - 1), "supports_prefix": _bool,
+              "inputs": _names},
+    Ready: {"session": _NAME},
+    Reply: {"round": _ROUND, "units": _units, "readable": _bool,
+            "text": _str(MAX_REPLY_TEXT_CHARS), "timing": _timing},
+    Error: {"code": _NAME, "message": _str(MAX_TEXT_CHARS), "round": _optional(_ROUND)},
+}
+"""Every field of every message and its check: one table for the whole protocol."""
+
+
+def _names_of(keys: set[Any]) -> str:
+    """Up to five of a peer's field names, each cut short (keys may be bytes too)."""
+    shown = sorted(keys, key=repr)[:5]
+    more = len(keys) - len(shown)
+    text = ", ".join((k if len(k) <= 40 else k[:37] + "...") if isinstance(k, str) else _short(k)
+                     for k in shown)
+    return text + (f" and {more} more" if more > 0 else "")
+
+
+# ---- encoding and decoding -----------------------------------------------------------------
+
+
 def encode(message: Any) -> bytes:
     name = NAMES.get(type(message))
     if name is None:
@@ -112,23 +343,23 @@ def encode(message: Any) -> bytes:
     return pack({"type": name, **dataclasses.asdict(message)})
 
 
-def decode(data: bytes) -> Any:
-    """One frame to its message; a frame that breaks the contract is a RemoteProtocolError."""
-    raw = unpack(data)
+def decode(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
+    """One frame to its message; a frame that breaks the contract is a RemoteProtocolError
+    (a FieldError naming the field when a field is to blame)."""
+    raw = unpack(data, limits.bounds())
     name = raw.pop("type", None)
     cls = TYPES.get(name) if isinstance(name, str) else None
     if cls is None:
-        raise RemoteProtocolError(f"unknown message type {name!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(raw) - set(fields)
+        raise RemoteProtocolError(f"unknown message type {_short(name)}")
+    checks = SCHEMA[cls]
+    unknown = set(raw) - set(checks)
     if unknown:
-        raise RemoteProtocolError(f"{name}: unknown field(s) {', '.join(sorted(unknown))}")
-    missing = [n for n, f in fields.items()
-               if n not in raw and f.default is dataclasses.MISSING
+        raise FieldError(name, f"unknown field(s) {_names_of(unknown)}")
+    fields = dataclasses.fields(cls)
+    missing = [f.name for f in fields
+               if f.name not in raw and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:
-        raise RemoteProtocolError(f"{name}: missing field(s) {', '.join(missing)}")
-    try:
-        return cls(**raw)
-    except TypeError as exc:
-        raise RemoteProtocolError(f"{name}: {exc}") from None
+        raise FieldError(name, f"missing field(s) {', '.join(missing)}")
+    values = {key: checks[key](value, f"{name}.{key}", limits) for key, value in raw.items()}
+    return cls(**values)

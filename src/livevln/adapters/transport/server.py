@@ -1,8 +1,16 @@
 """The navigator server: WebSocket + msgpack, a navigator per session, inference off the loop.
 
+Before a client has authenticated it may send one frame of at most ``HELLO_FRAME_BYTES``
+within ``hello_timeout_s``; only then does the connection take frames of ``max_frame_bytes``.
+Every frame is decoded within bounds (objects, depth, lengths) and every field is checked
+(protocol.SCHEMA) before use; frames above a few KiB are decoded off the event loop. Sessions,
+open connections, messages per second per session and failed authentications per address are
+limited (``ServerConfig``; docs/deployment.md, "Security").
+
 Logs (logger ``livevln.server``): INFO for each session opened and closed (peer, session id,
 navigator, duration, requests served) and each episode reset; WARNING for each error sent to a
-client (code and message; never a traceback to the client); ERROR with the traceback only for a
+client (code and message; never a traceback to the client; at most one line a second per
+session and code, with a count of the lines held back); ERROR with the traceback only for a
 navigator or server bug; DEBUG for every request's timing (round, queue, inference and total
 ms, units returned), and every ``summary_every_s`` an INFO summary of each busy session.
 """
@@ -11,26 +19,38 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
+import hashlib
+import hmac
 import http
 import logging
+import math
 import secrets
 import signal
+import ssl
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
 from livevln.adapters.transport.protocol import (
+    HELLO_FRAME_BYTES,
+    HELLO_LIMITS,
     MAX_FRAME_BYTES,
+    MAX_TEXT_CHARS,
     PROTOCOL_VERSION,
     Error,
+    FieldError,
     Hello,
     Infer,
+    Limits,
     Ready,
     Reply,
     Reset,
@@ -40,7 +60,7 @@ from livevln.adapters.transport.protocol import (
     units_from_wire,
     units_to_wire,
 )
-from livevln.core.errors import LiveVLNError, RemoteProtocolError
+from livevln.core.errors import ConfigError, LiveVLNError, RemoteProtocolError
 from livevln.core.validation import require_finite
 from livevln.core.variants import NavigatorPreset
 from livevln.ports.navigator import Navigator, NavRequest, Observation
@@ -49,6 +69,9 @@ log = logging.getLogger("livevln.server")
 
 # Builds the session's navigator for an episode; may be slow (it runs in the worker pool).
 NavigatorFactory = Callable[[Reset], Navigator]
+
+INLINE_DECODE_BYTES = 4 * 1024
+"""Frames up to this size are decoded on the event loop; larger ones in the decode pool."""
 
 
 @dataclass(slots=True)
@@ -59,8 +82,9 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 8765
     token: str = ""
-    max_frame_bytes: int = MAX_FRAME_BYTES
+    max_frame_bytes: int = MAX_FRAME_BYTES  # after the hello (before it: HELLO_FRAME_BYTES)
     workers: int = 4
+    # Each of the TLS handshake, the WebSocket handshake and the hello must come this fast.
     hello_timeout_s: float = 5.0
     inputs: tuple[str, ...] = ("pose",)  # what the navigator needs in a frame
     # Simulated model time: built per episode from its reset, then (request, n_units) ->
@@ -69,9 +93,84 @@ class ServerConfig:
     # Per-request timing is logged at DEBUG (10 requests/s per robot); each session's
     # requests are summed up at INFO at most this often (None: only when it closes).
     summary_every_s: float | None = 60.0
+    # TLS: a PEM certificate (chain) and its private key; both or neither. With them the
+    # server speaks wss:// only (TLS 1.2 or later).
+    tls_cert: str | Path | None = None
+    tls_key: str | Path | None = None
+    max_delay_s: float = 30.0  # the most simulated model time one reply may take
+    max_sessions: int = 32  # authenticated sessions at once; more are refused with "busy"
+    # Open connections, authenticated or not; beyond it the oldest unauthenticated one is
+    # dropped. Keep it well under the descriptor limit (ulimit -n).
+    max_connections: int = 256
+    idle_timeout_s: float | None = 300.0  # an authenticated session silent this long is closed
+    rate_per_s: float = 100.0  # messages per second per session, on average...
+    rate_burst: int = 200  # ...and at once; beyond: an error "rate_limited", the frame dropped
+    # Bytes per second per session (bursts of two full frames): beyond, the server reads the
+    # session's frames more slowly and TCP pushes back on its sender.
+    rate_bytes_per_s: float = 8 * 1024 * 1024
+    # After the n-th failed authentication in a row from an address, refuse it ("backoff")
+    # for auth_backoff_s * 2**(n-1) seconds, at most auth_backoff_max_s (0: no backoff).
+    auth_backoff_s: float = 0.5
+    auth_backoff_max_s: float = 60.0
 
     def __post_init__(self) -> None:
         require_finite(self, "server")
+        positive = {"max_frame_bytes": self.max_frame_bytes, "workers": self.workers,
+                    "hello_timeout_s": self.hello_timeout_s, "max_sessions": self.max_sessions,
+                    "max_connections": self.max_connections, "rate_per_s": self.rate_per_s,
+                    "rate_burst": self.rate_burst, "rate_bytes_per_s": self.rate_bytes_per_s}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"server.{name} must be positive, got {value}")
+        for name, value in {"max_delay_s": self.max_delay_s,
+                            "auth_backoff_s": self.auth_backoff_s}.items():
+            if value < 0:
+                raise ConfigError(f"server.{name} must be >= 0, got {value}")
+        if self.idle_timeout_s is not None and not self.idle_timeout_s > 0:
+            raise ConfigError(f"server.idle_timeout_s must be positive or None, got "
+                              f"{self.idle_timeout_s}")
+        if self.summary_every_s is not None and self.summary_every_s < 0:
+            raise ConfigError(f"server.summary_every_s must be >= 0 or None, got "
+                              f"{self.summary_every_s}")
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"server.port must be in 0..65535, got {self.port}")
+        if self.max_frame_bytes < 1024:
+            raise ConfigError(f"server.max_frame_bytes must be at least 1024, got "
+                              f"{self.max_frame_bytes}")
+        if self.max_connections < self.max_sessions:
+            raise ConfigError(f"server.max_connections ({self.max_connections}) must be at "
+                              f"least server.max_sessions ({self.max_sessions})")
+        if self.auth_backoff_max_s < self.auth_backoff_s:
+            raise ConfigError(f"server.auth_backoff_max_s ({self.auth_backoff_max_s}) must be "
+                              f"at least server.auth_backoff_s ({self.auth_backoff_s})")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ConfigError("server.tls_cert and server.tls_key go together: give both "
+                              "(wss://) or neither (ws://)")
+
+    @property
+    def scheme(self) -> str:
+        return "ws" if self.tls_cert is None else "wss"
+
+
+def server_ssl_context(cert: str | Path, key: str | Path) -> ssl.SSLContext:
+    """A server-side TLS context (TLS 1.2 or later) with this certificate chain and key."""
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    try:
+        context.load_cert_chain(str(cert), str(key))
+    except (OSError, ssl.SSLError) as exc:
+        raise ConfigError(f"server.tls_cert / server.tls_key: cannot load {cert} with {key}: "
+                          f"{getattr(exc, 'strerror', None) or exc}") from None
+    return context
+
+
+def token_matches(given: object, expected: str) -> bool:
+    """Compare a client's token in constant time, whatever its type or length."""
+    if not isinstance(given, str):
+        return False
+    digest = [hashlib.sha256(s.encode("utf-8", "surrogatepass")).digest()
+              for s in (given, expected)]
+    return hmac.compare_digest(digest[0], digest[1])
 
 
 @dataclass(slots=True)
@@ -97,6 +196,8 @@ class _Timings:
 @dataclass(slots=True)
 class _Session:
     id: str
+    bucket: TokenBucket  # messages
+    inflow: TokenBucket  # bytes
     peer: str = "?"
     opened: float = 0.0  # monotonic
     navigator: Navigator | None = None
@@ -113,6 +214,8 @@ class ServerStats:
     sessions_active: int = 0
     requests: int = 0
     errors: dict[str, int] = field(default_factory=dict)
+    connections_shed: int = 0  # unauthenticated connections dropped to stay under the limits
+    accept_failures: int = 0  # accept() failing for want of descriptors (EMFILE, ENFILE)
 
 
 class NavigatorServer:
@@ -121,8 +224,18 @@ class NavigatorServer:
     def __init__(self, config: ServerConfig) -> None:
         self.config = config
         self.stats = ServerStats()
+        self._ssl = (None if config.tls_cert is None or config.tls_key is None
+                     else server_ssl_context(config.tls_cert, config.tls_key))
         self._pool = ThreadPoolExecutor(max_workers=config.workers,
                                         thread_name_prefix="livevln-infer")
+        self._decoder = ThreadPoolExecutor(max_workers=2, thread_name_prefix="livevln-decode")
+        self._limits = Limits(max_frame_bytes=config.max_frame_bytes,
+                              horizon=config.preset.horizon)
+        self._auth = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
+        self._connections: Connections[ServerConnection] = Connections()
+        self._throttle = LogThrottle(1.0)
+        self._exhausted = 0  # accept() failures since descriptors last ran out
+        self._halt = threading.Event()  # set on stop: wakes workers out of simulated time
         self._stop: asyncio.Event | None = None
         self.bound_port: int | None = None
 
@@ -135,49 +248,170 @@ class NavigatorServer:
             return connection.respond(http.HTTPStatus.OK, body)
         return None
 
+    # ---- connections and descriptors -----------------------------------------------------
+
+    def _connection_class(self) -> type[ServerConnection]:
+        """A ServerConnection that tells the server when its socket opens and closes."""
+        server = self
+
+        class _Tracked(ServerConnection):
+            def connection_made(self, transport: asyncio.BaseTransport) -> None:
+                super().connection_made(transport)
+                server._opened(self)
+
+            def connection_lost(self, exc: Exception | None) -> None:
+                server._connections.closed(self)
+                super().connection_lost(exc)
+
+        return _Tracked
+
+    def _opened(self, conn: ServerConnection) -> None:
+        now = time.monotonic()
+        if self._exhausted:
+            held = self._throttle.allow("descriptors-back", now, every_s=60.0)
+            if held is not None:
+                log.info("accepting connections again after %d failed accepts", self._exhausted)
+            self._exhausted = 0
+        self._connections.opened(conn, now)
+        over = self._connections.count - self.config.max_connections
+        if over > 0:
+            self._shed(self._connections.oldest_unauthenticated(over),
+                       f"over max_connections={self.config.max_connections}", now)
+
+    def _shed(self, victims: list[ServerConnection], why: str, now: float) -> None:
+        for conn in victims:
+            self._connections.authenticated(conn)  # counted once, even if abort is slow
+            with contextlib.suppress(Exception):
+                conn.transport.abort()
+        self.stats.connections_shed += len(victims)
+        held = self._throttle.allow(f"shed:{why}", now) if victims else None
+        if held is not None:
+            log.warning("dropped %d unauthenticated connection(s) %s (%d open)%s", len(victims),
+                        why, self._connections.count,
+                        f"; {held} such lines held back" if held else "")
+
+    def _loop_error(self, previous: Any) -> Callable[[asyncio.AbstractEventLoop,
+                                                      dict[str, Any]], None]:
+        """The loop's exception handler: accept() out of descriptors (asyncio retries it
+        every second) is logged once a minute at most, and sheds the unauthenticated
+        connections older than a second; anything else goes to the previous handler."""
+
+        def handle(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+            exc = context.get("exception")
+            if isinstance(exc, OSError) and exc.errno in (errno.EMFILE, errno.ENFILE):
+                self.stats.accept_failures += 1
+                self._exhausted += 1
+                now = time.monotonic()
+                held = self._throttle.allow("descriptors", now, every_s=60.0)
+                if held is not None:
+                    log.warning("out of file descriptors (%s): new connections wait; existing "
+                                "sessions are served; dropping unauthenticated connections "
+                                "older than 1 s%s", errno.errorcode.get(exc.errno or 0, exc),
+                                f" ({held} more failed accepts in the last minute)"
+                                if held else "")
+                self._shed(self._connections.oldest_unauthenticated(
+                    self._connections.unauthenticated, opened_before=now - 1.0),
+                    "for want of file descriptors", now)
+                return
+            if previous is not None:
+                previous(loop, context)
+            else:
+                loop.default_exception_handler(context)
+
+        return handle
+
     # ---- one WebSocket session -----------------------------------------------------------
 
     async def _send_error(self, ws: ServerConnection, code: str, message: str,
                           round_: int | None = None, session: _Session | None = None) -> None:
+        if len(message) > MAX_TEXT_CHARS:
+            message = message[:MAX_TEXT_CHARS - 3] + "..."
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1
         if session is not None:
             session.errors += 1
-        log.warning("session %s (%s): error %s sent%s: %s",
-                    "-" if session is None else session.id, _peer(ws), code,
-                    "" if round_ is None else f" for round {round_}", message)
+        key = f"{'-' if session is None else session.id}:{code}"
+        held = self._throttle.allow(key, time.monotonic())
+        if held is not None:
+            log.warning("session %s (%s): error %s sent%s: %s%s",
+                        "-" if session is None else session.id, _peer(ws), code,
+                        "" if round_ is None else f" for round {round_}", message,
+                        f" ({held} more since the last line)" if held else "")
         with contextlib.suppress(ConnectionClosed):
             await ws.send(encode(Error(code, message, round_)))
 
-    async def _handler(self, ws: ServerConnection) -> None:
+    async def _refuse(self, ws: ServerConnection, code: str, message: str, close_code: int,
+                      reason: str) -> None:
+        await self._send_error(ws, code, message)
+        with contextlib.suppress(ConnectionClosed):
+            await ws.close(close_code, reason)
+
+    async def _hello(self, ws: ServerConnection) -> Hello | None:
+        """The client's hello, authenticated; None when refused (the reason sent and logged)."""
         cfg = self.config
+        host = _host(ws)
         try:
             first = await asyncio.wait_for(ws.recv(), cfg.hello_timeout_s)
         except (TimeoutError, ConnectionClosed) as exc:
+            oversized = (isinstance(exc, ConnectionClosed) and exc.sent is not None
+                         and exc.sent.code == 1009)
+            if oversized:  # reset at once: reading the rest to its end would cost as much
+                self._auth.failed(host, time.monotonic())
+                ws.transport.abort()
             log.info("connection from %s dropped before its hello (%s)", _peer(ws),
-                     "timeout" if isinstance(exc, TimeoutError) else "closed")
-            return
+                     "timeout" if isinstance(exc, TimeoutError) else
+                     f"a first frame over {HELLO_FRAME_BYTES} bytes" if oversized else "closed")
+            return None
+        wait = self._auth.wait_s(host, time.monotonic())
+        if wait > 0:  # the hello is answered, neither decoded nor compared
+            await self._refuse(ws, "backoff", f"too many failed authentications from {host}; "
+                                              f"retry in {wait:.1f} s", 1013, "backoff")
+            return None
         try:
-            hello = decode(first) if isinstance(first, bytes) else None
+            if not isinstance(first, bytes):
+                raise RemoteProtocolError("the first message must be a binary hello")
+            hello = decode(first, HELLO_LIMITS)  # at most 64 KiB and 64 objects: at once
+            if not isinstance(hello, Hello):
+                raise RemoteProtocolError("the first message must be a hello")
         except RemoteProtocolError as exc:
-            await self._send_error(ws, "malformed", str(exc))
-            await ws.close(1002, "malformed hello")
-            return
-        if not isinstance(hello, Hello):
-            await self._send_error(ws, "malformed", "the first message must be a hello")
-            await ws.close(1002, "expected hello")
-            return
+            self._auth.failed(host, time.monotonic())
+            if _about_token(exc):
+                await self._refuse(ws, "bad_token", "the token is missing or wrong", 1008,
+                                   "bad token")
+            else:
+                await self._refuse(ws, "malformed", str(exc), 1002, "malformed hello")
+            return None
         if hello.protocol_version != PROTOCOL_VERSION:
-            await self._send_error(ws, "version", f"server speaks protocol {PROTOCOL_VERSION}, "
-                                                  f"client {hello.protocol_version}")
-            await ws.close(1002, "protocol version")
+            await self._refuse(ws, "version", f"server speaks protocol {PROTOCOL_VERSION}, "
+                                              f"client {hello.protocol_version}", 1002,
+                               "protocol version")
+            return None
+        if cfg.token and not token_matches(hello.token, cfg.token):
+            backoff = self._auth.failed(host, time.monotonic())
+            await self._refuse(ws, "bad_token", "the token is missing or wrong"
+                               + (f"; this address may retry in {backoff:.1f} s"
+                                  if backoff else ""), 1008, "bad token")
+            return None
+        self._auth.succeeded(host)
+        return hello
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        cfg = self.config
+        hello = await self._hello(ws)
+        if hello is None:
             return
-        if cfg.token and not secrets.compare_digest(hello.token, cfg.token):
-            await self._send_error(ws, "bad_token", "the token is missing or wrong")
-            await ws.close(1008, "bad token")
+        if self.stats.sessions_active >= cfg.max_sessions:
+            await self._refuse(ws, "busy", f"the server serves at most {cfg.max_sessions} "
+                                           "sessions at once; retry later", 1013, "busy")
             return
+        self._connections.authenticated(ws)
+        ws.protocol.max_message_size = 4 * cfg.max_frame_bytes  # over 4x: closed with 1009
         opened = time.monotonic()
         session = _Session(id=secrets.token_hex(4), peer=_peer(ws), opened=opened,
-                           window_start=opened)
+                           window_start=opened,
+                           bucket=TokenBucket(cfg.rate_per_s, float(cfg.rate_burst)),
+                           inflow=TokenBucket(cfg.rate_bytes_per_s,
+                                              max(cfg.rate_bytes_per_s,
+                                                  2.0 * cfg.max_frame_bytes)))
         self.stats.sessions_opened += 1
         self.stats.sessions_active += 1
         log.info("session %s opened from %s (client %s, navigator %s)", session.id,
@@ -186,8 +420,19 @@ class NavigatorServer:
             await ws.send(encode(Welcome(PROTOCOL_VERSION, session.id, cfg.name, cfg.preset.name,
                                          cfg.preset.horizon, cfg.max_frame_bytes, True,
                                          list(cfg.inputs))))
-            async for data in ws:
+            while True:
+                try:
+                    async with asyncio.timeout(cfg.idle_timeout_s):
+                        data = await ws.recv()
+                except TimeoutError:
+                    log.info("session %s: no message for %g s: closing it", session.id,
+                             cfg.idle_timeout_s)
+                    await ws.close(1000, "idle timeout")
+                    break
                 await self._on_message(ws, session, data)
+                owed = session.inflow.take(len(data), time.monotonic())
+                if owed > 0:  # read this session more slowly: TCP pushes back on its sender
+                    await self._pause(owed)
         except ConnectionClosed:
             pass
         except Exception:  # a bug of ours: the traceback stays here, the client gets a code
@@ -201,43 +446,62 @@ class NavigatorServer:
                      time.monotonic() - session.opened, session.requests, session.errors,
                      ws.close_code)
 
+    async def _pause(self, seconds: float) -> None:
+        """Wait, unless the server stops meanwhile."""
+        assert self._stop is not None
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._stop.wait(), seconds)
+
+    async def _decode(self, data: bytes) -> Any:
+        """Decode a frame within the session's limits; a large one off the event loop."""
+        if len(data) <= INLINE_DECODE_BYTES:
+            return decode(data, self._limits)
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._decoder, decode, data, self._limits)
+
     async def _on_message(self, ws: ServerConnection, session: _Session, data: Any) -> None:
+        cfg = self.config
         received = time.monotonic()
+        if not session.bucket.allow(received):
+            await self._send_error(ws, "rate_limited",
+                                   f"more than {cfg.rate_per_s:g} messages per second (burst "
+                                   f"{cfg.rate_burst}): this one was dropped", session=session)
+            return
         if isinstance(data, str):
             await self._send_error(ws, "malformed", "text frames are not accepted; send msgpack",
                                    session=session)
             return
-        if len(data) > self.config.max_frame_bytes:
+        if len(data) > cfg.max_frame_bytes:
             await self._send_error(ws, "frame_too_large",
                                    f"frame of {len(data)} bytes exceeds the limit of "
-                                   f"{self.config.max_frame_bytes}", session=session)
+                                   f"{cfg.max_frame_bytes}", session=session)
             return
         try:
-            message = decode(data)
+            message = await self._decode(data)
         except RemoteProtocolError as exc:
             await self._send_error(ws, "malformed", str(exc), session=session)
             return
         loop = asyncio.get_running_loop()
         if isinstance(message, Reset):
             try:
-                session.navigator = await loop.run_in_executor(
-                    self._pool, self.config.factory, message)
+                session.navigator = await loop.run_in_executor(self._pool, cfg.factory, message)
                 session.navigator.reset()
+                session.delay = cfg.delay(message) if cfg.delay else None
             except (LiveVLNError, ValueError, KeyError, TypeError) as exc:
                 session.navigator = None
                 await self._send_error(ws, "bad_episode", f"cannot start the episode: {exc}",
                                        session=session)
                 return
             except Exception as exc:  # never a traceback to the client
+                session.navigator = None
                 log.exception("session %s: navigator factory failed", session.id)
                 await self._send_error(ws, "internal", f"navigator failed: {type(exc).__name__}",
                                        session=session)
                 return
-            session.delay = self.config.delay(message) if self.config.delay else None
             episode = message.episode
             log.info("session %s: episode %s (index %s, seed %s) ready in %.1f ms", session.id,
-                     episode.get("episode_id", "-") if isinstance(episode, dict) else "-",
-                     message.index, message.seed, 1000 * (time.monotonic() - received))
+                     str(episode.get("episode_id", "-"))[:64], message.index, message.seed,
+                     1000 * (time.monotonic() - received))
             await ws.send(encode(Ready(session.id)))
         elif isinstance(message, Infer):
             if session.navigator is None:
@@ -285,9 +549,15 @@ class NavigatorServer:
             return Error("internal", f"navigator failed: {type(exc).__name__}", message.round)
         model_s = time.monotonic() - started
         if session.delay is not None:
-            extra = session.delay(message, len(nav_reply.units)) - model_s
-            if extra > 0:
-                time.sleep(extra)
+            try:
+                wanted = session.delay(message, len(nav_reply.units))
+            except Exception as exc:
+                log.exception("session %s: simulated delay failed on round %s", session.id,
+                              message.round)
+                return Error("internal", f"delay failed: {type(exc).__name__}", message.round)
+            extra = min(wanted, self.config.max_delay_s) - model_s
+            if math.isfinite(extra) and extra > 0:
+                self._halt.wait(extra)  # returns at once when the server stops
         done = time.monotonic()
         timing = {"queue_s": started - received, "infer_s": done - started, "model_s": model_s,
                   "server_s": done - received, **nav_reply.timing}
@@ -298,29 +568,57 @@ class NavigatorServer:
 
     async def serve(self, ready: threading.Event | None = None,
                     install_signals: bool = True) -> None:
+        cfg = self.config
         self._stop = asyncio.Event()
+        self._halt.clear()
         loop = asyncio.get_running_loop()
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError):
-                    loop.add_signal_handler(sig, self._stop.set)
-        async with serve(self._handler, self.config.host, self.config.port,
-                         process_request=self._process_request,
-                         max_size=4 * self.config.max_frame_bytes) as server:
-            sock = next(iter(server.sockets))
-            self.bound_port = int(sock.getsockname()[1])
-            log.info("serving %s on ws://%s:%s", self.config.name, self.config.host,
-                     self.bound_port)
-            if ready is not None:
-                ready.set()
-            await self._stop.wait()
-            server.close()
-            await server.wait_closed()
-        self._pool.shutdown(wait=False, cancel_futures=True)
+                    loop.add_signal_handler(sig, self.stop)
+        previous = loop.get_exception_handler()
+        loop.set_exception_handler(self._loop_error(previous))
+        _check_descriptors(cfg.max_connections)
+        try:
+            async with serve(self._handler, cfg.host, cfg.port,
+                             process_request=self._process_request, ssl=self._ssl,
+                             max_size=HELLO_FRAME_BYTES, max_queue=2, compression=None,
+                             open_timeout=cfg.hello_timeout_s,
+                             create_connection=self._connection_class()) as server:
+                sock = next(iter(server.sockets))
+                self.bound_port = int(sock.getsockname()[1])
+                log.info("serving %s on %s://%s:%s", cfg.name, cfg.scheme, cfg.host,
+                         self.bound_port)
+                if ready is not None:
+                    ready.set()
+                await self._stop.wait()
+                self._halt.set()
+                server.close()
+                await server.wait_closed()
+        finally:
+            self._halt.set()
+            loop.set_exception_handler(previous)
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._decoder.shutdown(wait=False, cancel_futures=True)
 
     def stop(self) -> None:
+        """Stop serving (from the server's loop): workers in simulated time wake at once."""
+        self._halt.set()
         if self._stop is not None:
             self._stop.set()
+
+
+def _check_descriptors(max_connections: int) -> None:
+    """Warn when max_connections leaves few descriptors under the process's limit."""
+    try:
+        import resource
+    except ImportError:  # not a POSIX system
+        return
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and max_connections + 64 > soft:
+        log.warning("max_connections=%d leaves fewer than 64 of the %d file descriptors this "
+                    "process may open (ulimit -n): accept() may run out; sessions already open "
+                    "are served, new ones wait", max_connections, soft)
 
 
 def _peer(ws: ServerConnection) -> str:
@@ -332,14 +630,23 @@ def _peer(ws: ServerConnection) -> str:
     return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
 
 
+def _about_token(exc: RemoteProtocolError) -> bool:
+    """Whether a hello was refused for its token (not a string, too long, too big)."""
+    if not isinstance(exc, FieldError):
+        return False
+    return exc.where.removeprefix("hello.").split("[")[0].split(".")[0] == "token"
+
+
+def _host(ws: ServerConnection) -> str:
+    """The client's address without its port: what failed authentications are counted by."""
+    address = ws.remote_address
+    if isinstance(address, tuple) and address:
+        return str(address[0])
+    return str(address)
+
+
 def request_from_wire(message: Infer) -> NavRequest:
-    """The navigator port's request from a wire message; bad field types are the peer's fault."""
-    if not isinstance(message.round, int) or not isinstance(message.frame, dict):
-        raise RemoteProtocolError("infer: round must be an integer and frame a map")
-    if not isinstance(message.t, int | float) or not isinstance(message.progress, int | float):
-        raise RemoteProtocolError("infer: t and progress must be numbers")
-    if not isinstance(message.steps_since_last, int):
-        raise RemoteProtocolError("infer: steps_since_last must be an integer")
+    """The navigator port's request from a decoded (hence checked) wire message."""
     obs = Observation(message.round, float(message.t), message.frame, message.steps_since_last)
     return NavRequest(message.round, obs, units_from_wire(message.pending),
                       float(message.progress), message.instruction)
@@ -356,7 +663,10 @@ class ServerThread:
 
     def _run(self) -> None:
         self._loop = asyncio.new_event_loop()
-        self._loop.run_until_complete(self.server.serve(self._ready, install_signals=False))
+        try:
+            self._loop.run_until_complete(self.server.serve(self._ready, install_signals=False))
+        finally:
+            self._loop.close()
 
     def __enter__(self) -> ServerThread:
         self._thread.start()
@@ -366,9 +676,10 @@ class ServerThread:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.server.config.host}:{self.server.bound_port}"
+        return f"{self.server.config.scheme}://{self.server.config.host}:{self.server.bound_port}"
 
     def __exit__(self, *exc: object) -> None:
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self.server.stop)
+            with contextlib.suppress(RuntimeError):  # the loop already ended
+                self._loop.call_soon_threadsafe(self.server.stop)
         self._thread.join(timeout=10)
