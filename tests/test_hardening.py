@@ -60,8 +60,9 @@ def _server(**overrides: Any) -> ServerThread:
 
 
 def _connect(url: str, src: str = "127.0.0.1", **kwargs: Any) -> ClientConnection:
+    """A raw client from ``src``; a long-lived connection, entered here (close() leaves it)."""
     return connect(url, open_timeout=10, close_timeout=2, max_size=None, compression=None,
-                   source_address=(src, 0), **kwargs)
+                   source_address=(src, 0), **kwargs).__enter__()
 
 
 def _hello(url: str, src: str = "127.0.0.1", token: Any = TOKEN) -> tuple[ClientConnection, Any]:
@@ -403,6 +404,19 @@ def test_the_rate_limit_answers_rate_limited_and_keeps_the_session() -> None:
         assert _latency(ws, 50) < 2.0  # the same connection is served again
 
 
+def test_a_session_sending_too_many_bytes_is_read_more_slowly_and_others_are_not() -> None:
+    with _server(rate_bytes_per_s=64 * 1024, max_frame_bytes=16 * 1024) as server:
+        heavy, light = _session(server.url), _session(server.url, "127.0.0.2")
+        frame = {**POSE_FRAME, "pad": b"x" * 15_000}
+        started = time.perf_counter()
+        for r in range(9):  # 135 kB against a burst of 64 KiB at 64 KiB/s: ~1 s of debt
+            heavy.send(encode(Infer(r, 0.0, frame)))
+        assert _latency(light, 0) < 0.5  # another session is not slowed down
+        answers = [decode(heavy.recv(timeout=10)) for _ in range(9)]
+        assert all(isinstance(a, Reply) for a in answers), answers  # slowed, never refused
+        assert time.perf_counter() - started > 0.6
+
+
 def test_failed_authentications_back_off_per_address() -> None:
     """The review: 324 wrong tokens per second from one thread, each one compared."""
     with _server(auth_backoff_s=0.2, auth_backoff_max_s=1.0) as server:
@@ -531,6 +545,9 @@ def test_token_bucket_backoff_and_throttle_follow_the_clock_they_are_given() -> 
     bucket = TokenBucket(rate_per_s=2.0, burst=2.0)
     assert [bucket.allow(0.0) for _ in range(3)] == [True, True, False]
     assert bucket.allow(0.5) and not bucket.allow(0.5)
+    inflow = TokenBucket(rate_per_s=100.0, burst=200.0)
+    assert inflow.take(150, 0.0) == 0.0 and inflow.take(150, 0.0) == 1.0  # 100 owed: 1 s
+    assert inflow.take(0, 1.0) == 0.0
     backoff = AuthBackoff(base_s=1.0, max_s=4.0)
     assert [backoff.failed("a", 0.0), backoff.failed("a", 0.0), backoff.failed("a", 0.0),
             backoff.failed("a", 0.0)] == [1.0, 2.0, 4.0, 4.0]

@@ -83,3 +83,83 @@ def test_units_on_the_wire() -> None:
         units_from_wire([["fly", 1]])
     with pytest.raises(RemoteProtocolError):
         units_from_wire([["forward", 7]])
+
+
+# ---- bounded decoding and the field table (issue 11) ----------------------------------------
+
+
+def test_the_schema_checks_every_field_of_every_message() -> None:
+    import dataclasses
+
+    from livevln.adapters.transport.protocol import SCHEMA, TYPES
+
+    for cls in TYPES.values():
+        assert set(SCHEMA[cls]) == {f.name for f in dataclasses.fields(cls)}, cls.__name__
+
+
+@pytest.mark.parametrize("message", CASES, ids=lambda m: type(m).__name__)
+def test_every_cut_of_a_message_and_trailing_bytes_are_refused(message: object) -> None:
+    data = encode(message)
+    for cut in range(len(data)):
+        with pytest.raises(RemoteProtocolError):
+            decode(data[:cut])
+    with pytest.raises(RemoteProtocolError, match="1 bytes after the message"):
+        decode(data + b"\x00")
+
+
+@pytest.mark.parametrize(
+    ("frame", "message"),
+    [
+        (b"\xdd\xff\xff\xff\xff", "an array of 4294967295 entries exceeds 4096"),
+        (b"\xdf\x00\x01\x00\x00", "a map of 65536 entries exceeds 256"),
+        (b"\xdb\x7f\xff\xff\xff", "a string of 2147483647 bytes exceeds"),
+        (b"\xc6\x7f\xff\xff\xff", "a byte string of 2147483647 bytes exceeds"),
+        (b"\xd4\x01\x00", "type byte 0xd4 is refused"),  # an extension type
+        (b"\x91" * 40 + b"\x00", "nested deeper than 32"),
+        (pack({"type": "infer", "frame": {"x": [{}] * 4000, "y": [{}] * 4000,
+                                          "z": [{}] * 4000, "w": [{}] * 4000,
+                                          "v": [{}] * 4000}}),
+         "infer.frame.v: more than the 16384 objects a frame may hold"),
+    ],
+)
+def test_the_structure_is_bounded_before_anything_is_built(frame: bytes, message: str) -> None:
+    from livevln.adapters.transport.codec import measure
+
+    with pytest.raises(RemoteProtocolError) as err:
+        measure(frame)
+    assert message in str(err.value)
+
+
+def test_a_field_error_names_the_field_and_never_echoes_a_whole_value() -> None:
+    from livevln.adapters.transport.protocol import FieldError, Limits
+
+    with pytest.raises(FieldError) as err:
+        decode(pack({"type": "infer", "round": 0, "t": 0.0, "frame": {},
+                     "pending": [["forward", 1]] * 7}), Limits(horizon=3))
+    assert err.value.where == "infer.pending"
+    assert str(err.value) == ("infer.pending: 7 units, more than 6 (twice the navigator's "
+                              "horizon of 3)")
+    with pytest.raises(FieldError) as err:
+        decode(pack({"type": "reset", "instruction": 12345}))
+    assert err.value.where == "reset.instruction" and "got int" in str(err.value)
+    with pytest.raises(FieldError) as err:
+        decode(pack({"type": "reset", "episode\nERROR forged line": 1}))
+    assert "\n" not in str(err.value)
+
+
+def test_accepted_values_are_normalized() -> None:
+    message = decode(pack({"type": "infer", "round": 3, "t": 2, "progress": 1,
+                           "frame": {"pose": [1, 2, 3]}}))
+    assert isinstance(message, Infer)
+    assert type(message.t) is float and type(message.progress) is float
+    assert message.frame["pose"] == [1.0, 2.0, 3.0]
+    assert all(type(v) is float for v in message.frame["pose"])
+    assert decode(encode(Error("busy", "later"))) == Error("busy", "later", None)
+
+
+def test_a_jpeg_claiming_a_huge_image_is_refused_before_it_is_decoded() -> None:
+    small = bytearray(jpeg_encode(np.zeros((8, 8, 3), dtype=np.uint8)))
+    sof = small.index(b"\xff\xc0")  # baseline frame header: length, precision, height, width
+    small[sof + 5:sof + 9] = (5_000).to_bytes(2, "big") * 2  # 25 Mpixel in ~600 bytes
+    with pytest.raises(RemoteProtocolError, match="5000x5000 pixels exceeds"):
+        jpeg_decode(bytes(small))

@@ -175,7 +175,7 @@ def server() -> Iterator[ServerThread]:
 
 
 def _open(url: str) -> ClientConnection:
-    ws = connect(url, open_timeout=10, max_size=None, compression=None)
+    ws = connect(url, open_timeout=10, max_size=None, compression=None).__enter__()
     ws.send(encode(Hello(token="fz")))
     assert isinstance(decode(ws.recv(timeout=10)), Welcome)
     return ws

@@ -61,7 +61,8 @@ def loss_reason(exc: BaseException) -> str:
 
 
 class ServerError(LiveVLNError):
-    """The server refused us for good (bad token, wrong protocol, bad episode)."""
+    """The server refused us (bad token, wrong protocol, bad episode, busy, backoff) or the
+    TLS handshake failed; the message says what to fix, in one line."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,7 +142,8 @@ class RemoteNavigator:
     # ---- connection ----------------------------------------------------------------------
 
     def connect(self) -> Welcome:
-        """Open the session (raises ServerError when refused, OSError when unreachable)."""
+        """Open the session (raises ServerError when refused or when TLS fails, OSError when
+        unreachable)."""
         self.close()
         try:
             # A long-lived connection: enter the context ourselves (close() leaves it).

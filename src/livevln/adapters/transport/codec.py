@@ -22,6 +22,13 @@ _ND = "__ndarray__"
 _JPEG = "__jpeg__"
 
 
+def printable(text: str, limit: int = 64) -> str:
+    """A peer's string for a message or a log line: cut at ``limit`` characters, with control
+    characters (a newline that would forge a log line) escaped."""
+    text = text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if text.isprintable() else repr(text)[1:-1]
+
+
 class FieldError(RemoteProtocolError):
     """A frame's field breaks the contract; ``where`` names it: ``infer.pending``,
     ``hello.token``, ``infer.frame.pose[1]`` (without the message type when the frame's
@@ -121,7 +128,7 @@ def measure(data: bytes, bounds: Bounds = DEFAULT_BOUNDS) -> int:
                              f"exceeds {limit}")
             pos += width
             if is_str and (is_key or (len(left) == 2 and keys[-1] == "type" and not kind)):
-                text = bytes(view[pos:pos + min(n, 64)]).decode("utf-8", "replace")
+                text = printable(bytes(view[pos:pos + min(n, 64)]).decode("utf-8", "replace"))
                 if is_key:
                     keys[-1] = text
                 else:

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from livevln.adapters.transport.codec import Bounds, pack, unpack
+from livevln.adapters.transport.codec import Bounds, pack, printable, unpack
 from livevln.adapters.transport.codec import FieldError as FieldError  # re-exported
 from livevln.core.errors import RemoteProtocolError
 from livevln.core.units import MAX_STEPS, ActionUnit, Kind
@@ -328,8 +328,7 @@ def _names_of(keys: set[Any]) -> str:
     """Up to five of a peer's field names, each cut short (keys may be bytes too)."""
     shown = sorted(keys, key=repr)[:5]
     more = len(keys) - len(shown)
-    text = ", ".join((k if len(k) <= 40 else k[:37] + "...") if isinstance(k, str) else _short(k)
-                     for k in shown)
+    text = ", ".join(printable(k, 40) if isinstance(k, str) else _short(k) for k in shown)
     return text + (f" and {more} more" if more > 0 else "")
 
 

@@ -4,8 +4,9 @@ Before a client has authenticated it may send one frame of at most ``HELLO_FRAME
 within ``hello_timeout_s``; only then does the connection take frames of ``max_frame_bytes``.
 Every frame is decoded within bounds (objects, depth, lengths) and every field is checked
 (protocol.SCHEMA) before use; frames above a few KiB are decoded off the event loop. Sessions,
-open connections, messages per second per session and failed authentications per address are
-limited (``ServerConfig``; docs/deployment.md, "Security").
+open connections, messages and bytes per second per session and failed authentications per
+address are limited (``ServerConfig``; docs/deployment.md, "Security"). With ``tls_cert`` and
+``tls_key`` the server speaks wss:// only.
 
 Logs (logger ``livevln.server``): INFO for each session opened and closed (peer, session id,
 navigator, duration, requests served) and each episode reset; WARNING for each error sent to a
@@ -39,6 +40,7 @@ from typing import Any
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from livevln.adapters.transport.codec import printable
 from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
 from livevln.adapters.transport.protocol import (
     HELLO_FRAME_BYTES,
@@ -334,7 +336,8 @@ class NavigatorServer:
         if held is not None:
             log.warning("session %s (%s): error %s sent%s: %s%s",
                         "-" if session is None else session.id, _peer(ws), code,
-                        "" if round_ is None else f" for round {round_}", message,
+                        "" if round_ is None else f" for round {round_}",
+                        printable(message, 1_000),
                         f" ({held} more since the last line)" if held else "")
         with contextlib.suppress(ConnectionClosed):
             await ws.send(encode(Error(code, message, round_)))
@@ -415,7 +418,7 @@ class NavigatorServer:
         self.stats.sessions_opened += 1
         self.stats.sessions_active += 1
         log.info("session %s opened from %s (client %s, navigator %s)", session.id,
-                 session.peer, hello.client, cfg.name)
+                 session.peer, printable(hello.client), cfg.name)
         try:
             await ws.send(encode(Welcome(PROTOCOL_VERSION, session.id, cfg.name, cfg.preset.name,
                                          cfg.preset.horizon, cfg.max_frame_bytes, True,
@@ -500,7 +503,8 @@ class NavigatorServer:
                 return
             episode = message.episode
             log.info("session %s: episode %s (index %s, seed %s) ready in %.1f ms", session.id,
-                     str(episode.get("episode_id", "-"))[:64], message.index, message.seed,
+                     printable(str(episode.get("episode_id", "-"))), message.index,
+                     message.seed,
                      1000 * (time.monotonic() - received))
             await ws.send(encode(Ready(session.id)))
         elif isinstance(message, Infer):
