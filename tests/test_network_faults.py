@@ -442,3 +442,34 @@ def test_the_server_killed_behind_the_proxy_and_restarted(cache: WorldCache) -> 
     assert run.record.outcome is Outcome.STOPPED and run.navigator.reconnects >= 1, run
     assert proxy.stats.upstream_failed >= 1  # reconnects met the dead server: reset
     assert any("connection lost" in str(r.failed) for r in run.record.rounds), run
+
+
+def test_a_reconnect_never_outlasts_the_calls_deadline() -> None:
+    """A cut into a blackout: the next call reconnects (connect, hello, the episode's reset)
+    within its own deadline, not within connect_timeout_s plus 10 s of reset."""
+    from livevln.adapters.navigators.served import build_factory
+    from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
+    from livevln.ports.navigator import NavRequest, Observation
+
+    preset, factory = build_factory("null", "navida")
+    server = NavigatorServer(ServerConfig("null", preset, factory, port=0, inputs=("pose",)))
+    with ServerThread(server) as running, FaultProxy(int(running.url.rsplit(":", 1)[1])) as proxy:
+        nav = RemoteNavigator(RemoteConfig(proxy.url, request_timeout_s=1.0,
+                                           connect_timeout_s=3.0))
+        nav.connect()
+        nav.start_episode(Reset(instruction="go"))
+
+        def ask(i: int) -> tuple[float, bool]:
+            request = NavRequest(i, Observation(i, 0.1 * i, {"pose": [0.0, 0.0, 0.0]}, 1), (),
+                                 0.0, "go")
+            started = time.monotonic()
+            reply = nav.infer(request)
+            return time.monotonic() - started, reply.readable
+
+        assert ask(0)[1]
+        proxy.reset_all()
+        proxy.blackout(30.0)  # new connections open, and nothing gets through them
+        took = [ask(i)[0] for i in (1, 2)]
+        proxy.clear()
+        nav.close()
+    assert all(t < 1.0 + 0.5 for t in took), took  # the call's 1 s, with slack for a busy box

@@ -141,13 +141,17 @@ class RemoteNavigator:
 
     # ---- connection ----------------------------------------------------------------------
 
-    def connect(self) -> Welcome:
+    def connect(self, deadline: float | None = None) -> Welcome:
         """Open the session (raises ServerError when refused or when TLS fails, OSError when
-        unreachable)."""
+        unreachable), within ``connect_timeout_s`` and, when given, by ``deadline`` (a
+        ``time.monotonic()`` instant: a call's own deadline)."""
         self.close()
+        timeout = self.config.connect_timeout_s
+        if deadline is not None:
+            timeout = max(0.01, min(timeout, deadline - time.monotonic()))
         try:
             # A long-lived connection: enter the context ourselves (close() leaves it).
-            ws = connect(self.config.url, open_timeout=self.config.connect_timeout_s,
+            ws = connect(self.config.url, open_timeout=timeout,
                          max_size=4 * MAX_FRAME_BYTES, compression=None,
                          ssl=self._ssl).__enter__()
         except ssl.SSLError as exc:
@@ -162,7 +166,7 @@ class RemoteNavigator:
         with contextlib.suppress(ConnectionClosed):  # refused at once: the reason is queued
             ws.send(encode(Hello(token=self.config.token)))
         try:
-            answer = decode(self._recv(ws, self.config.connect_timeout_s))
+            answer = decode(self._recv(ws, timeout))
         except (ConnectionClosed, TimeoutError, RemoteProtocolError) as exc:
             ws.close()
             raise ServerError(f"handshake with {self.config.url} failed: {exc}") from None
@@ -213,10 +217,13 @@ class RemoteNavigator:
                 self.connect()
             self._send_reset()
 
-    def _send_reset(self) -> None:
+    def _send_reset(self, deadline: float | None = None) -> None:
+        """Replay the episode's reset and wait for ready, by ``deadline`` when given (a
+        reconnect inside a call), else within max(request_timeout_s, 10 s)."""
         assert self._ws is not None and self._reset is not None
         self._ws.send(encode(self._reset))
-        deadline = time.monotonic() + max(self.config.request_timeout_s, 10.0)
+        if deadline is None:
+            deadline = time.monotonic() + max(self.config.request_timeout_s, 10.0)
         while True:
             answer = self._decode(self._recv(self._ws, max(0.01, deadline - time.monotonic())))
             if isinstance(answer, Ready):
@@ -234,10 +241,10 @@ class RemoteNavigator:
                 if self._next_attempt >= deadline:
                     return False
                 time.sleep(self._next_attempt - now)
-            try:
-                self.connect()
+            try:  # within the call's deadline: a reconnect must not outlast the call
+                self.connect(deadline)
                 if self._reset is not None:
-                    self._send_reset()
+                    self._send_reset(deadline)
                 self.reconnects += 1
                 self._back("reconnected",
                            "" if self._reset is None else "episode reset replayed")
