@@ -30,6 +30,12 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, TYPE_CHECKING, Any, TextIO
 
+from livevln.adapters.robots.base_cli import (
+    add_base_options,
+    limits_from,
+    non_negative,
+    positive,
+)
 from livevln.adapters.robots.ros2 import (
     DEFAULT_DEPTH,
     MAX_DOMAIN_ID,
@@ -43,7 +49,6 @@ from livevln.adapters.robots.ros2 import (
     qos,
 )
 from livevln.core.errors import ConfigError
-from livevln.ports.velocity import VelocityLimits
 
 if TYPE_CHECKING:
     from livevln.adapters.robots.velocity_sim import SimVelocityRobot
@@ -57,28 +62,9 @@ READY = "ready"  # the first word of the line the node prints once it publishes
 _MIN_WAIT_S = 0.0005  # the publishing loop never spins faster than this (wall seconds)
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
-    return value
-
-
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
-    defaults = VelocityLimits()
     parser = argparse.ArgumentParser(
         prog="python -m livevln.adapters.robots.ros2_node",
         description=(
@@ -141,9 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic", default="camera/image_raw/compressed", metavar="NAME",
                         help="ROS 2 topic of the compressed images "
                              "(default: camera/image_raw/compressed)")
-    parser.add_argument("--odom-hz", type=_positive, default=50.0, metavar="HZ",
+    parser.add_argument("--odom-hz", type=positive, default=50.0, metavar="HZ",
                         help="odometry rate, per robot second (default: 50)")
-    parser.add_argument("--image-hz", type=_rate, default=5.0, metavar="HZ",
+    parser.add_argument("--image-hz", type=non_negative, default=5.0, metavar="HZ",
                         help="image rate, per robot second; 0 publishes no images "
                              "(default: 5)")
     parser.add_argument("--images", action="store_true",
@@ -151,34 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-qos", choices=QOS_CHOICES, default="best_effort",
                         help="reliability of the image publisher (default: best_effort, ROS "
                              "2's sensor-data profile)")
-    parser.add_argument("--time-scale", type=_positive, default=1.0, metavar="S",
-                        help="wall seconds per robot second; below 1 runs faster than real "
-                             "time (default: 1.0)")
-    parser.add_argument("--cmd-timeout", type=_positive, default=0.5, metavar="SECONDS",
-                        help="robot seconds without a command after which the base brings "
-                             "itself to rest (default: 0.5, the ROS cmd_vel_timeout)")
-    parser.add_argument("--max-v", type=_positive, default=defaults.max_v, metavar="M_S",
-                        help=f"top forward speed, m/s (default: {defaults.max_v})")
-    parser.add_argument("--max-omega", type=_positive, default=defaults.max_omega,
-                        metavar="RAD_S",
-                        help=f"top yaw rate, rad/s (default: {defaults.max_omega})")
-    parser.add_argument("--max-accel", type=_positive, default=defaults.max_accel,
-                        metavar="M_S2",
-                        help=f"forward acceleration limit, m/s^2 (default: {defaults.max_accel})")
-    parser.add_argument("--max-alpha", type=_positive, default=defaults.max_alpha,
-                        metavar="RAD_S2",
-                        help=f"yaw acceleration limit, rad/s^2 (default: {defaults.max_alpha})")
-    parser.add_argument("--estop-accel", type=_positive, default=defaults.estop_accel,
-                        metavar="M_S2",
-                        help=f"forward deceleration of a watchdog stop, m/s^2, at least "
-                             f"--max-accel (default: {defaults.estop_accel})")
-    parser.add_argument("--estop-alpha", type=_positive, default=defaults.estop_alpha,
-                        metavar="RAD_S2",
-                        help=f"yaw deceleration of a watchdog stop, rad/s^2, at least "
-                             f"--max-alpha (default: {defaults.estop_alpha})")
-    parser.add_argument("--trace", type=Path, default=None, metavar="PATH",
-                        help="append the robot's state every 0.1 s of robot time to PATH "
-                             "(JSON lines; see below)")
+    add_base_options(parser)
     return parser
 
 
@@ -342,8 +301,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         domain_id = domain_id_from_env() if args.domain_id is None else args.domain_id
-        limits = VelocityLimits(args.max_v, args.max_omega, args.max_accel, args.max_alpha,
-                                args.estop_accel, args.estop_alpha)
+        limits = limits_from(args)
         check_domain_id("--domain-id" if args.domain_id is not None else "ROS_DOMAIN_ID",
                         domain_id)
         for name in ("cmd_vel_topic", "odom_topic", "image_topic"):

@@ -37,9 +37,13 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, TextIO
 from urllib.parse import urlsplit
 
+from livevln.adapters.robots.base_cli import (
+    add_base_options,
+    limits_from,
+)
 from livevln.adapters.robots.deadline_http import deadline_request
 from livevln.core.errors import ConfigError, RobotError
-from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
+from livevln.ports.velocity import Odometry, VelocityRobot
 
 if TYPE_CHECKING:
 
@@ -477,18 +481,8 @@ class _Trace:
         self._file.close()
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
-    return value
-
 
 def build_parser() -> argparse.ArgumentParser:
-    defaults = VelocityLimits()
     parser = argparse.ArgumentParser(
         prog="python -m livevln.adapters.robots.velocity_http",
         description=(
@@ -534,34 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=0,
                         help="port on 127.0.0.1; 0 picks a free one (default: 0). The address "
                              "is printed as 'listening on http://127.0.0.1:PORT'")
-    parser.add_argument("--time-scale", type=_positive, default=1.0, metavar="S",
-                        help="wall seconds per robot second; below 1 runs faster than real "
-                             "time (default: 1.0)")
-    parser.add_argument("--cmd-timeout", type=_positive, default=0.5, metavar="SECONDS",
-                        help="robot seconds without a command after which the base brings "
-                             "itself to rest (default: 0.5, the ROS cmd_vel_timeout)")
-    parser.add_argument("--max-v", type=_positive, default=defaults.max_v, metavar="M_S",
-                        help=f"top forward speed, m/s (default: {defaults.max_v})")
-    parser.add_argument("--max-omega", type=_positive, default=defaults.max_omega,
-                        metavar="RAD_S",
-                        help=f"top yaw rate, rad/s (default: {defaults.max_omega})")
-    parser.add_argument("--max-accel", type=_positive, default=defaults.max_accel,
-                        metavar="M_S2",
-                        help=f"forward acceleration limit, m/s^2 (default: {defaults.max_accel})")
-    parser.add_argument("--max-alpha", type=_positive, default=defaults.max_alpha,
-                        metavar="RAD_S2",
-                        help=f"yaw acceleration limit, rad/s^2 (default: {defaults.max_alpha})")
-    parser.add_argument("--estop-accel", type=_positive, default=defaults.estop_accel,
-                        metavar="M_S2",
-                        help=f"forward deceleration of a watchdog stop, m/s^2, at least "
-                             f"--max-accel (default: {defaults.estop_accel})")
-    parser.add_argument("--estop-alpha", type=_positive, default=defaults.estop_alpha,
-                        metavar="RAD_S2",
-                        help=f"yaw deceleration of a watchdog stop, rad/s^2, at least "
-                             f"--max-alpha (default: {defaults.estop_alpha})")
-    parser.add_argument("--trace", type=Path, default=None, metavar="PATH",
-                        help="append the robot's state every 0.1 s of robot time to PATH "
-                             "(JSON lines; see below)")
+    add_base_options(parser)
     return parser
 
 
@@ -572,8 +539,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     if not 0 <= args.port <= 65535:
         parser.error(f"--port must be in 0..65535, got {args.port}")
     try:
-        limits = VelocityLimits(args.max_v, args.max_omega, args.max_accel, args.max_alpha,
-                                args.estop_accel, args.estop_alpha)
+        limits = limits_from(args)
     except ConfigError as exc:
         parser.error(str(exc))
 
