@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import socket
 import ssl
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -16,6 +19,8 @@ from livevln.core.config import PrefixMode
 from livevln.core.errors import ConfigError
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
+from livevln.drivers.eventlog import EventLog, summary_of
+from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.status import StatusSource
 from livevln.experiments.motion import runtime_config
 from livevln.motion.chain import MotionMode
@@ -107,3 +112,44 @@ def unit_rows(record: EpisodeRecord) -> list[list[Any]]:
     """Issued units as compact rows [t_issue, t_done, role, kind, steps] for timelines."""
     return [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
              u.role.value, u.unit.kind.value, u.unit.steps] for u in record.units]
+
+
+@dataclass(frozen=True, slots=True)
+class Driven:
+    """One episode driven in real time: its record and what the client saw of it."""
+
+    record: EpisodeRecord
+    driver: RealtimeDriver
+    wall_s: float
+    reconnects: int  # this episode's, not the run's
+
+    def client_fields(self) -> dict[str, Any]:
+        """The client-side entries of a bench document's episode."""
+        return {"server_timing": {str(k): v for k, v in self.driver.reply_timing.items()},
+                "wall_s": self.wall_s, "reconnects": self.reconnects,
+                "prefix_mode": prefix_mode(self.driver.runtime)}
+
+
+def drive(runtime: Runtime, navigator: ClientNavigator, robot: Any, log: EventLog,
+          label: str, instruction: str, time_scale: float, observer: Observer | None
+          ) -> Driven:
+    """Run one episode with the real-time driver, followed by ``observer``."""
+    driver = RealtimeDriver(runtime, navigator, robot, time_scale=time_scale,
+                            instruction=instruction, log=log, label=label)
+    if observer is not None:
+        observer.start_episode(label, driver)
+    reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
+    started = time.perf_counter()
+    record = driver.run()
+    wall = time.perf_counter() - started
+    if observer is not None:
+        observer.end_episode(record)
+    return Driven(record, driver, wall, getattr(navigator, "reconnects", 0) - reconnects)
+
+
+def close_log(log: EventLog, log_path: Path, record: EpisodeRecord, extra: dict[str, Any],
+              ids: dict[str, Any]) -> None:
+    """End the episode's event log with ``extra`` and write its summary beside it."""
+    log.close(record, extra)
+    log_path.with_suffix(".summary.json").write_text(json.dumps(
+        {**summary_of(record), **extra, **ids}, indent=1))

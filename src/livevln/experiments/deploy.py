@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,18 +18,18 @@ from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError
 from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
-from livevln.drivers.eventlog import EventLog, read_log, record_from_log, summary_of
-from livevln.drivers.realtime import RealtimeDriver
+from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
     Observer,
+    close_log,
+    drive,
     episode_label,
     episode_log,
     episode_runtime,
     needs_images,
     open_navigator,
-    prefix_mode,
 )
 from livevln.experiments.motion import TRACE_HZ
 from livevln.experiments.world_runner import (
@@ -117,37 +116,24 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                               "motion": config.motion.value})
     robot, source = episode_robot(config, index, episode, world, needs_images(navigator))
     label = episode_label(runtime_name, index, len(config.episodes))
-    driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
-                            instruction=episode.instruction, log=log, label=label)
-    if config.observer is not None:
-        config.observer.start_episode(label, driver)
-    reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
-    started = time.perf_counter()
     try:
-        record = driver.run()
+        driven = drive(runtime, navigator, robot, log, label, episode.instruction,
+                       config.time_scale, config.observer)
     finally:
-        wall = time.perf_counter() - started
         close_robot(robot, source)
-    if config.observer is not None:
-        config.observer.end_episode(record)
+    record = driven.record
     entry = episode_entry(index, episode, record, source.trajectory, true_field,
                           world.collisions)
     metrics = entry["metrics"]
     if isinstance(source, SimVelocityRobot):
         metrics.update(speed_metrics(source, config.profile))
-    entry.update({
-        "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
-        "wall_s": wall,
-        "reconnects": getattr(navigator, "reconnects", 0) - reconnects,  # this episode's
-        "prefix_mode": prefix_mode(runtime),
-    })
+    entry.update(driven.client_fields())
     extra = {"metrics": metrics, "reconnects": entry["reconnects"],
-             "prefix_mode": entry["prefix_mode"], "wall_s": wall}
-    log.close(record, extra)
-    summary = {**summary_of(record), **extra}
-    log_path.with_suffix(".summary.json").write_text(json.dumps(
-        {**summary, **{k: entry[k] for k in ("episode", "episode_id")}, "runtime": runtime_name,
-         "profile": config.profile.name}, indent=1))
+             "prefix_mode": entry["prefix_mode"], "wall_s": entry["wall_s"]}
+    close_log(log, log_path, record, extra, {"episode": entry["episode"],
+                                             "episode_id": entry["episode_id"],
+                                             "runtime": runtime_name,
+                                             "profile": config.profile.name})
     return entry
 
 

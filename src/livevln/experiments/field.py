@@ -6,7 +6,6 @@ import gzip
 import itertools
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,18 +21,18 @@ from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.metrics import continuity_metrics
-from livevln.drivers.eventlog import EventLog, summary_of
-from livevln.drivers.realtime import RealtimeDriver
+from livevln.drivers.eventlog import EventLog
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
     Observer,
+    close_log,
+    drive,
     episode_label,
     episode_log,
     episode_runtime,
     needs_images,
     open_navigator,
-    prefix_mode,
     unit_rows,
 )
 from livevln.experiments.motion import TRACE_HZ
@@ -159,17 +158,10 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
                               "server": config.server, "robot": config.robot,
                               "motion": config.motion.value})
     label = episode_label(runtime_name, index, len(config.instructions))
-    driver = RealtimeDriver(runtime, navigator, robot, time_scale=config.time_scale,
-                            instruction=instruction, log=log, label=label)
-    if config.observer is not None:
-        config.observer.start_episode(label, driver)
-    reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
-    started = time.perf_counter()
-    record = driver.run()
-    wall = time.perf_counter() - started
-    if config.observer is not None:
-        config.observer.end_episode(record)
-    faults = list(dict.fromkeys(driver.halt_failures))  # the robot may not be at rest
+    driven = drive(runtime, navigator, robot, log, label, instruction, config.time_scale,
+                   config.observer)
+    record = driven.record
+    faults = list(dict.fromkeys(driven.driver.halt_failures))  # the robot may not be at rest
     if isinstance(trail, OdometryTrail):
         try:
             trail.mark()
@@ -191,18 +183,15 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
         "rounds": [r.to_dict() for r in record.rounds],
         "units": unit_rows(record),
         "trajectory": [[round(x, 3), round(y, 3)] for x, y in trail.trajectory],
-        "server_timing": {str(k): v for k, v in driver.reply_timing.items()},
-        "wall_s": wall,
-        "reconnects": getattr(navigator, "reconnects", 0) - reconnects,  # this episode's
-        "prefix_mode": prefix_mode(runtime),
+        **driven.client_fields(),
         "robot_faults": faults,
     }
     extra = {"metrics": metrics, "reconnects": entry["reconnects"],
-             "prefix_mode": entry["prefix_mode"], "wall_s": wall, "robot_faults": faults}
-    log.close(record, extra)
-    log_path.with_suffix(".summary.json").write_text(json.dumps(
-        {**summary_of(record), **extra, "episode": index, "episode_id": episode_id,
-         "runtime": runtime_name, "profile": config.profile.name}, indent=1))
+             "prefix_mode": entry["prefix_mode"], "wall_s": entry["wall_s"],
+             "robot_faults": faults}
+    close_log(log, log_path, record, extra, {"episode": index, "episode_id": episode_id,
+                                             "runtime": runtime_name,
+                                             "profile": config.profile.name})
     return entry
 
 
