@@ -383,20 +383,29 @@ class Ros2VelocityRobot:
     def stop(self) -> None:
         self._publish(0.0, 0.0)
 
+    def _fresh(self, listener: Any, what: str, topic: str, timeout_field: str, why: str
+               ) -> Any:
+        """The newest sample of ``listener``: ``RobotError`` when none ever came, when it is
+        older than the config's ``timeout_field``, or when it was faulty."""
+        self._require_open()
+        got = listener.get(self._deadline)
+        if got is None:
+            raise RobotError(self._never(what, topic))
+        sample, arrived, fault = got
+        age = time.monotonic() - arrived
+        timeout = getattr(self.config, timeout_field)
+        if age > timeout:
+            the = "" if what == "odometry" else "the "
+            raise RobotError(f"ros2: {the}{what} on {topic} is stale: the latest arrived "
+                             f"{age:.2f} s ago ({timeout_field} {timeout:g}); {why}")
+        if fault is not None or sample is None:
+            raise RobotError(f"ros2: {fault}")
+        return sample
+
     def odometry(self) -> Odometry:
         topic = self.topics["odom"]
-        self._require_open()
-        got = self._odom.get(self._deadline)
-        if got is None:
-            raise RobotError(self._never("odometry", topic))
-        odo, arrived, fault = got
-        age = time.monotonic() - arrived
-        if age > self.config.odom_timeout_s:
-            raise RobotError(f"ros2: odometry on {topic} is stale: the latest arrived "
-                             f"{age:.2f} s ago (odom_timeout_s {self.config.odom_timeout_s:g}); "
-                             f"the base or its driver stopped publishing")
-        if fault is not None or odo is None:
-            raise RobotError(f"ros2: {fault}")
+        odo: Odometry = self._fresh(self._odom, "odometry", topic, "odom_timeout_s",
+                                    "the base or its driver stopped publishing")
         if not all(math.isfinite(getattr(odo, name))
                    for name in ("t", "x", "y", "yaw", "v", "omega")):
             raise RobotError(f"ros2: non-finite odometry on {topic}: {odo}")
@@ -477,18 +486,8 @@ class Ros2VelocityRobot:
         from livevln.core.errors import RemoteProtocolError
 
         topic = self.topics["image"]
-        self._require_open()
-        got = self._frame.get(self._deadline)
-        if got is None:
-            raise RobotError(self._never("image", topic))
-        image, arrived, fault = got
-        age = time.monotonic() - arrived
-        if age > self.config.frame_timeout_s:
-            raise RobotError(f"ros2: the image on {topic} is stale: the latest arrived "
-                             f"{age:.2f} s ago (frame_timeout_s "
-                             f"{self.config.frame_timeout_s:g}); the camera stopped publishing")
-        if fault is not None or image is None:
-            raise RobotError(f"ros2: {fault}")
+        image = self._fresh(self._frame, "image", topic, "frame_timeout_s",
+                            "the camera stopped publishing")
         fmt, data = image
         try:
             rgb = jpeg_decode(data)
