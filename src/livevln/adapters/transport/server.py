@@ -560,8 +560,9 @@ class NavigatorServer:
                               message.round)
                 return Error("internal", f"delay failed: {type(exc).__name__}", message.round)
             extra = min(wanted, self.config.max_delay_s) - model_s
-            if math.isfinite(extra) and extra > 0:
-                self._halt.wait(extra)  # returns at once when the server stops
+            if math.isfinite(extra) and extra > 0 and self._halt.wait(extra):
+                # The server stops: a model time cut short is no reply.
+                return Error("internal", "the server is stopping", message.round)
         done = time.monotonic()
         timing = {"queue_s": started - received, "infer_s": done - started, "model_s": model_s,
                   "server_s": done - received, **nav_reply.timing}
@@ -588,6 +589,9 @@ class NavigatorServer:
                              process_request=self._process_request, ssl=self._ssl,
                              max_size=HELLO_FRAME_BYTES, max_queue=2, compression=None,
                              open_timeout=cfg.hello_timeout_s,
+                             # A burst of connections waits in the kernel, not in SYN resends
+                             # (the default backlog of 100 cost a connect 1 s of retries).
+                             backlog=max(100, cfg.max_connections),
                              create_connection=self._connection_class()) as server:
                 sock = next(iter(server.sockets))
                 self.bound_port = int(sock.getsockname()[1])
