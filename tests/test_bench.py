@@ -59,10 +59,11 @@ def test_bench_writes_results_and_report_rebuilds_them(
     assert len(live["episodes"]) == 3 and live["episodes"][0]["trajectory"]
     assert "paired_vs_blocking" in live
     rows = list(csv.DictReader((out / "episodes.csv").open()))
-    assert len(rows) == 6 and {"sr", "t_wait", "runtime"} <= set(rows[0])
+    assert len(rows) == 6 and {"sr", "t_wait", "runtime", "staleness_m", "staleness_deg"} <= set(
+        rows[0])
     html = (out / "report.html").read_text()
     for image in ("waiting_ratio.png", "timeline_navida-g1_ep0.png",
-                  "trajectory_navida-g1_ep0.png"):
+                  "trajectory_navida-g1_ep0.png", "pareto-navida-g1.png"):
         assert image in html and (out / "img" / image).stat().st_size > 1000
     (out / "report.html").unlink()
     (out / "tables.md").unlink()

@@ -103,7 +103,9 @@ def test_world_tables_fit_80_columns() -> None:
     docs, _ = run_bench(BenchConfig(runtimes=names, profiles=("navida-g1",), episodes=1))
     tables = tables_for(docs["navida-g1"])
     assert [t.title.split(" (")[0].split(",")[0] for t in tables] == [
-        "Task metrics", "Continuity", "Waiting after the bootstrap round", "Ablation"]
+        "Task metrics", "Continuity", "Waiting after the bootstrap round",
+        "Freshness at each unit's start: observation age and the commanded motion since it",
+        "Ablation"]
     text = rendered(tables, 80)
     assert max(len(line) for line in text.splitlines()) <= 80 and "…" not in text
     cells = first_cells(text)

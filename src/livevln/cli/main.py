@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
-import json
 import math
 import os
 import re
@@ -299,7 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Run every runtime on the same seeded timing-only episodes of one or more time-model "
             "profiles, in virtual time, and print the paper's Table II layout, the waiting after "
-            "the bootstrap round and the reductions against blocking."
+            "the bootstrap round with the reductions against blocking, and the freshness of each "
+            "unit's observation (its age, and the commanded motion since it). --report DIR adds "
+            "a Pareto chart per profile (after-boot waiting against staleness) and an HTML page."
         ),
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -319,6 +320,12 @@ def build_parser() -> argparse.ArgumentParser:
     _format_option(sim)
     sim.add_argument("--json", type=Path, metavar="PATH",
                      help="write results as JSON (one document, or a list for several profiles)")
+    sim.add_argument("--report", type=Path, metavar="DIR", default=None,
+                     help="also write a report folder: DIR/simulate.json (what --json writes), "
+                          "tables.md, img/pareto-<profile>.png (after-boot waiting against "
+                          "staleness per runtime, the Pareto frontier marked) and report.html; "
+                          "DIR must be new, empty or an earlier simulate report (needs the "
+                          "[report] extra: matplotlib)")
     _motion_options(sim, "committed units are crossed at speed (needs a profile with [motion])",
                     blend=True)
 
@@ -654,6 +661,34 @@ def _is_gzip(head: bytes) -> bool:
     return head[:2] == b"\x1f\x8b"
 
 
+SIMULATE_REPORT_MARK = "simulate.json"  # experiments.report.SIMULATE_JSON
+
+
+def _is_simulate_json(head: bytes) -> bool:
+    """The start of what simulate --json writes: a document (or a list of them) whose
+    "config" comes first."""
+    return _is_json(head) and b'"config"' in head
+
+
+def check_report_folder(path: Path, option: str) -> None:
+    """``path`` is a folder this process can write into, or can create, and, if it exists and
+    holds anything, an earlier ``simulate --report`` folder (its simulate.json says so): any
+    other folder is refused rather than overwritten."""
+    check_folder(path, option)
+    if not path.is_dir() or not any(path.iterdir()):
+        return
+    mark = path / SIMULATE_REPORT_MARK
+    try:
+        with mark.open("rb") as fh:
+            head = fh.read(256)
+    except OSError:
+        head = b""
+    if not (mark.is_file() and _is_simulate_json(head)):
+        raise ConfigError(f"{option} {path}: exists and is not a simulate report (no "
+                          f"{SIMULATE_REPORT_MARK} written by `livevln simulate`); refusing "
+                          "to overwrite it")
+
+
 OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
 
 
@@ -661,8 +696,14 @@ def check_outputs(args: argparse.Namespace) -> None:
     """Every path a command writes, checked at once: a bad one fails before any work."""
     if args.command in OUT_FOLDERS:
         check_folder(args.out, "--out")
-    elif args.command == "simulate" and args.json is not None:
-        check_file(args.json, "--json", "a JSON file", _is_json)
+    elif args.command == "simulate":
+        if args.json is not None:
+            check_file(args.json, "--json", "a JSON file", _is_json)
+        if args.report is not None:
+            from livevln.adapters.extras import require
+
+            require("matplotlib", "simulate --report")
+            check_report_folder(args.report, "--report")
     elif args.command == "episodes":
         check_file(args.out, "--out", "a gzip episode file", _is_gzip)
     elif args.command == "report":
@@ -797,12 +838,13 @@ def _spans(indices: list[int]) -> str:
 
 def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
               lengths: str, json_path: Path | None, motion: str = "discrete",
-              blend_turns: bool = False, fmt: str = "table") -> int:
+              blend_turns: bool = False, fmt: str = "table", report: Path | None = None,
+              command: str = "livevln simulate") -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.motion import blended, parse_mode
-    from livevln.experiments.simulate import SimulateConfig, simulate_profile
+    from livevln.experiments.simulate import SimulateConfig, documents_json, simulate_profile
     from livevln.experiments.tables import render_tables, tables_for
 
     console = make_console(stderr=fmt != "table")
@@ -826,9 +868,16 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
                   f"({1000 * elapsed / n_eps:.2f} ms per episode)")
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        payload: Any = docs[0] if len(docs) == 1 else docs
-        json_path.write_text(json.dumps(payload, indent=1))
+        json_path.write_text(documents_json(docs))
         console.print(f"results written to {json_path}")
+    if report is not None:
+        from livevln.experiments.report import build_simulate_report
+
+        notes: list[str] = []
+        html_path = build_simulate_report(report, docs, command, notes)
+        for note in notes:
+            print(f"livevln simulate: note: {note}", file=sys.stderr)
+        console.print(f"report in {report}/ (simulate.json, tables.md, img/): {html_path}")
     return 0
 
 
@@ -884,7 +933,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_outputs(args)
         if args.command == "simulate":
             return _simulate(args.profile, args.runtimes, args.episodes, args.seed, args.lengths,
-                             args.json, args.motion, args.blend_turns, args.fmt)
+                             args.json, args.motion, args.blend_turns, args.fmt, args.report,
+                             command)
         if args.command == "bench":
             return _bench(args.runtimes, args.profiles, args.split, args.episodes, args.seed,
                           args.workers, args.out, args.report_episode,

@@ -6,11 +6,17 @@ import math
 from collections import deque
 
 from livevln.core.config import BudgetConfig, DurationPrior, Estimator
+from livevln.core.latency_model import LatencyModel, Sample
 from livevln.core.units import ActionUnit, Kind
 
 
 class LatencyBudget:
-    """Turns measured sense-and-inference latencies l_SI into the next guard budget psi."""
+    """Turns measured sense-and-inference latencies l_SI into the next guard budget psi.
+
+    ADAPTIVE delegates to :class:`~livevln.core.latency_model.LatencyModel`, which also uses
+    the request's frames and episode time (``update``'s and ``psi``'s other arguments; the
+    other estimators ignore them) and is told whether each covered round came late.
+    """
 
     def __init__(self, config: BudgetConfig) -> None:
         self.config = config
@@ -18,16 +24,31 @@ class LatencyBudget:
         self._srtt: float | None = None
         self._rttvar = 0.0
         self._recent: deque[float] = deque(maxlen=config.window)
+        self.model = LatencyModel(config) if config.estimator is Estimator.ADAPTIVE else None
 
     @property
     def n_samples(self) -> int:
         return len(self._recent)
 
-    def update(self, latency_s: float) -> None:
+    @property
+    def confident(self) -> bool:
+        """Whether the budget may be cut fine (ADAPTIVE: enough samples); always for the
+        other estimators."""
+        return self.model is None or self.model.confident
+
+    def new_episode(self) -> None:
+        """A budget carried into a new episode (``BudgetConfig.carry``)."""
+        if self.model is not None:
+            self.model.new_episode()
+
+    def update(self, latency_s: float, frames: int = 1, t: float = 0.0) -> Sample | None:
+        """One measured latency, of a request of ``frames`` frames sensed at episode time
+        ``t``; ADAPTIVE: the model's sample of it (to :meth:`amend`)."""
         if not math.isfinite(latency_s) or latency_s < 0:
-            return
+            return None
         cfg = self.config
         self._recent.append(latency_s)
+        sample = None if self.model is None else self.model.add(latency_s, frames, t)
         self._ema = latency_s if self._ema is None else (
             (1.0 - cfg.alpha) * self._ema + cfg.alpha * latency_s
         )
@@ -38,12 +59,34 @@ class LatencyBudget:
                 self._srtt - latency_s
             )
             self._srtt = (1 - cfg.srtt_gain) * self._srtt + cfg.srtt_gain * latency_s
+        return sample
 
-    def estimate(self) -> float:
-        """The latency estimate without the margin."""
+    def amend(self, sample: Sample, shift_s: float) -> None:
+        """ADAPTIVE: score ``sample`` ``shift_s`` seconds longer (its guard ended that much
+        before its predicted end)."""
+        if self.model is not None:
+            self.model.amend(sample, shift_s)
+
+    def refresh_budget(self, frames: int, t: float) -> float:
+        """The latency a refresh must expect to land before the handoff: the model's quantile
+        at ``refresh_level`` (ADAPTIVE), else the estimate."""
+        if self.model is not None and self.model.confident:
+            return self.model.budget(frames, t, self.config.refresh_level)
+        return self.estimate(frames, t)
+
+    def feedback(self, late: bool) -> None:
+        """ADAPTIVE: whether a covered round's reply came after its guard's end."""
+        if self.model is not None:
+            self.model.feedback(late)
+
+    def estimate(self, frames: int = 1, t: float = 0.0) -> float:
+        """The latency estimate without the margin (ADAPTIVE: the model's budget for a
+        request of ``frames`` frames sensed at episode time ``t``)."""
         cfg = self.config
         if not self._recent:
             return cfg.initial_latency_s
+        if self.model is not None:
+            return self.model.budget(frames, t)
         if cfg.estimator is Estimator.EMA:
             assert self._ema is not None
             return self._ema
@@ -56,9 +99,12 @@ class LatencyBudget:
         index = min(len(ordered) - 1, math.ceil(cfg.quantile * len(ordered)) - 1)
         return ordered[max(0, index)]
 
-    def psi(self) -> float:
-        """The budget the next guard must cover: estimate + delta."""
-        return self.estimate() + self.config.delta_s
+    def psi(self, frames: int = 1, t: float = 0.0) -> float:
+        """The budget the next guard must cover: estimate + delta (ADAPTIVE: the model's
+        budget alone once it is confident)."""
+        if self.model is not None and self.model.confident:
+            return self.estimate(frames, t)
+        return self.estimate(frames, t) + self.config.delta_s
 
     def latest_expected(self) -> float:
         """The longest latency still plausible: the larger of the estimate and the largest

@@ -56,6 +56,7 @@ class Estimator(enum.Enum):
     SRTT = "srtt"  # RFC 6298: psi = SRTT + k RTTVAR + delta
     QUANTILE = "quantile"  # a recent quantile of l_SI + delta
     MAX = "max"  # max over a window (RTC's rule) + delta
+    ADAPTIVE = "adaptive"  # ours: frames-aware quantile at a controlled miss rate (budget.py)
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,8 +70,14 @@ class BudgetConfig:
     rttvar_gain: float = 0.25  # RFC 6298 beta
     spread_k: float = 2.0  # psi = SRTT + spread_k * RTTVAR + delta
     quantile: float = 0.9
-    window: int = 100  # rounds kept for QUANTILE and MAX
+    window: int = 100  # rounds kept for QUANTILE, MAX and ADAPTIVE
     initial_latency_s: float = 1.0  # used only before the first measurement
+    target_miss: float = 0.02  # ADAPTIVE: the share of covered rounds whose reply may be late
+    aci_gain: float = 0.01  # ADAPTIVE: how fast the quantile level follows the observed misses
+    forget: float = 0.98  # ADAPTIVE: weight of a sample per newer one in the latency model
+    min_samples: int = 4  # ADAPTIVE: below this many, psi = the largest residual + delta
+    carry: bool = False  # keep the estimate across the episodes of a session
+    refresh_level: float = 0.5  # refresh only if a reply at this quantile lands before handoff
 
     def __post_init__(self) -> None:
         require_finite(self, "budget")
@@ -88,6 +95,16 @@ class BudgetConfig:
             raise ConfigError(f"budget.quantile must be in (0, 1], got {self.quantile}")
         if self.window < 1:
             raise ConfigError(f"budget.window must be >= 1, got {self.window}")
+        if not 0.0 < self.target_miss < 0.5:
+            raise ConfigError(f"budget.target_miss must be in (0, 0.5), got {self.target_miss}")
+        if not 0.0 < self.refresh_level < 1.0:
+            raise ConfigError(f"budget.refresh_level must be in (0, 1), got {self.refresh_level}")
+        if not 0.0 <= self.aci_gain <= 1.0:
+            raise ConfigError(f"budget.aci_gain must be in [0, 1], got {self.aci_gain}")
+        if not 0.0 < self.forget <= 1.0:
+            raise ConfigError(f"budget.forget must be in (0, 1], got {self.forget}")
+        if self.min_samples < 1:
+            raise ConfigError(f"budget.min_samples must be >= 1, got {self.min_samples}")
         if self.initial_latency_s < 0:
             raise ConfigError(
                 f"budget.initial_latency_s must be >= 0, got {self.initial_latency_s}"
@@ -129,10 +146,13 @@ class RuntimeConfig:
     prefix: PrefixMode = PrefixMode.FORCE
     backup: BackupRule = BackupRule.STEP
     max_backups: int = 3  # consecutive backups (steps, or units for UNIT) after a miss
+    backup_while_due: bool = True  # STEP: stop backing up once the reply is later than plausible
+    refresh: bool = False  # HOLD: sense again while a reply is held early; a newer one replaces it
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     durations: DurationPrior = field(default_factory=DurationPrior)
     queue_threshold: float = 0.5  # QUEUE trigger: send when remaining / H <= this
     resend_every: int = 2  # EVERY trigger: s executed units between sends
+    freeze_window: int | None = 10  # FROZEN: latencies the max is over (None: since the start)
     step_limit: int = 500  # primitive steps per episode
     time_limit_s: float | None = 600.0  # wall (or virtual) seconds per episode
     max_failed_rounds: int = 3  # consecutive failed rounds before the episode ends in error
@@ -152,6 +172,8 @@ class RuntimeConfig:
             raise ConfigError(
                 f"runtime.queue_threshold must be in [0, 1], got {self.queue_threshold}"
             )
+        if self.freeze_window is not None and self.freeze_window < 1:
+            raise ConfigError(f"runtime.freeze_window must be >= 1, got {self.freeze_window}")
         if self.resend_every < 1:
             raise ConfigError(f"runtime.resend_every must be >= 1, got {self.resend_every}")
         if self.step_limit < 1:
@@ -164,5 +186,10 @@ class RuntimeConfig:
             raise ConfigError(
                 f"runtime.max_failed_rounds must be >= 1, got {self.max_failed_rounds}"
             )
+        if self.refresh and self.apply is ApplyMode.REPLACE:
+            raise ConfigError("runtime.refresh needs apply=hold: it replaces a held reply")
+        if self.refresh and self.stop_margin_s > 0:
+            raise ConfigError("runtime.refresh cannot be used with continuous motion: the held "
+                              "guard is promised to the base (stop_margin_s > 0)")
         if self.apply is ApplyMode.REPLACE and self.keep_tail:
             raise ConfigError("runtime.keep_tail needs apply=hold: a replacing queue has no tail")

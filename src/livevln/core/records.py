@@ -34,6 +34,7 @@ class RoundRecord:
     agreed: bool | None = None  # whether the dropped steps matched what actually ran
     failed: str | None = None  # why the round produced no usable reply
     applied: bool = False  # its continuation took effect (released at handoff, or queued)
+    late: bool | None = None  # sensed under a guard: whether the guard ran out before the reply
 
     @property
     def l_si(self) -> float | None:

@@ -40,6 +40,7 @@ from livevln.core.events import (
     Start,
     UnitDone,
 )
+from livevln.core.latency_model import Sample
 from livevln.core.records import EpisodeRecord, RoundRecord, UnitRecord
 from livevln.core.units import ActionUnit, drop_steps, expand, total_steps, truncate_at_stop
 
@@ -119,6 +120,9 @@ class _InFlight:
     obs_steps: int  # primitive index at which the reply's first unit applies
     kept_until_seq: int  # replacing runtimes keep queued units with seq below this
     t_sense: float
+    frames: int = 1  # frames the request carries: steps finished since the last sense, + 1
+    covered: bool = False  # sensed while a released unit ran: a guard was sized to hide it
+    shift: float | None = None  # how much earlier than predicted its guard ran out, once known
     sent: bool = False
 
 
@@ -147,13 +151,19 @@ class Runtime:
         self,
         config: RuntimeConfig,
         backup_check: Callable[[ActionUnit], bool] = default_backup_check,
+        budget: LatencyBudget | None = None,
     ) -> None:
+        """``budget``: a latency budget carried over from the session's earlier episodes
+        (for a variant whose ``budget.carry`` is set); by default a fresh one."""
         self.config = config
         self.backup_check = backup_check
-        self.budget = LatencyBudget(config.budget)
+        self.budget = LatencyBudget(config.budget) if budget is None else budget
+        self.budget.new_episode()
         # RTC freezes what covers the max recent latency, whatever the guard budget says.
+        # lerobot-rtc: the running maximum since the episode's start (freeze_window None).
+        window = config.freeze_window or max(1, config.step_limit)
         self._freeze_budget = LatencyBudget(
-            BudgetConfig(estimator=Estimator.MAX, delta_s=0.0, window=config.budget.window)
+            BudgetConfig(estimator=Estimator.MAX, delta_s=0.0, window=window)
         )
         self.durations = DurationEstimate(config.durations)
         self.record = EpisodeRecord(runtime=config.name)
@@ -169,6 +179,8 @@ class Runtime:
         self._next_round = 0
         self._next_seq = 0
         self._started_steps = 0
+        self._steps_done = 0  # primitive steps of finished units
+        self._steps_at_sense = 0  # _steps_done at the last sense
         self._prims: list[ActionUnit] = []  # every issued unit, as primitive steps
         self._idle_since: float | None = None
         self._backups_in_row = 0
@@ -176,6 +188,9 @@ class Runtime:
         self._issued_since_send = 0
         self._sense_at: float | None = None
         self._promised_until = 0  # replacing runtimes: queued seqs below this are kept
+        self._late_round: int | None = None  # the last round a miss found still in flight
+        self._guard_end: float | None = None  # when the released guard is predicted to end
+        self._amend: Sample | None = None  # ADAPTIVE: a covered sample awaiting its shift
         self._deadline_end: float | None = None
 
     # ---- public API ----------------------------------------------------------------------
@@ -320,14 +335,24 @@ class Runtime:
         rec = self._rounds[event.round]
         rec.t_recv = now
         latency = now - flight.t_sense
-        self.budget.update(latency)
+        if flight.covered:
+            rec.late = self._late_round == flight.round
+            self.budget.feedback(rec.late)
+        shift = (flight.shift or 0.0) if self._adaptive else 0.0
+        sample = self.budget.update(latency + shift, flight.frames,
+                                    flight.t_sense - self.record.t_start)
+        if flight.covered and flight.shift is None:
+            self._amend = sample  # scored against its guard's actual end once that is known
         self._freeze_budget.update(latency)
         units = truncate_at_stop(event.units)
         rec.n_units = len(units)
+        held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
+        if self._held is not None:
+            self._on_refresh(held, rec, now)
+            return
         if not units:
             self._fail_round(rec, "empty continuation", now)
             return
-        held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
         if self.config.apply is ApplyMode.REPLACE:
             self._failed_in_row = 0
             self._replace_queue(held, now)
@@ -336,12 +361,39 @@ class Runtime:
             self._held = held
             if self._current is None:
                 self._boundary(now)
+            else:
+                self._maybe_refresh(now)
+
+    def _on_refresh(self, held: _Held, rec: RoundRecord, now: float) -> None:
+        """The reply to a refresh, sensed while ``self._held`` waited for its handoff: a
+        newer plan of the same units' successors, which replaces the held one; one that
+        cannot (empty, disagreeing) is dropped and the held reply stays."""
+        if not held.units:
+            rec.failed = "empty continuation (a refresh: the held reply stays)"
+        elif self._split(held, rec, now, fallback=True):
+            self._held = held
+            self._maybe_refresh(now)
+
+    def _maybe_refresh(self, now: float) -> None:
+        """While a reply is held and a unit runs: sense again when a reply to a fresh
+        observation is likely (``refresh_level``) to land before the held reply's handoff."""
+        current = self._current
+        if (not self.config.refresh or current is None or self._held is None
+                or self._inflight is not None):
+            return
+        left = max(0.0, self.durations.tau(current.unit) - (now - current.t_issue))
+        left += self.durations.total([q.unit for q in self._queue])
+        if left >= self.budget.refresh_budget(self._frames_now(), now - self.record.t_start):
+            self._request(now)
 
     def _on_failed(self, event: ReplyFailed, now: float) -> None:
         flight = self._inflight
         if flight is None or flight.round != event.round:
             return
         self._inflight = None
+        if self._held is not None:  # a refresh: the held reply still hands off
+            self._rounds[event.round].failed = f"{event.reason} (a refresh)"
+            return
         self._fail_round(self._rounds[event.round], event.reason, now)
 
     def _on_unit_done(self, event: UnitDone, now: float) -> None:
@@ -349,6 +401,7 @@ class Runtime:
         if current is None or current.seq != event.seq:
             raise LocalProtocolError(f"UnitDone for seq {event.seq}, which is not executing")
         current.t_done = now
+        self._steps_done += current.unit.steps
         self.durations.observe(current.unit, now - current.t_issue)
         self._rounds[current.source_round].t_done = now
         self._current = None
@@ -363,11 +416,16 @@ class Runtime:
         if self._queue:
             self._issue_from_queue(now)
             return
+        if self._guard_end is not None:
+            self._guard_ran_out(self._guard_end - now)
+            self._guard_end = None
         if self._held is not None:
             self._handoff(now)
             return
         # The released queue is exhausted and no reply is there: a miss.
         self.record.n_miss += 1
+        if self._inflight is not None:
+            self._late_round = self._inflight.round
         backup = self._backup_candidate(now)
         if backup is not None:
             self._backups_in_row += 1
@@ -402,7 +460,7 @@ class Runtime:
                 return None
             return self._tail.pop(0)
         flight = self._inflight
-        if (self._backups_in_row > 0 and flight is not None
+        if (self.config.backup_while_due and self._backups_in_row > 0 and flight is not None
                 and now - flight.t_sense >= self.budget.latest_expected()):
             return None  # the reply is later than any plausible latency: stop spending the tail
         step = head.unit.primitives()[0]
@@ -415,13 +473,19 @@ class Runtime:
             self._tail.pop(0)
         return _Queued(step, head.source_round, head.t_obs)
 
-    def _split(self, held: _Held, rec: RoundRecord, now: float) -> bool:
+    def _split(self, held: _Held, rec: RoundRecord, now: float, fallback: bool = False
+               ) -> bool:
         """Decide, as the reply arrives, what its handoff will release: drop the steps that
         other units fill before it (backups, the released queue in skip mode), then split guard
         and tail. Nothing else can run before the handoff, so the decision stands, and a motion
-        controller may plan across the handoff (``committed``). False: the round failed."""
+        controller may plan across the handoff (``committed``). False: the round failed.
+        ``fallback``: a held reply stands in for this one (a refresh), so a reply that cannot
+        be used is only recorded as failed."""
         # What runs before the handoff: the units started so far and the released queue.
         units = self._align(held, rec, kept=[q.unit for q in self._queue])
+        if fallback and (rec.agreed is False or not units):
+            rec.failed = "a refresh that disagreed with the steps run in its place"
+            return False
         if rec.agreed is False:
             # The reply's first steps are not what the robot did in their place: the rest was
             # planned for another pose. Do not run it; ask again from where the robot is.
@@ -434,7 +498,9 @@ class Runtime:
             self._fail_round(rec, "reply fully covered by units already run", now)
             return False
         cfg = self.config
-        psi = self.budget.psi()
+        # The next request senses after the running and released units finish (at least).
+        ahead = sum(u.steps for u in (*self._running_units(), *(q.unit for q in self._queue)))
+        psi = self.budget.psi(self._frames_now() + ahead, now - self.record.t_start)
         rec.psi = psi
         if cfg.guard is GuardRule.BUDGET:
             # A robot that carries speed across units must also brake inside the guard.
@@ -461,17 +527,64 @@ class Runtime:
         self._tail = [_Queued(u, held.round, held.t_obs) for u in held.tail]
         self._backups_in_row = 0
         t_guard = self.durations.total(held.guard)
+        self._guard_end = now + t_guard
         self._issue_from_queue(now)
-        if self._done:
-            return
+        if self._done or self._inflight is not None:
+            return  # a refresh still in flight is the next round's request
         if self.config.sense is SenseTrigger.HANDOFF:
             self._request(now)
         elif self.config.sense is SenseTrigger.JIT:
-            lead = self.budget.psi() + self.config.stop_margin_s
-            self._sense_at = now + max(0.0, t_guard - lead)
+            self._sense_at = now + self._jit_offset(held.guard, t_guard, now)
             if self._sense_at <= now:
                 self._sense_at = None
                 self._request(now)
+
+    @property
+    def _adaptive(self) -> bool:
+        return self.config.budget.estimator is Estimator.ADAPTIVE
+
+    def _guard_ran_out(self, shift: float) -> None:
+        """The released guard ended ``shift`` seconds before its predicted end: the round
+        sensed under it is scored as if its latency were that much longer (a miss is a reply
+        later than the guard's actual end, whatever the durations predicted)."""
+        if self._amend is not None:
+            self.budget.amend(self._amend, shift)
+            self._amend = None
+        elif self._inflight is not None and self._inflight.covered:
+            self._inflight.shift = shift
+
+    def _frames_now(self) -> int:
+        """The frames a request sensed now would carry: steps finished since the last sense,
+        plus the current frame."""
+        return self._steps_done - self._steps_at_sense + 1
+
+    def _running_units(self) -> tuple[ActionUnit, ...]:
+        return () if self._current is None else (self._current.unit,)
+
+    def _jit_offset(self, guard: tuple[ActionUnit, ...], t_guard: float, now: float) -> float:
+        """When to sense after the handoff: as late as the budget allows. Sensing after j of
+        the guard's units sends their steps as frames, and a request of more frames takes
+        longer; the latest moment whose budget, for the frames it sends, still ends by the
+        guard's end. Not at a unit's predicted end (the unit may end a little early and add
+        its frames): at least a tenth of the unit before it. Until the budget is confident,
+        at once."""
+        if not self.budget.confident:
+            return 0.0
+        ends = [0.0]
+        for unit in guard:
+            ends.append(ends[-1] + self.durations.tau(unit))
+        steps = [0]
+        for unit in guard:
+            steps.append(steps[-1] + unit.steps)
+        for j in range(len(guard) - 1, -1, -1):
+            frames = self._frames_now() + steps[j]
+            lead = self.budget.psi(frames, now + ends[j] - self.record.t_start)
+            lead += self.config.stop_margin_s
+            at = t_guard - lead
+            if at >= ends[j]:
+                edge = ends[j + 1] - 0.1 * self.durations.tau(guard[j])
+                return max(ends[j], min(at, edge))
+        return 0.0
 
     def _replace_queue(self, held: _Held, now: float) -> None:
         rec = self._rounds[held.round]
@@ -575,7 +688,11 @@ class Runtime:
         rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending))
         self._rounds[rnd] = rec
         self.record.rounds.append(rec)
-        self._inflight = _InFlight(rnd, obs_steps, kept_until, now)
+        # Covered: a guard was sized to hide this request (not a refresh, which a held reply
+        # stands in for).
+        covered = current is not None and current.role is Role.GUARD and self._held is None
+        self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered)
+        self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
 

@@ -86,6 +86,13 @@ def _livevln_ours(p: NavigatorPreset) -> dict[str, Any]:
     return {**_livevln_srtt(p), "sense": SenseTrigger.JIT}
 
 
+def _livevln_adaptive(p: NavigatorPreset) -> dict[str, Any]:
+    # Backups may spend the whole tail: the units a native loop would run from that plan.
+    return {**_livevln(p), "sense": SenseTrigger.JIT,
+            "budget": BudgetConfig(estimator=Estimator.ADAPTIVE, carry=True),
+            "backup_while_due": False, "max_backups": p.horizon * p.max_merge, "refresh": True}
+
+
 def _lerobot_async(p: NavigatorPreset) -> dict[str, Any]:
     return {
         "sense": SenseTrigger.QUEUE,
@@ -111,6 +118,11 @@ def _rtc_freeze(p: NavigatorPreset) -> dict[str, Any]:
     }
 
 
+def _lerobot_rtc(p: NavigatorPreset) -> dict[str, Any]:
+    # LeRobot's shipped RTC: the delay is the running max of latency since the reset.
+    return {**_rtc_freeze(p), "freeze_window": None}
+
+
 VARIANTS: dict[str, Callable[[NavigatorPreset], dict[str, Any]]] = {
     "blocking": _blocking,
     "blocking-more-rounds": _blocking_more_rounds,
@@ -120,9 +132,11 @@ VARIANTS: dict[str, Callable[[NavigatorPreset], dict[str, Any]]] = {
     "livevln-unit-backup": _livevln_unit_backup,
     "lerobot-async": _lerobot_async,
     "rtc-freeze": _rtc_freeze,
+    "lerobot-rtc": _lerobot_rtc,
     "livevln-srtt": _livevln_srtt,
     "livevln-jit": _livevln_jit,
     "livevln-ours": _livevln_ours,
+    "livevln-adaptive": _livevln_adaptive,
 }
 
 VARIANT_HELP: dict[str, str] = {
@@ -135,10 +149,15 @@ VARIANT_HELP: dict[str, str] = {
     "livevln-unit-backup": "LiveVLN whose backup is the whole first tail unit, unchecked "
                            "(before the paper's one-step rule)",
     "lerobot-async": "LeRobot async: send when queue/H <= 0.5, latest reply replaces the queue",
-    "rtc-freeze": "Real-Time Chunking: freeze units covering max latency, refresh every s units",
+    "rtc-freeze": "Real-Time Chunking: freeze units covering the max of the last 10 latencies, "
+                  "refresh every s units",
+    "lerobot-rtc": "LeRobot's shipped RTC: rtc-freeze with the max of every latency since the "
+                   "episode's start",
     "livevln-srtt": "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
     "livevln-jit": "ours: just-in-time sensing at the last boundary that still leaves psi",
     "livevln-ours": "ours: SRTT budget and just-in-time sensing together",
+    "livevln-adaptive": "ours: frames-aware latency quantile whose level holds late replies to "
+                        "2% of rounds, just-in-time sensing",
 }
 
 

@@ -1,7 +1,10 @@
-"""Report figures: per-round timelines, top-down trajectories, waiting-ratio bars (matplotlib)."""
+"""Report figures: per-round timelines, top-down trajectories, waiting-ratio bars, Pareto charts
+(matplotlib)."""
 
 from __future__ import annotations
 
+import itertools
+import math
 import textwrap
 from collections.abc import Sequence
 from pathlib import Path
@@ -159,3 +162,204 @@ def speed_plot(series: Sequence[tuple[str, list[list[float]]]], path: Path, titl
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+FRONTIER_COLOUR = "#c44e52"
+
+ZOOM_SHARE = 0.05
+"""The Pareto chart zooms on the points within this share of the x range from its left end,
+when there are at least three of them and others beyond (overlapped runtimes all wait ~0 s
+after the bootstrap round, while blocking waits seconds)."""
+
+
+def _zoom_cut(xs: Sequence[float]) -> float | None:
+    lo, hi = min(xs, default=0.0), max(xs, default=0.0)
+    if hi <= lo:
+        return None
+    cut = lo + ZOOM_SHARE * (hi - lo)
+    inside = sum(1 for x in xs if x <= cut)
+    return cut if 3 <= inside < len(xs) else None
+
+
+def _limits(values: Sequence[float], low: float, high: float) -> tuple[float, float]:
+    lo, hi = min(values), max(values)
+    span = (hi - lo) or max(abs(hi), 1.0) * 0.1
+    return lo - low * span, hi + high * span
+
+
+def _pareto_panel(ax: Any, points: Sequence[tuple[str, float, float]],
+                  on_frontier: Sequence[str], xlabel: str, ylabel: str) -> None:
+    """The points, the frontier's step line and its emphasised points (no labels yet)."""
+    front = _frontier_order(points, on_frontier)
+    rest = [p for p in points if p[0] not in set(on_frontier)]
+    if rest:  # drawn over the frontier's larger markers, so that none is hidden
+        ax.scatter([p[1] for p in rest], [p[2] for p in rest], s=36, color="0.55",
+                   edgecolor="0.2", linewidth=0.6, zorder=4, label="dominated")
+    if front:
+        fx, fy = [p[1] for p in front], [p[2] for p in front]
+        ax.step(fx, fy, where="post", color=FRONTIER_COLOUR, linewidth=1.8, zorder=2,
+                label="Pareto frontier (lower-left is better)")
+        ax.scatter(fx, fy, s=110, color=FRONTIER_COLOUR, edgecolor="k", linewidth=1.0,
+                   zorder=3, label="on the frontier")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, color="0.9", zorder=0)
+
+
+def pareto_chart(points: Sequence[tuple[str, float, float]], on_frontier: Sequence[str],
+                 path: Path, title: str, xlabel: str, ylabel: str, xname: str = "x",
+                 xunit: str = "") -> Path:
+    """One labelled point per (name, x, y), both axes lower-is-better; the names of
+    ``on_frontier`` (in x order) are emphasised and joined by the frontier's step line.
+    Points at the same place share one label; labels are moved off each other, the points and
+    the line (with a leader line when moved far). When most runtimes crowd the left end of the
+    x range (see ``ZOOM_SHARE``), a second panel zooms on them and labels them there (its title
+    says "``xname`` <= cut ``xunit``")."""
+    plt = _pyplot()
+    from matplotlib.patches import Rectangle
+
+    points = [p for p in points if math.isfinite(p[1]) and math.isfinite(p[2])]
+    cut = _zoom_cut([p[1] for p in points])
+    if cut is None:
+        fig, ax = plt.subplots(figsize=(8.5, 5.8), dpi=110)
+        axes = [ax]
+    else:
+        fig, axes = plt.subplots(1, 2, figsize=(13.5, 5.8), dpi=110,
+                                 gridspec_kw={"width_ratios": [1.1, 1.0]})
+    ax = axes[0]
+    _pareto_panel(ax, points, on_frontier, xlabel, ylabel)
+    xs, ys = [p[1] for p in points] or [0.0], [p[2] for p in points] or [0.0]
+    ax.set_xlim(*_limits(xs, 0.06, 0.30))
+    ax.set_ylim(*_limits(ys, 0.10, 0.14))
+    ax.legend(fontsize=8, loc="best")
+    labelled = list(points)
+    if cut is not None:
+        near = [p for p in points if p[1] <= cut]
+        labelled = [p for p in points if p[1] > cut]
+        zoom = axes[1]
+        _pareto_panel(zoom, points, on_frontier, xlabel, ylabel)  # the rest falls outside
+        zx = _limits([p[1] for p in near], 0.08, 0.9)
+        zy = _limits([p[2] for p in near], 0.08, 0.10)
+        zoom.set_xlim(*zx)
+        zoom.set_ylim(*zy)
+        zoom.set_title(f"zoom: the {len(near)} runtimes with {xname} <= {cut:.3g}{xunit}",
+                       fontsize=9, loc="left")
+        ax.add_patch(Rectangle((zx[0], zy[0]), zx[1] - zx[0], zy[1] - zy[0], fill=False,
+                               linestyle="--", edgecolor="0.4", linewidth=0.8, zorder=1))
+    fig.suptitle("\n".join(textwrap.wrap(title, 130, break_on_hyphens=False)), fontsize=10,
+                 x=0.01, ha="left")
+    fig.tight_layout()
+    avoid: list[Any] = []
+    if cut is not None:
+        avoid.append(ax.annotate("zoom at right", (zx[1], zy[1]), xytext=(3, 2),
+                                 textcoords="offset points", ha="left", va="bottom",
+                                 fontsize=8, color="0.35", style="italic"))
+        _place_labels(fig, axes[1], near, points, on_frontier)
+    _place_labels(fig, ax, labelled, points, on_frontier, avoid)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _frontier_order(points: Sequence[tuple[str, float, float]], on_frontier: Sequence[str]
+                    ) -> list[tuple[str, float, float]]:
+    return [p for name in on_frontier for p in points if p[0] == name]
+
+
+Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in display pixels
+
+
+def _box_gap(box: Box, x: float, y: float) -> float:
+    """Pixels from a point to the nearest edge of a box (0 inside it)."""
+    return math.hypot(max(box[0] - x, 0.0, x - box[2]), max(box[1] - y, 0.0, y - box[3]))
+
+
+def _place_labels(fig: Any, ax: Any, points: Sequence[tuple[str, float, float]],
+                  everyone: Sequence[tuple[str, float, float]], on_frontier: Sequence[str],
+                  avoid: Sequence[Any] = ()) -> None:
+    """Greedy label placement in display space, frontier labels first: for each group of
+    (nearly) coincident ``points``, the first candidate offset (rings of growing radius around
+    it) whose box overlaps no label, marker or frontier line (of ``everyone`` drawn), legend or
+    ``avoid`` artist, stays inside the axes and, without a leader line, is nearer its own point
+    than any other; else the candidate that breaks these the least."""
+    from matplotlib.text import Text
+
+    front = set(on_frontier)
+    renderer = fig.canvas.get_renderer()
+    to_display = ax.transData.transform
+    scale = fig.dpi / 100.0
+    groups: list[tuple[float, float, list[str]]] = []
+    for name, x, y in points:  # points closer than 3 px share a label (a bold one: all bold)
+        px, py = to_display((x, y))
+        for gx, gy, names in groups:
+            qx, qy = to_display((gx, gy))
+            if (name in front) == (names[0] in front) and max(abs(px - qx),
+                                                              abs(py - qy)) <= 3 * scale:
+                names.append(name)
+                break
+        else:
+            groups.append((x, y, [name]))
+    bounds = ax.get_window_extent(renderer)
+    frame = (float(bounds.x0), float(bounds.y0), float(bounds.x1), float(bounds.y1))
+    taken: list[Box] = []
+    legend = ax.get_legend()
+    for artist in [*([legend] if legend is not None else []), *avoid]:
+        bb = artist.get_window_extent(renderer)
+        taken.append((bb.x0 - 2, bb.y0 - 2, bb.x1 + 2, bb.y1 + 2))
+    markers = [(name, *to_display((x, y))) for name, x, y in everyone]
+    for name, px, py in markers:  # the markers, and a little room around them
+        pad = (9.0 if name in front else 6.0) * scale
+        taken.append((px - pad, py - pad, px + pad, py + pad))
+    corners = [to_display((x, y)) for _, x, y in _frontier_order(everyone, on_frontier)]
+    for (x0, y0), (x1, y1) in itertools.pairwise(corners):  # the step line: across, down
+        taken.append((min(x0, x1), y0 - 2, max(x0, x1), y0 + 2))
+        taken.append((x1 - 2, min(y0, y1), x1 + 2, max(y0, y1)))
+    angles = (0, 30, -30, 60, -60, 90, -90, 150, -150, 180, 120, -120)
+    candidates = [(r * math.cos(math.radians(a)), r * math.sin(math.radians(a)))
+                  for r in (9, 16, 26, 38, 52, 68) for a in angles]
+
+    def clash(box: Box, own: tuple[float, float], names: list[str], leader: bool) -> float:
+        area = 0.0
+        for other in taken:
+            w = min(box[2], other[2]) - max(box[0], other[0])
+            h = min(box[3], other[3]) - max(box[1], other[1])
+            if w > 0 and h > 0:
+                area += w * h
+        outside = (max(0.0, frame[0] - box[0]) + max(0.0, box[2] - frame[2])
+                   + max(0.0, frame[1] - box[1]) + max(0.0, box[3] - frame[3]))
+        mine = _box_gap(box, *own)
+        closer = not leader and any(_box_gap(box, px, py) < mine
+                                    for name, px, py in markers if name not in names)
+        return area + 1e4 * outside + (50.0 if closer else 0.0)
+
+    def text_box(label: Any) -> Box:
+        label.update_positions(renderer)  # where its offset puts it, at this layout
+        bb = Text.get_window_extent(label, renderer)  # the text alone, not its leader line
+        return (bb.x0 - 2, bb.y0 - 2, bb.x1 + 2, bb.y1 + 2)
+
+    order = sorted(groups, key=lambda g: (not any(n in front for n in g[2]), g[0], g[1]))
+    for x, y, names in order:
+        own = tuple(to_display((x, y)))
+        best: tuple[float, Any] | None = None
+        for dx, dy in candidates:
+            leader = math.hypot(dx, dy) > 20
+            label = ax.annotate(
+                ", ".join(names), (x, y), xytext=(dx, dy), textcoords="offset points",
+                ha="left" if dx > 1 else "right" if dx < -1 else "center",
+                va="bottom" if dy > 1 else "top" if dy < -1 else "center", fontsize=8,
+                fontweight="bold" if names[0] in front else "normal", zorder=5,
+                arrowprops={"arrowstyle": "-", "color": "0.5", "linewidth": 0.6,
+                            "shrinkA": 0, "shrinkB": 4} if leader else None)
+            bad = clash(text_box(label), (own[0], own[1]), names, leader)
+            score = bad + 0.01 * math.hypot(dx, dy)
+            if bad == 0 or best is None or score < best[0]:
+                if best is not None:
+                    best[1].remove()
+                best = (score, label)
+            else:
+                label.remove()
+            if bad == 0:
+                break
+        if best is not None:
+            taken.append(text_box(best[1]))

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import html
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from livevln import __version__
 from livevln.core.errors import LiveVLNError
 from livevln.experiments.tables import tables_for, to_html, to_markdown
 
@@ -21,13 +22,57 @@ code { background: #f4f4f4; padding: 1px 4px; }
 """
 
 
-def write_tables(run_dir: Path, docs: dict[str, dict[str, Any]]) -> Path:
-    parts = ["# livevln bench tables", ""]
+def write_tables(run_dir: Path, docs: dict[str, dict[str, Any]],
+                 heading: str = "livevln bench tables") -> Path:
+    parts = [f"# {heading}", ""]
     for doc in docs.values():
         parts += [to_markdown(t) for t in tables_for(doc)]
     path = run_dir / "tables.md"
     path.write_text("\n".join(parts))
     return path
+
+
+SIMULATE_JSON = "simulate.json"
+"""What marks a folder as a ``livevln simulate --report`` folder (what ``--json`` writes)."""
+
+PARETO_TITLE = "After-boot waiting vs freshness (Pareto frontier)"
+PARETO_XLABEL = "waiting after the bootstrap round, T_wait after boot (s, episode mean)"
+PARETO_YLABEL = "staleness: observation age at each unit's start (s, episode mean)"
+
+
+def pareto_name(profile: str) -> str:
+    """The Pareto figure's file name under img/."""
+    return f"pareto-{profile}.png"
+
+
+def pareto_figure(doc: dict[str, Any], path: Path) -> Path:
+    """One profile's runtimes, after-boot waiting against staleness, with their frontier."""
+    from livevln.experiments.pareto import chart_title, frontier, runtime_points
+    from livevln.experiments.plots import pareto_chart
+
+    points = runtime_points(doc)
+    if not points:
+        raise ValueError("no runtime has both t_wait_after_boot and staleness")
+    return pareto_chart(points, frontier(points), path, chart_title(doc), PARETO_XLABEL,
+                        PARETO_YLABEL, xname="T_wait after boot", xunit=" s")
+
+
+def _pictures(figs: list[tuple[str, Path]]) -> str:
+    return "".join(
+        f"<h3>{html.escape(title)}</h3><img src='img/{p.name}' alt='{html.escape(title)}'>"
+        for title, p in figs)
+
+
+def _page(title: str, intro: str, notes: list[str], body: str) -> str:
+    """The report page: ``intro`` and ``body`` are HTML already; ``notes`` are plain text."""
+    return f"""<!doctype html><html><head><meta charset="utf-8">
+<title>{html.escape(title)}</title><style>{STYLE}</style></head><body>
+<h1>{html.escape(title)}</h1>
+{intro}
+{"".join(f"<p><b>note:</b> {html.escape(n)}</p>" for n in notes)}
+{body}
+</body></html>
+"""
 
 
 def _episode(doc: dict[str, Any], runtime: str, index: int) -> dict[str, Any] | None:
@@ -63,6 +108,8 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
     for profile, doc in docs.items():
         chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
         figs: list[tuple[str, Path]] = []
+        _figure(figs, left_out, f"profile {profile}", PARETO_TITLE, pareto_figure, doc,
+                img / pareto_name(profile))
         where = f"profile {profile}, episode {episode}"
         if chosen:
             _figure(figs, left_out, where,
@@ -74,25 +121,48 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
             _figure(figs, left_out, where, "Speed against time, discrete vs continuous motion",
                     _speed_figure, doc, chosen, img, profile, episode, manifest)
         tables = "".join(to_html(t) for t in tables_for(doc))
-        pictures = "".join(
-            f"<h3>{html.escape(title)}</h3><img src='img/{p.name}' alt='{html.escape(title)}'>"
-            for title, p in figs)
-        sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{pictures}")
+        sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{_pictures(figs)}")
     timing = manifest.get("timing", {})
     facts = ", ".join(f"{k} {v:.3g}" for k, v in timing.items())
-    page = f"""<!doctype html><html><head><meta charset="utf-8">
-<title>livevln bench</title><style>{STYLE}</style></head><body>
-<h1>livevln bench</h1>
-<p>Command: <code>{html.escape(manifest.get("command", ""))}</code><br>
-livevln {html.escape(str(manifest.get("livevln_version", "")))}; {html.escape(facts)}</p>
-{"".join(f"<p><b>note:</b> {html.escape(n)}</p>"
-         for n in [*manifest.get("notes", []), *left_out])}
-<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" alt="waiting ratio per runtime">
-{"".join(sections)}
-</body></html>
-"""
+    intro = (f"<p>Command: <code>{html.escape(manifest.get('command', ''))}</code><br>\n"
+             f"livevln {html.escape(str(manifest.get('livevln_version', '')))}; "
+             f"{html.escape(facts)}</p>")
+    body = ('<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" '
+            'alt="waiting ratio per runtime">\n' + "".join(sections))
     path = run_dir / "report.html"
-    path.write_text(page)
+    path.write_text(_page("livevln bench", intro, [*manifest.get("notes", []), *left_out],
+                          body))
+    return path
+
+
+def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: str,
+                          notes: list[str] | None = None) -> Path:
+    """A timing-only run's report folder: simulate.json (one document, or a list for several
+    profiles, as ``--json`` writes), tables.md, img/pareto-<profile>.png and report.html;
+    returns the HTML path. A figure that cannot be drawn is left out and said (``notes``)."""
+    from livevln.experiments.simulate import documents_json
+
+    left_out: list[str] = [] if notes is None else notes
+    img = out / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    (out / SIMULATE_JSON).write_text(documents_json(docs))
+    by_profile = {str(doc["config"]["profile"]["name"]): doc for doc in docs}
+    for stale in img.glob("pareto-*.png"):  # a previous report's profiles
+        if stale.name not in {pareto_name(p) for p in by_profile}:
+            stale.unlink()
+    write_tables(out, by_profile, heading="livevln simulate tables")
+    sections: list[str] = []
+    for profile, doc in by_profile.items():
+        figs: list[tuple[str, Path]] = []
+        _figure(figs, left_out, f"profile {profile}", PARETO_TITLE, pareto_figure, doc,
+                img / pareto_name(profile))
+        tables = "".join(to_html(t) for t in tables_for(doc))
+        sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{_pictures(figs)}")
+    intro = (f"<p>Command: <code>{html.escape(command)}</code><br>\n"
+             f"livevln {html.escape(__version__)}; timing-only simulation in virtual time: "
+             "every number on this page is simulated.</p>")
+    path = out / "report.html"
+    path.write_text(_page("livevln simulate", intro, left_out, "".join(sections)))
     return path
 
 

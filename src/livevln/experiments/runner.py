@@ -8,6 +8,8 @@ from typing import Any
 from livevln.adapters.navigators.route import RouteNavigator
 from livevln.adapters.robots.route import RouteRobot
 from livevln.adapters.timemodel.profile import Profile
+from livevln.core.budget import LatencyBudget
+from livevln.core.config import RuntimeConfig
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
@@ -41,6 +43,19 @@ class EpisodeResult:
         return out
 
 
+Carried = dict[str, LatencyBudget]
+"""The latency budgets a session carries from episode to episode, by runtime name."""
+
+
+def carried_budget(carried: Carried | None, name: str, config: RuntimeConfig
+                   ) -> LatencyBudget | None:
+    """The budget runtime ``name`` carries over (created on its first episode), or None for
+    a fresh one: without ``carried``, or for a variant that does not carry its budget."""
+    if carried is None or not config.budget.carry:
+        return None
+    return carried.setdefault(name, LatencyBudget(config.budget))
+
+
 def episodes_for(profile: Profile, n: int, seed: int, lengths: str = "short") -> list[RouteEpisode]:
     preset = PRESETS[profile.navigator]
     return [generate_route(seed, i, preset, lengths) for i in range(n)]
@@ -52,11 +67,14 @@ def run_episode(
     episode: RouteEpisode,
     seed: int,
     motion: MotionMode = MotionMode.DISCRETE,
+    carried: Carried | None = None,
     **overrides: Any,
 ) -> EpisodeResult:
+    """``carried``: the session's budgets by runtime, for the runtimes that keep theirs from
+    episode to episode (run a runtime's episodes in order to reproduce a run)."""
     preset = PRESETS[profile.navigator]
     config = runtime_config(runtime_name, profile, motion, **overrides)
-    runtime = Runtime(config)
+    runtime = Runtime(config, budget=carried_budget(carried, runtime_name, config))
     robot = RouteRobot()
     timing = profile.for_episode(seed, episode.index)
     chain = executor(profile, timing, motion)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile
 from livevln.experiments.aggregate import summarize
-from livevln.experiments.runner import episodes_for, run_episode
+from livevln.experiments.runner import Carried, episodes_for, run_episode
 from livevln.motion.chain import MotionMode
 
 
@@ -32,14 +33,21 @@ def simulate_profile(
     """
     episodes = episodes_for(profile, config.episodes, config.seed, config.lengths)
     entries: dict[str, list[dict[str, Any]]] = {}
+    carried: Carried = {}  # runtimes that keep their latency model from episode to episode
     for name in config.runtimes:
         entries[name] = []
         for episode in episodes:
             entries[name].append(run_episode(name, profile, episode, config.seed,
-                                             config.motion).to_dict())
+                                             config.motion, carried=carried).to_dict())
             if progress is not None:
                 progress(1)
     settings = {"runtimes": list(config.runtimes), "episodes": config.episodes,
                 "seed": config.seed, "lengths": config.lengths, "scenario": "timing-only",
                 "motion": config.motion.value}
     return summarize(profile, settings, entries)
+
+
+def documents_json(docs: Sequence[dict[str, Any]]) -> str:
+    """What ``livevln simulate --json`` writes: one document, or a list for several profiles."""
+    payload: Any = docs[0] if len(docs) == 1 else list(docs)
+    return json.dumps(payload, indent=1)

@@ -57,8 +57,15 @@ BOOT_COLUMNS = (
     ("n_request", "requests", "{:.2f}"),
     ("n_discarded", "discarded", "{:.2f}"),
     ("n_disagree", "disagreed", "{:.2f}"),
-    ("staleness", "staleness s", "{:.2f}"),
 )
+
+FRESHNESS_COLUMNS = (
+    ("staleness", "staleness s", "{:.2f}"),
+    ("staleness_m", "staleness m", "{:.3f}"),
+    ("staleness_deg", "staleness deg", "{:.1f}"),
+)
+"""Freshness measured two ways: the observation's age at each unit's start, and how far the
+robot was commanded to move in that time (docs/metrics.md)."""
 
 
 def _name(doc: dict[str, Any]) -> str:
@@ -126,6 +133,18 @@ def boot_table(doc: dict[str, Any]) -> TableData:
             _fmt("{:.1%}", red.get("t_episode")),
             f"[{lo:.2f}, {hi:.2f}]",
         ])
+    return table
+
+
+def freshness_table(doc: dict[str, Any]) -> TableData:
+    """How old each unit's observation is when the unit starts: in seconds, and in the
+    commanded motion since (metres forward, degrees turned); episode means."""
+    table = TableData(f"Freshness at each unit's start: observation age and the commanded "
+                      f"motion since it, {_name(doc)} ({provenance(doc)})",
+                      ["runtime", *(h for _, h, _ in FRESHNESS_COLUMNS)])
+    for name, entry in doc["runtimes"].items():
+        means = entry["episode_mean"]
+        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in FRESHNESS_COLUMNS)])
     return table
 
 
@@ -416,7 +435,7 @@ def tables_for(doc: dict[str, Any]) -> list[TableData]:
     out: list[TableData] = []
     if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()):
         out.append(task_table(doc))
-    out += [continuity_table(doc), boot_table(doc)]
+    out += [continuity_table(doc), boot_table(doc), freshness_table(doc)]
     if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()) and any(
             name in doc["runtimes"]
             for name in (*PAPER_ABLATION, *OUR_ABLATIONS) if name != "blocking"):

@@ -1,6 +1,8 @@
 """Time models for simulation: profiles of latency and unit durations, shipped as TOML."""
 
 from livevln.adapters.timemodel.profile import (
+    HARSH_PROFILES,
+    PAPER_PROFILES,
     Distribution,
     Profile,
     ProfileTiming,
@@ -11,6 +13,8 @@ from livevln.adapters.timemodel.profile import (
 from livevln.core.errors import ProfileError
 
 __all__ = [
+    "HARSH_PROFILES",
+    "PAPER_PROFILES",
     "Distribution",
     "Profile",
     "ProfileError",

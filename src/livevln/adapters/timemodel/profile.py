@@ -20,6 +20,12 @@ from livevln.motion.model import AxisLimits, Controller, MotionModel
 DISTRIBUTIONS = ("constant", "normal", "lognormal", "pareto")
 PROFILE_VERSION = 1
 
+# The paper's calibrated profiles (their `blocking` rows reproduce its native rows) and the
+# simulated harsh conditions a scheduler comparison adds to them (docs/profiles.md, "Shipped
+# profiles"). Nothing measured on the harsh ones is a paper number.
+PAPER_PROFILES = ("navida-g1", "streamvln-g1")
+HARSH_PROFILES = ("cloud", "shared-gpu", "slow-server", "cold-start", "outage", "drift")
+
 
 @dataclass(frozen=True, slots=True)
 class Distribution:
@@ -85,6 +91,28 @@ class Profile:
     relative_noise: float
     source: str = "<memory>"
     motion: MotionModel | None = None  # unit durations from physics instead of [units]
+    warmup_extra_s: float = 0.0  # [warmup]: added to an episode's first pass, halving after
+    warmup_requests: int = 1  # ... for this many first passes
+    outage_at_s: float = 0.0  # [outage]: episode time the link goes down
+    outage_duration_s: float = 0.0  # ... and for how long (0: no outage)
+
+    def warmup_s(self, index: int) -> float:
+        """The warm-up extra of an episode's pass ``index`` (0 for the first):
+        extra_s, extra_s / 2, ... for the first ``requests`` passes, then 0."""
+        if index < 0 or index >= self.warmup_requests:
+            return 0.0
+        return self.warmup_extra_s / 2.0**index
+
+    def outage_hold_s(self, t: float, latency: float) -> float:
+        """What the outage adds to a request sent at ``t`` taking ``latency``: one in flight
+        at any moment of [at_s, at_s + duration_s) starts over once the link is back, so
+        it is answered (at_s + duration_s - t) + latency after it was sent."""
+        if self.outage_duration_s <= 0.0:
+            return 0.0
+        back = self.outage_at_s + self.outage_duration_s
+        if t < back and t + latency > self.outage_at_s:
+            return back - t
+        return 0.0
 
     def duration_prior(self, mode: MotionMode = MotionMode.DISCRETE) -> DurationPrior:
         """The nominal durations a runtime starts from (it refines them online). A robot that
@@ -130,6 +158,8 @@ class Profile:
             },
             "spikes": {"probability": self.spike_probability, "extra_s": self.spike_extra_s},
             "drift": {"per_minute_s": self.drift_per_minute_s},
+            "warmup": {"extra_s": self.warmup_extra_s, "requests": self.warmup_requests},
+            "outage": {"at_s": self.outage_at_s, "duration_s": self.outage_duration_s},
             "units": {
                 "relative_noise": self.relative_noise,
                 "forward": {"per_step_s": self.forward.per_step_s,
@@ -161,19 +191,29 @@ class ProfileTiming:
         self._latency = random.Random(f"{base}:latency")
         self._spike = random.Random(f"{base}:spike")
         self._units = random.Random(f"{base}:units")
+        self._passes = 0  # inference passes so far: an episode is a fresh server session
 
     def sense_s(self) -> float:
         return self.profile.sense.sample(self._sense)
 
     def inference_s(self, *, frames: int, units: int, t: float) -> float:
+        """The latency of a request sent ``t`` seconds into the episode (after sensing).
+        Warm-up and outage draw nothing: without them the draws are what they always were."""
         p = self.profile
+        index = self._passes
+        self._passes += 1
         frames = max(1, min(frames, p.max_frames))
         latency = p.network.sample(self._latency) + p.inference.sample(self._latency)
         latency += p.per_frame_s * frames + p.per_unit_s * units
         latency += p.drift_per_minute_s * (t / 60.0)
         if p.spike_probability > 0 and self._spike.random() < p.spike_probability:
             latency += p.spike_extra_s
-        return max(0.0, latency)
+        if p.warmup_extra_s > 0:
+            latency += p.warmup_s(index)
+        latency = max(0.0, latency)
+        if p.outage_duration_s > 0:
+            latency += p.outage_hold_s(t, latency)
+        return latency
 
     def unit_s(self, unit: ActionUnit) -> float:
         if unit.is_stop:
@@ -228,6 +268,14 @@ class _Section:
         if not low <= value <= high:
             raise self.error(key, f"must be between {low} and {high}, got {value}")
         return value
+
+    def integer(self, key: str, default: int | None = None, *, low: int = 0,
+                high: int = 2**31) -> int:
+        value = self.number(key, None if default is None else float(default), low=low,
+                            high=high)
+        if not value.is_integer():
+            raise self.error(key, f"must be a whole number, got {value}")
+        return int(value)
 
     def flag(self, key: str, default: bool) -> bool:
         if key not in self.data:
@@ -303,6 +351,15 @@ def parse_profile(data: dict[str, Any], source: str = "<memory>") -> Profile:
     drift = top.section("drift", required=False)
     drift_pm = drift.number("per_minute_s", 0.0, low=-60.0, high=60.0)
     drift.done()
+    warmup = top.section("warmup", required=False)
+    warmup_extra = warmup.number("extra_s", 0.0, high=3600.0)
+    warmup_requests = warmup.integer("requests", 1, low=0, high=1000)
+    warmup.done()
+    outage = top.section("outage", required=False)
+    outage_duration = outage.number("duration_s", 0.0, high=3600.0)
+    # An outage needs its start; none at all (duration 0) needs nothing.
+    outage_at = outage.number("at_s", 0.0 if outage_duration == 0 else None, high=86400.0)
+    outage.done()
     motion = _motion(top.section("motion", required=False))
     units = top.section("units", required=motion is None)
     noise = units.number("relative_noise", 0.0, high=1.0)
@@ -341,6 +398,10 @@ def parse_profile(data: dict[str, Any], source: str = "<memory>") -> Profile:
         relative_noise=noise,
         source=source,
         motion=motion,
+        warmup_extra_s=warmup_extra,
+        warmup_requests=warmup_requests,
+        outage_at_s=outage_at,
+        outage_duration_s=outage_duration,
     )
 
 
