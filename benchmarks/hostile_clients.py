@@ -473,6 +473,8 @@ def hostile_frames(port: int, source: str, repeat: int, nice: int, go: ProcessEv
     """Connect, send a 16 MiB first frame, see how the server ends it; ``repeat`` times (0:
     until ``stop``)."""
     os.nice(nice)
+    # Reset while it still sends, the sync client logs an "unexpected internal error": ours.
+    logging.getLogger("websockets.client").setLevel(logging.CRITICAL)
     payload = first_frame()
     out.put(Hit("ready", source, time.monotonic(), time.monotonic(), "ok"))
     go.wait(120)

@@ -100,7 +100,10 @@ def _rss_mib() -> float:
 
 
 def _no_errors_logged(caplog: pytest.LogCaptureFixture) -> None:
-    bad = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    """No error from the server's side (the hostile clients' own library may log theirs: a
+    sync websockets client reset while it still sends says "unexpected internal error")."""
+    bad = [r for r in caplog.records
+           if r.levelno >= logging.ERROR and not r.name.startswith("websockets.client")]
     assert not bad, [r.getMessage() for r in bad]
 
 
@@ -117,7 +120,9 @@ EMPTY_MAPS_16MIB = b"\xdd" + struct.pack(">I", 16 * 2**20 - 8) + b"\x80" * (16 *
 def test_a_16_mib_first_frame_is_closed_at_once_while_others_are_served(
         caplog: pytest.LogCaptureFixture) -> None:
     """The review: one such frame stalled every session 3.0 s and took 1.1 GB; five at once
-    stalled everyone 11.5 s (4.8 GB). Now the first frame may hold 64 KiB."""
+    stalled everyone 11.5 s (4.8 GB). Now the first frame may hold 64 KiB; the rest of a larger
+    one is never read, and the connection is dropped a second after its close (1009), which a
+    client still sending may not get to read (it sees the reset)."""
     caplog.set_level(logging.INFO, "livevln.server")
     with _server() as server:
         good = _session(server.url)
@@ -154,12 +159,13 @@ def test_a_16_mib_first_frame_is_closed_at_once_while_others_are_served(
         while any(t.is_alive() for t in threads) or len(loaded) < 20:
             loaded.append(_latency(good, r))
             r += 1
+            time.sleep(0.02)  # under the session's rate limit for the second they linger
         for t in threads:
             t.join()
         done.set()
         sampler.join()
         assert len(closed) == 5
-        assert all(code == 1009 for _, code in closed), closed
+        assert all(code in (1009, None) for _, code in closed), closed
         assert max(s for s, _ in closed) < 5.0, closed  # the clients' deadline
         # Generous on a loaded 2-core machine: the frames are only read as far as the header.
         assert max(loaded) < max(0.5, 20 * _pct(idle, 50)), (idle, loaded)

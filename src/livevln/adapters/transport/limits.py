@@ -109,6 +109,9 @@ class Connections(Generic[T]):
     def authenticated(self, conn: T) -> None:
         self._unauthenticated.pop(conn, None)
 
+    def is_authenticated(self, conn: T) -> bool:
+        return conn in self._open and conn not in self._unauthenticated
+
     def closed(self, conn: T) -> None:
         self._open.discard(conn)
         self._unauthenticated.pop(conn, None)

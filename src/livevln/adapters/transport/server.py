@@ -39,6 +39,7 @@ from typing import Any
 
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 
 from livevln.adapters.transport.codec import printable
 from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
@@ -74,6 +75,11 @@ NavigatorFactory = Callable[[Reset], Navigator]
 
 INLINE_DECODE_BYTES = 4 * 1024
 """Frames up to this size are decoded on the event loop; larger ones in the decode pool."""
+
+
+OVERSIZED_LINGER_S = 1.0
+"""How long a connection whose first frame was oversized stays open, unread, for its peer to
+read the close (1009) before it is dropped."""
 
 
 @dataclass(slots=True)
@@ -264,6 +270,19 @@ class NavigatorServer:
             def connection_lost(self, exc: Exception | None) -> None:
                 server._connections.closed(self)
                 super().connection_lost(exc)
+
+            def data_received(self, data: bytes) -> None:
+                super().data_received(data)
+                sent = self.protocol.close_sent
+                if (sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG
+                        and self.transport.is_reading()
+                        and not server._connections.is_authenticated(self)):
+                    # The rest of an oversized first frame is never read (reading and
+                    # discarding 16 MiB took the loop 17 ms): the close frame has gone out; a
+                    # second later the connection is dropped. A session's oversized frame is
+                    # read to its end, so that its robot reads the 1009 and says why.
+                    self.transport.pause_reading()
+                    self.loop.call_later(OVERSIZED_LINGER_S, self.transport.abort)
 
         return _Tracked
 
