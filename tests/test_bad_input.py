@@ -270,7 +270,14 @@ def results(fill: dict[str, str]) -> dict[str, subprocess.CompletedProcess[str] 
             return subprocess.CompletedProcess(argv, -1, "", f"HANG after {exc.timeout} s")
 
     with ThreadPoolExecutor(max_workers=4) as pool:
-        return dict(zip((c.id for c in CASES), pool.map(run, CASES), strict=True))
+        done = dict(zip((c.id for c in CASES), pool.map(run, CASES), strict=True))
+    listing = os.environ.get("LIVEVLN_BAD_INPUT_LIST")  # a file for the cases and their lines
+    if listing:
+        rows = [f"{c.id}\t{'-' if r is None else r.returncode}\t"
+                f"{'cannot run here' if r is None else r.stderr.strip().splitlines()[-1:]}"
+                for c, r in zip(CASES, done.values(), strict=True)]
+        Path(listing).write_text("\n".join(rows) + "\n")
+    return done
 
 
 def _fill(text: str, values: dict[str, str]) -> str:

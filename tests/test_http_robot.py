@@ -43,6 +43,7 @@ class FakeMotionApi:
         self.stop = threading.Event()
         self.calls: list[str] = []
         self.fail_forward = False
+        self.nan_pose = False
         api = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -61,7 +62,7 @@ class FakeMotionApi:
                 api.calls.append(f"GET {self.path}")
                 if self.path == "/pose":
                     p = api.world.pose
-                    self._json({"x": p.x, "y": p.y, "yaw": p.yaw})
+                    self._json({"x": math.nan if api.nan_pose else p.x, "y": p.y, "yaw": p.yaw})
                 elif self.path == "/frame":
                     from PIL import Image
 
@@ -151,6 +152,14 @@ def test_halt_interrupts_a_move_and_errors_are_clear(api: FakeMotionApi) -> None
         dead.sense()
     with pytest.raises(RobotError, match="POST /stop"):  # an unconfirmed stop is a fault
         dead.halt()
+
+
+def test_a_non_finite_pose_is_a_robot_fault_not_a_crash(api: FakeMotionApi) -> None:
+    """The review: NaN odometry crashed the run after the robot had stopped."""
+    robot = HttpRobot(HttpRobotConfig(api.url))
+    api.nan_pose = True  # json.dumps writes NaN, which Python's json reads back
+    with pytest.raises(RobotError, match=r"GET /pose: non-finite pose"):
+        robot.sense()
 
 
 def test_runtime_drives_the_http_robot_through_an_episode(api: FakeMotionApi, tmp_path: Path
