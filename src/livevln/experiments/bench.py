@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import multiprocessing
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -16,7 +17,7 @@ from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import unit_rows
-from livevln.experiments.motion import blended
+from livevln.experiments.motion import Carried, blended, runtime_config
 from livevln.experiments.world_runner import (
     WorldCache,
     WorldConfig,
@@ -47,20 +48,45 @@ class BenchConfig:
 _CACHE: WorldCache | None = None
 
 
-_Task = tuple[Profile, int, Episode, tuple[str, ...], int, WorldConfig, MotionMode, str]
+_Task = tuple[Profile, tuple[tuple[int, Episode], ...], tuple[str, ...], int, WorldConfig,
+              MotionMode, str]
+_Done = tuple[str, list[tuple[int, dict[str, dict[str, Any]]]], float]
 
 
-def _task(args: _Task) -> tuple[str, int, dict[str, dict[str, Any]], float]:
-    """One episode under one profile, every runtime (the world is built once for all)."""
+def _task(args: _Task) -> _Done:
+    """Episodes under one profile, in order, every runtime of the task on each (the world is
+    built once for all); a runtime that carries its latency model carries it through them."""
     global _CACHE
-    profile, index, episode, runtimes, seed, world_config, motion, base = args
+    profile, episodes, runtimes, seed, world_config, motion, base = args
     if _CACHE is None or _CACHE.config != world_config:
         _CACHE = WorldCache(world_config)
     started = time.perf_counter()
-    out = {name: run_world_episode(name, profile, episode, index, seed, _CACHE, motion,
-                                   base=base)
-           for name in runtimes}
-    return profile.name, index, out, time.perf_counter() - started
+    carried: Carried = {}
+    out = [(index, {name: run_world_episode(name, profile, episode, index, seed, _CACHE, motion,
+                                            base=base, carried=carried)
+                    for name in runtimes})
+           for index, episode in episodes]
+    return profile.name, out, time.perf_counter() - started
+
+
+def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
+           ) -> list[_Task]:
+    """One task per episode of each profile for every runtime that starts each episode
+    afresh; one per profile for each runtime that carries its latency model from episode to
+    episode (its episodes run in order, so that a run is the same with any --workers)."""
+    def carries(name: str, profile: Profile) -> bool:
+        return runtime_config(name, profile, config.motion).budget.carry
+
+    tasks: list[_Task] = []
+    numbered = tuple(enumerate(episodes))
+    for p in profiles:
+        fresh = tuple(n for n in config.runtimes if not carries(n, p))
+        if fresh:
+            tasks += [(p, (item,), fresh, config.seed, config.world, config.motion, config.base)
+                      for item in numbered]
+        tasks += [(p, numbered, (n,), config.seed, config.world, config.motion, config.base)
+                  for n in config.runtimes if carries(n, p)]
+    return tasks
 
 
 def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
@@ -74,29 +100,27 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
     if config.base == "velocity" or config.motion is MotionMode.CONTINUOUS:
         for profile in profiles:
             profile.require_motion()  # refused here, in one line, not inside a worker
-    tasks: list[_Task] = [(p, i, ep, config.runtimes, config.seed, config.world,
-                           config.motion, config.base)
-                          for p in profiles for i, ep in enumerate(episodes)]
+    tasks = _tasks(config, profiles, episodes)
     results: dict[str, dict[int, dict[str, dict[str, Any]]]] = {p.name: {} for p in profiles}
     busy = 0.0
+    n_runs = 0
     started = time.perf_counter()
-    if config.workers <= 1:
-        outputs = map(_task, tasks)
-        for name, index, out, spent in outputs:
-            results[name][index] = out
-            busy += spent
-            if progress is not None:
-                progress(len(config.runtimes))
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx) as pool:
-            for name, index, out, spent in pool.map(_task, tasks, chunksize=1):
-                results[name][index] = out
-                busy += spent
+    with contextlib.ExitStack() as stack:
+        if config.workers <= 1:
+            outputs: Iterator[_Done] = map(_task, tasks)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(max_workers=config.workers,
+                                                           mp_context=ctx))
+            outputs = pool.map(_task, tasks, chunksize=1)
+        for name, done, spent in outputs:
+            for index, out in done:
+                results[name].setdefault(index, {}).update(out)
+                n_runs += len(out)
                 if progress is not None:
-                    progress(len(config.runtimes))
+                    progress(len(out))
+            busy += spent
     wall = time.perf_counter() - started
-    n_runs = len(tasks) * len(config.runtimes)
     docs: dict[str, dict[str, Any]] = {}
     for profile in profiles:
         per_index = results[profile.name]

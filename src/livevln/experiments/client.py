@@ -22,7 +22,7 @@ from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog, summary_of
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.status import StatusSource
-from livevln.experiments.motion import runtime_config
+from livevln.experiments.motion import Carried, carried_budget, runtime_config
 from livevln.motion.chain import MotionMode
 
 ClientNavigator = RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy
@@ -88,14 +88,15 @@ def needs_images(navigator: object) -> bool:
 
 
 def episode_runtime(runtime_name: str, profile: Profile, motion: MotionMode, step_limit: int,
-                    forcing: bool) -> Runtime:
+                    forcing: bool, carried: Carried | None = None) -> Runtime:
     """The core of one episode; continuous motion brings cruise durations and a stop margin.
     A navigator that cannot continue a committed prefix turns the variant's prefix mode into
-    skip mode; a variant in skip mode by design (lerobot-async) stays in it."""
+    skip mode; a variant in skip mode by design (lerobot-async) stays in it. ``carried``: the
+    session's budgets, for a variant that keeps its latency model from episode to episode."""
     chosen = runtime_config(runtime_name, profile, motion, step_limit=step_limit)
     if not forcing:
         chosen = dataclasses.replace(chosen, prefix=PrefixMode.NONE)
-    return Runtime(chosen)
+    return Runtime(chosen, budget=carried_budget(carried, runtime_name, chosen))
 
 
 def prefix_mode(runtime: Runtime) -> str:

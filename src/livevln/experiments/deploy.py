@@ -31,7 +31,7 @@ from livevln.experiments.client import (
     needs_images,
     open_navigator,
 )
-from livevln.experiments.motion import TRACE_HZ
+from livevln.experiments.motion import TRACE_HZ, Carried
 from livevln.experiments.world_runner import (
     WorldCache,
     WorldConfig,
@@ -96,7 +96,8 @@ def check_logs(out: Path, doc: dict[str, Any]) -> dict[str, int]:
 
 
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
-                         navigator: ClientNavigator, cache: WorldCache) -> dict[str, Any]:
+                         navigator: ClientNavigator, cache: WorldCache,
+                         carried: Carried | None = None) -> dict[str, Any]:
     world = cache.world(episode)
     check_start(episode, world)
     noise_seed = episode_seed(config.seed, index)
@@ -108,7 +109,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                                       seed=config.seed, index=index))
     forcing = supports_prefix(navigator)
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
-                              forcing)
+                              forcing, carried)
     log_path = episode_log(config.out, config.profile.name, runtime_name, index)
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
                               "episode": index, "episode_id": episode.episode_id,
@@ -181,11 +182,12 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
                                config.ca_file)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
+    carried: Carried = {}  # the latency models of the runtimes that keep theirs
     try:
         for name in config.runtimes:
             for index, episode in enumerate(config.episodes):
-                entries[name].append(
-                    run_realtime_episode(config, name, index, episode, navigator, cache))
+                entries[name].append(run_realtime_episode(config, name, index, episode,
+                                                          navigator, cache, carried))
     finally:
         cache.close()
         if isinstance(navigator, RemoteNavigator):

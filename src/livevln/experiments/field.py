@@ -35,7 +35,7 @@ from livevln.experiments.client import (
     open_navigator,
     unit_rows,
 )
-from livevln.experiments.motion import TRACE_HZ
+from livevln.experiments.motion import TRACE_HZ, Carried
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import supports_prefix
@@ -145,11 +145,12 @@ def path_length(points: list[tuple[float, float]]) -> float:
 
 def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instruction: str,
                       navigator: ClientNavigator, robot: FieldRobot,
-                      trail: HttpRobot | OdometryTrail) -> dict[str, Any]:
+                      trail: HttpRobot | OdometryTrail, carried: Carried | None = None
+                      ) -> dict[str, Any]:
     """One episode (the server already told of it); its event log and summary are written
-    next to the run's JSON."""
+    next to the run's JSON. ``carried``: the session's latency models (see ``Carried``)."""
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
-                              supports_prefix(navigator))
+                              supports_prefix(navigator), carried)
     episode_id = f"field-{index}"
     log_path = episode_log(config.out, config.profile.name, runtime_name, index)
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
@@ -244,6 +245,7 @@ def has_camera(config: FieldConfig) -> bool:
 def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot,
               trail: HttpRobot | OdometryTrail, entries: dict[str, list[dict[str, Any]]],
               faults: list[str]) -> None:
+    carried: Carried = {}  # the latency models of the runtimes that keep theirs
     for name in config.runtimes:
         for index, instruction in enumerate(config.instructions):
             try:
@@ -255,7 +257,7 @@ def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot
                               f"{type(exc).__name__}: {exc}")
                 return
             entry = run_field_episode(config, name, index, instruction, navigator, robot,
-                                      trail)
+                                      trail, carried)
             entries[name].append(entry)
             if failed(entry):
                 return

@@ -6,6 +6,7 @@ import dataclasses
 from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, ProfileTiming
+from livevln.core.budget import LatencyBudget
 from livevln.core.config import RuntimeConfig
 from livevln.core.records import EpisodeRecord
 from livevln.core.variants import PRESETS, make_config
@@ -51,6 +52,19 @@ def runtime_config(name: str, profile: Profile, mode: MotionMode, **overrides: A
     settings = {**runtime_settings(profile, mode), **overrides}
     durations = settings.pop("durations", profile.duration_prior())
     return make_config(name, PRESETS[profile.navigator], durations, **settings)
+
+
+Carried = dict[str, LatencyBudget]
+"""The latency budgets a session carries from episode to episode, by runtime name."""
+
+
+def carried_budget(carried: Carried | None, name: str, config: RuntimeConfig
+                   ) -> LatencyBudget | None:
+    """The budget runtime ``name`` carries over (made on its first episode), or None for a
+    fresh one: without ``carried``, or for a variant that does not carry its budget."""
+    if carried is None or not config.budget.carry:
+        return None
+    return carried.setdefault(name, LatencyBudget(config.budget))
 
 
 def executor(profile: Profile, timing: ProfileTiming, mode: MotionMode) -> ChainMotion | None:

@@ -8,15 +8,19 @@ from typing import Any
 from livevln.adapters.navigators.route import RouteNavigator
 from livevln.adapters.robots.route import RouteRobot
 from livevln.adapters.timemodel.profile import Profile
-from livevln.core.budget import LatencyBudget
-from livevln.core.config import RuntimeConfig
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.units import ActionUnit
 from livevln.core.variants import PRESETS
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.motion import executor, runtime_config, trace_metrics
+from livevln.experiments.motion import (
+    Carried,
+    carried_budget,
+    executor,
+    runtime_config,
+    trace_metrics,
+)
 from livevln.experiments.routes import RouteEpisode, generate_route
 from livevln.motion.chain import MotionMode
 
@@ -41,19 +45,6 @@ class EpisodeResult:
         if with_rounds:
             out["rounds"] = [r.to_dict() for r in self.record.rounds]
         return out
-
-
-Carried = dict[str, LatencyBudget]
-"""The latency budgets a session carries from episode to episode, by runtime name."""
-
-
-def carried_budget(carried: Carried | None, name: str, config: RuntimeConfig
-                   ) -> LatencyBudget | None:
-    """The budget runtime ``name`` carries over (created on its first episode), or None for
-    a fresh one: without ``carried``, or for a variant that does not carry its budget."""
-    if carried is None or not config.budget.carry:
-        return None
-    return carried.setdefault(name, LatencyBudget(config.budget))
 
 
 def episodes_for(profile: Profile, n: int, seed: int, lengths: str = "short") -> list[RouteEpisode]:

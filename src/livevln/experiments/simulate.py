@@ -9,7 +9,8 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile
 from livevln.experiments.aggregate import summarize
-from livevln.experiments.runner import Carried, episodes_for, run_episode
+from livevln.experiments.motion import Carried
+from livevln.experiments.runner import episodes_for, run_episode
 from livevln.motion.chain import MotionMode
 
 

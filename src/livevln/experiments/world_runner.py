@@ -22,6 +22,8 @@ from livevln.drivers.virtual import VirtualDriver
 from livevln.experiments.client import unit_rows
 from livevln.experiments.motion import (
     TRACE_HZ,
+    Carried,
+    carried_budget,
     executor,
     runtime_config,
     speed_series,
@@ -127,11 +129,13 @@ def run_world_episode(
     cache: WorldCache,
     motion: MotionMode = MotionMode.DISCRETE,
     base: str = "units",
+    carried: Carried | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
     """One episode; returns its metrics (continuity, task and motion), rounds, units,
     trajectory and speed trace. ``base`` is one of ``BASES``; the velocity base needs a
-    profile with ``[motion]`` and adds ``path_deviation`` to the metrics."""
+    profile with ``[motion]`` and adds ``path_deviation`` to the metrics. ``carried``: the
+    session's latency models (``Carried``), for a runtime that keeps its own."""
     check_base(base)
     world = cache.world(episode)
     check_start(episode, world)
@@ -139,7 +143,8 @@ def run_world_episode(
     field, belief, plan = cache.fields(episode, noise_seed)
     world.reseed(noise_seed)
     preset = PRESETS[profile.navigator]
-    runtime = Runtime(runtime_config(runtime_name, profile, motion, **overrides))
+    config = runtime_config(runtime_name, profile, motion, **overrides)
+    runtime = Runtime(config, budget=carried_budget(carried, runtime_name, config))
     navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
                                 seed=noise_seed, plan=plan)
     timing = profile.for_episode(seed, index)
