@@ -77,7 +77,7 @@ class BudgetConfig:
     forget: float = 0.98  # ADAPTIVE: weight of a sample per newer one in the latency model
     min_samples: int = 4  # ADAPTIVE: below this many, psi = the largest residual + delta
     carry: bool = False  # keep the estimate across the episodes of a session
-    refresh_level: float = 0.5  # refresh only if a reply at this quantile lands before handoff
+    refresh_level: float = 0.3  # refresh only if a reply at this quantile lands before handoff
 
     def __post_init__(self) -> None:
         require_finite(self, "budget")

@@ -138,13 +138,18 @@ def boot_table(doc: dict[str, Any]) -> TableData:
 
 def freshness_table(doc: dict[str, Any]) -> TableData:
     """How old each unit's observation is when the unit starts: in seconds, and in the
-    commanded motion since (metres forward, degrees turned); episode means."""
+    commanded motion since (metres forward, degrees turned); episode means. Beside them, what
+    a scheduler pays for fresher plans: the share of rounds sensed under a guard whose reply
+    came after the guard ran out (pooled over the episodes: late rounds / guarded rounds)."""
     table = TableData(f"Freshness at each unit's start: observation age and the commanded "
-                      f"motion since it, {_name(doc)} ({provenance(doc)})",
-                      ["runtime", *(h for _, h, _ in FRESHNESS_COLUMNS)])
+                      f"motion since it, and late replies, {_name(doc)} ({provenance(doc)})",
+                      ["runtime", *(h for _, h, _ in FRESHNESS_COLUMNS), "late rounds"])
     for name, entry in doc["runtimes"].items():
         means = entry["episode_mean"]
-        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in FRESHNESS_COLUMNS)])
+        covered = means.get("n_covered")
+        late = None if not covered else means.get("n_late", 0.0) / covered
+        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in FRESHNESS_COLUMNS),
+                           _fmt("{:.1%}", late)])
     return table
 
 

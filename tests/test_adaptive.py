@@ -1,0 +1,572 @@
+"""The ADAPTIVE budget and livevln-adaptive: the latency model's fit, quantile and ACI level,
+its calibration, refreshes and late rounds in the core (fed by hand), carrying, and RTC's
+frozen budget after a cold start."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+from helpers import kinds
+
+from livevln.adapters.timemodel import load_profile
+from livevln.core import (
+    Execute,
+    Phase,
+    ReplyFailed,
+    ReplyReceived,
+    RequestSent,
+    Runtime,
+    RuntimeConfig,
+    Sense,
+    Start,
+    UnitDone,
+    make_config,
+)
+from livevln.core.budget import LatencyBudget
+from livevln.core.config import BudgetConfig, DurationPrior, Estimator
+from livevln.core.errors import ConfigError
+from livevln.core.events import Role
+from livevln.core.latency_model import (
+    LatencyModel,
+    Sample,
+    _fit_line,
+    student_t,
+    upper_quantile,
+)
+from livevln.core.records import RoundRecord
+from livevln.core.units import FORWARD, LEFT, RIGHT, ActionUnit
+from livevln.core.variants import PRESETS
+from livevln.experiments.motion import runtime_config
+from livevln.experiments.routes import generate_route
+from livevln.experiments.runner import run_episode
+from livevln.motion.chain import MotionMode
+
+# Every unit takes exactly 1 s per step and is never refined: times below are by hand.
+ONE_S = DurationPrior(forward_per_step_s=1.0, turn_per_step_s=1.0, alpha=0.0)
+
+
+def _samples(rows: list[tuple[float, int, float]]) -> list[Sample]:
+    return [Sample(latency, frames, t, False) for latency, frames, t in rows]
+
+
+def _weighted_mean(values: list[float], forget: float) -> float:
+    n = len(values)
+    weights = [forget ** (n - 1 - i) for i in range(n)]
+    return sum(w * v for w, v in zip(weights, values, strict=True)) / sum(weights)
+
+
+# ---- 1. the fitted line ----------------------------------------------------------------------
+
+
+def test_an_exact_line_in_frames_and_time_is_recovered() -> None:
+    rows = [(0.3 + 0.2 * f + 0.01 * t, f, t)
+            for f, t in ((1 + i % 5, 1.7 * i) for i in range(30))]
+    a, b, c = _fit_line(_samples(rows), 0.98).coef
+    assert a == pytest.approx(0.3, abs=1e-6)
+    assert b == pytest.approx(0.2, abs=1e-6)
+    assert c == pytest.approx(0.01, abs=1e-6)
+
+
+def test_a_time_that_never_varies_is_left_out() -> None:
+    rows = [(0.3 + 0.2 * f, f, 4.0) for f in (1, 2, 3, 4, 5, 1, 3)]
+    fit = _fit_line(_samples(rows), 0.98)
+    a, b, c = fit.coef
+    assert c == 0.0
+    assert a == pytest.approx(0.3, abs=1e-6) and b == pytest.approx(0.2, abs=1e-6)
+    assert fit.frames_seen == (1, 5)
+
+
+def test_frames_that_never_vary_are_left_out() -> None:
+    latencies = [0.6, 0.7, 0.8, 0.9, 1.0]
+    fit = _fit_line(_samples([(x, 2, 0.0) for x in latencies]), 0.98)
+    a, b, c = fit.coef
+    assert b == 0.0 and c == 0.0
+    assert a == pytest.approx(_weighted_mean(latencies, 0.98))
+    assert fit.frames_seen == (2, 2)
+
+
+def test_a_negative_slope_on_frames_is_dropped() -> None:
+    latencies = [1.0 - 0.1 * f for f in (1, 2, 3, 4, 5)]
+    fit = _fit_line(_samples([(x, f, 0.0) for x, f in zip(latencies, (1, 2, 3, 4, 5),
+                                                          strict=True)]), 0.98)
+    a, b, _ = fit.coef
+    assert b == 0.0
+    assert a == pytest.approx(_weighted_mean(latencies, 0.98))
+
+
+def test_without_a_slope_the_budget_grows_in_proportion_to_more_frames_than_seen() -> None:
+    """All samples of 2 frames: a request of more frames is budgeted as if all of the latency
+    grew with them (x frames / 2); never scaled down for fewer."""
+    unsure = LatencyModel(BudgetConfig(min_samples=10))
+    sure = LatencyModel(BudgetConfig(min_samples=4))
+    for model in (unsure, sure):
+        for latency in (0.6, 0.7, 0.8, 0.9, 1.0):  # the first is the bootstrap: left out
+            model.add(latency, 2, 0.0)
+    assert not unsure.confident and sure.confident
+    # Not confident: the line plus its largest residual, i.e. the largest latency (1.0).
+    assert unsure.budget(2, 0.0) == pytest.approx(1.0)
+    assert unsure.budget(1, 0.0) == pytest.approx(1.0)
+    assert unsure.budget(3, 0.0) == pytest.approx(1.5)
+    assert unsure.budget(4, 0.0) == pytest.approx(2.0)
+    # Confident: the conformal rank ceil(5 * 0.98) = 5 is past n = 4, so at least the largest.
+    base = sure.budget(2, 0.0)
+    assert base >= 1.0 - 1e-9
+    assert sure.budget(1, 0.0) == pytest.approx(base)
+    assert sure.budget(6, 0.0) == pytest.approx(3.0 * base)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "LatencyModel.budget says the not-confident budget is 'scaled up with the frames while "
+    "no slope is known', and _fit_line keeps frames 'where they vary among the samples'. "
+    "Frames 2, 2, 2, 3 do vary, but their weighted variance (0.19) is under the hard-coded "
+    "0.25, so the slope is left out (b = 0); and the scale-up only applies when fewest == "
+    "most frames (2 != 3). The budget for 9 frames is then the same as for 3, although no "
+    "slope is known"))
+def test_a_budget_without_a_known_slope_grows_past_the_frames_seen() -> None:
+    model = LatencyModel(BudgetConfig(min_samples=10))
+    for f in (1, 2, 2, 2, 3):  # latency = 0.3 + 0.2 frames; the first (bootstrap) left out
+        model.add(0.3 + 0.2 * f, f, 0.0)
+    assert not model.confident
+    assert model.budget(9, 0.0) > model.budget(3, 0.0)
+
+
+# ---- 2. the episode's first sample ------------------------------------------------------------
+
+
+def test_the_first_sample_of_an_episode_is_left_out_once_another_is_there() -> None:
+    # Only a first sample: it is all the model has, so it is used.
+    fresh = LatencyModel(BudgetConfig())
+    assert fresh.add(10.0, 1, 0.0).first
+    assert fresh.budget(1, 0.0) == pytest.approx(10.0)
+    assert not fresh.add(0.5, 1, 0.1).first
+    assert fresh.n_model == 1
+    assert fresh.budget(1, 0.1) == pytest.approx(0.5)  # the 10 s bootstrap no longer counts
+
+    rows = [(0.45, 1), (0.5, 2), (0.62, 3), (0.68, 4), (0.41, 1), (0.57, 2)]
+    carried, twin = LatencyModel(BudgetConfig()), LatencyModel(BudgetConfig())
+    for model in (carried, twin):
+        for latency, frames in rows:
+            model.add(latency, frames, 0.0)
+    before, n_before = carried.budget(2, 0.0), carried.n_model
+    carried.new_episode()
+    assert carried.add(10.0, 1, 0.0).first  # a cold server's bootstrap
+    assert carried.n_model == n_before
+    assert carried.budget(2, 0.0) == pytest.approx(before)
+    carried.add(0.55, 2, 0.0)
+    twin.add(0.55, 2, 0.0)  # the same samples without the huge one
+    assert carried.n_model == twin.n_model == n_before + 1
+    assert carried.budget(2, 0.0) == pytest.approx(twin.budget(2, 0.0))
+    assert carried.budget(2, 0.0) < 2.0
+
+
+# ---- 3. the quantile --------------------------------------------------------------------------
+
+
+def test_the_conformal_rank_on_a_uniform_set() -> None:
+    values = tuple(float(i) for i in range(1, 100))
+    # ceil((99 + 1) 0.9) = 90: the 90th smallest. The normal bound, by hand: mean 50,
+    # s = sqrt(2 * sum_{k<=49} k^2 / 97) = sqrt(80850 / 97) = 28.87, t(0.9, 97) ~ 1.2903,
+    # 50 + 1.2903 * 28.87 * sqrt(1 + 1/99) = 87.44 < 90.
+    t_bound = 50.0 + 1.2903 * math.sqrt(80850 / 97) * math.sqrt(1 + 1 / 99)
+    assert t_bound == pytest.approx(87.44, abs=0.01)
+    assert upper_quantile(values, 0.9) == max(90.0, t_bound) == 90.0
+
+
+def test_with_few_samples_the_student_bound_dominates() -> None:
+    values = (1.0, 2.0, 3.0, 4.0, 5.0)
+    # Conformal: ceil(6 * 0.9) = 6 > 5, so the largest (5). Normal: mean 3, s = sqrt(10 / 3),
+    # t(0.9, 3) = 1.638 (tables): 3 + 1.638 * 1.826 * sqrt(1.2) = 6.276.
+    by_hand = 3.0 + 1.638 * math.sqrt(10 / 3) * math.sqrt(1 + 1 / 5)
+    q = upper_quantile(values, 0.9)
+    assert q > 5.0
+    assert q == pytest.approx(by_hand, rel=0.01)
+
+
+def test_fewer_than_four_samples_give_the_conformal_rank_alone() -> None:
+    assert upper_quantile((1.0, 2.0, 3.0), 0.5) == 2.0  # ceil(4 * 0.5) = 2
+    assert upper_quantile((1.0, 2.0, 3.0), 0.9) == 3.0  # ceil(3.6) = 4 > 3: the largest
+
+
+@pytest.mark.parametrize(("level", "dof", "table"), [(0.975, 10, 2.228), (0.98, 5, 2.757),
+                                                     (0.975, 3, 3.182), (0.98, 3, 3.482)])
+def test_student_t_against_tables(level: float, dof: int, table: float) -> None:
+    assert student_t(level, dof) == pytest.approx(table, rel=0.01)
+
+
+@pytest.mark.parametrize(("level", "dof", "exact", "tolerance"), [
+    # dof 2 has a closed form: t = (2p - 1) sqrt(2 / (4 p (1 - p))).
+    (0.99, 2, (2 * 0.99 - 1) * math.sqrt(2 / (4 * 0.99 * 0.01)), 0.04),
+    (0.99, 3, 4.541, 0.01),  # tables
+])
+@pytest.mark.xfail(strict=True, reason=(
+    "student_t's docstring promises the Cornish-Fisher expansion is 'within 4% for dof >= 2, "
+    "1% for dof >= 3' with no condition on the level, but it holds only up to about 0.98: at "
+    "0.99 it is 7.2% low for dof 2 (6.46 vs 6.96) and 1.9% low for dof 3 (4.45 vs 4.54); at "
+    "the 1 - 1e-4 that upper_quantile reaches once ACI drives alpha <= 0 it is 49% low for "
+    "dof 2 (36.3 vs 70.7). It always errs low, i.e. the normal bound is anti-conservative "
+    "when a confident model has 4 or 5 samples"))
+def test_student_t_accuracy_as_documented_at_higher_levels(level: float, dof: int,
+                                                           exact: float,
+                                                           tolerance: float) -> None:
+    assert student_t(level, dof) == pytest.approx(exact, rel=tolerance)
+
+
+# ---- 4. adaptive conformal inference ----------------------------------------------------------
+
+
+def test_feedback_moves_the_miss_level_by_the_aci_rule() -> None:
+    model = LatencyModel(BudgetConfig(target_miss=0.02, aci_gain=0.01))
+    assert model.miss_level == pytest.approx(0.02)
+    model.feedback(True)  # -= gain * (1 - target)
+    assert model.miss_level == pytest.approx(0.02 - 0.01 * 0.98)
+    model.feedback(False)  # += gain * target
+    assert model.miss_level == pytest.approx(0.02 - 0.01 * 0.98 + 0.01 * 0.02)
+
+
+def test_the_miss_level_is_clamped() -> None:
+    model = LatencyModel(BudgetConfig(target_miss=0.02, aci_gain=1.0))
+    model.feedback(True)  # 0.02 - 0.98 = -0.96
+    assert model.miss_level == pytest.approx(-0.5)
+    model.feedback(False)
+    assert model.miss_level == pytest.approx(-0.48)
+    for _ in range(60):  # +0.02 each: past 0.5 after 49
+        model.feedback(False)
+    assert model.miss_level == pytest.approx(0.5)
+
+
+def _noisy_rows(n: int, seed: int) -> list[tuple[float, int, float]]:
+    rng = random.Random(seed)
+    rows = []
+    for i in range(n):
+        f = rng.randint(1, 5)
+        rows.append((0.2 + 0.15 * f + rng.lognormvariate(math.log(0.1), 0.5), f, 0.3 * i))
+    return rows
+
+
+def test_a_lower_miss_level_gives_a_larger_budget() -> None:
+    ok, late = LatencyModel(BudgetConfig()), LatencyModel(BudgetConfig())
+    for model in (ok, late):
+        for latency, frames, t in _noisy_rows(12, 1):
+            model.add(latency, frames, t)
+    assert ok.confident
+    for _ in range(3):
+        late.feedback(True)
+    assert late.miss_level < ok.miss_level
+    for frames in (1, 3, 5):
+        assert late.budget(frames, 4.0) > ok.budget(frames, 4.0)
+    levels = [0.5, 0.8, 0.9, 0.98, 0.999]
+    budgets = [ok.budget(3, 4.0, level) for level in levels]
+    assert budgets == sorted(budgets)
+
+
+def test_the_budget_delegates_to_the_model() -> None:
+    budget = LatencyBudget(BudgetConfig(estimator=Estimator.ADAPTIVE, delta_s=0.2))
+    assert budget.model is not None
+    budget.update(0.5, 1, 0.0)
+    assert not budget.confident
+    assert budget.psi(1, 0.0) == pytest.approx(budget.estimate(1, 0.0) + 0.2)
+    for latency, frames, t in _noisy_rows(8, 2):
+        budget.update(latency, frames, t)
+    assert budget.confident
+    assert budget.psi(3, 1.0) == pytest.approx(budget.estimate(3, 1.0))  # no delta
+    before = budget.model.miss_level
+    budget.feedback(True)
+    assert budget.model.miss_level < before
+    # The other estimators have no model: feedback changes nothing, always confident.
+    ema = LatencyBudget(BudgetConfig())
+    ema.update(0.5)
+    ema.feedback(True)
+    assert ema.model is None and ema.confident and ema.psi() == pytest.approx(0.7)
+
+
+# ---- 5. calibration ---------------------------------------------------------------------------
+
+
+def test_the_late_share_follows_the_target() -> None:
+    """3000 lognormal latencies growing with the frames: the share of samples over the psi
+    asked just before each one converges to the default 2% target."""
+    budget = LatencyBudget(BudgetConfig(estimator=Estimator.ADAPTIVE))
+    cfg = budget.config
+    assert budget.model is not None and cfg.target_miss == 0.02
+    late: list[bool] = []
+    alphas: list[float] = []
+    for latency, frames, t in _noisy_rows(3000, 0):
+        miss = latency > budget.psi(frames, t)
+        alphas.append(budget.model.miss_level)
+        budget.feedback(miss)
+        late.append(miss)
+        budget.update(latency, frames, t)
+    share = sum(late[-2000:]) / 2000
+    assert 0.01 <= share <= 0.03
+    # ACI's identity, unclamped: the level moved by gain * (n target - misses).
+    assert min(alphas) > -0.5 and max(alphas) < 0.5
+    moved = budget.model.miss_level - alphas[-2000]
+    assert sum(late[-2000:]) == pytest.approx(2000 * cfg.target_miss - moved / cfg.aci_gain,
+                                              abs=1e-6)
+
+
+# ---- 6. the core: refreshes and late rounds ---------------------------------------------------
+
+
+def _adaptive(budget: LatencyBudget | None = None, **overrides: object) -> Runtime:
+    return Runtime(make_config("livevln-adaptive", "navida", ONE_S, **overrides),
+                   budget=budget)
+
+
+def _bootstrap(rt: Runtime, units: tuple[ActionUnit, ...], t: float) -> list[object]:
+    rt.handle(Start(), 0.0)
+    assert rt.poll(0.0) == [Sense(0, (), 0.0)]
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, units), t)
+    return list(rt.poll(t))
+
+
+def _held_and_refreshing(rt: Runtime) -> None:
+    """A fresh (not confident) model: the bootstrap answers in 0.5 s, so psi = 0.5 + delta
+    0.2 = 0.7 and the guard is one 1 s unit; just-in-time sensing senses at once until the
+    model is confident. Round 1 answers in 0.1 s: held, with 0.9 s of the guard left, more
+    than the 0.1 s the model expects (the bootstrap is left out): a refresh is sensed."""
+    cmds = _bootstrap(rt, (FORWARD, LEFT, FORWARD), 0.5)
+    assert cmds == [Execute(0, FORWARD, 0, Role.GUARD), Sense(1, (FORWARD,), 0.0)]
+    assert rt.record.rounds[0].psi == pytest.approx(0.7)
+    assert rt.tail == (LEFT, FORWARD)
+    rt.handle(RequestSent(1), 0.5)
+    rt.handle(ReplyReceived(1, (FORWARD, RIGHT, FORWARD)), 0.6)
+    assert rt.committed == (FORWARD,)  # round 1's guard, held
+    (refresh,) = rt.poll(0.6)
+    assert isinstance(refresh, Sense) and refresh.round == 2
+    assert refresh.pending == (FORWARD,)  # the same slot as round 1: after the running unit
+    assert refresh.progress == pytest.approx(0.1)
+    rt.handle(RequestSent(2), 0.6)
+
+
+def test_a_refresh_replaces_the_held_reply() -> None:
+    rt = _adaptive()
+    _held_and_refreshing(rt)
+    # Its reply lands before the handoff: 0.15 s of the guard left, under the 0.75 s the
+    # model now expects, so no second refresh.
+    rt.handle(ReplyReceived(2, (LEFT, FORWARD, FORWARD)), 1.35)
+    assert rt.poll(1.35) == []
+    assert rt.committed[0] == LEFT
+    rt.handle(UnitDone(0), 1.5)
+    cmds = rt.poll(1.5)
+    assert kinds(cmds) == ["Execute", "Sense"]
+    assert cmds[0] == Execute(1, LEFT, 2, Role.GUARD)
+    assert (*rt.queue, *rt.tail) == (FORWARD, FORWARD)  # the rest of the refresh's reply
+    r0, r1, r2 = rt.record.rounds[:3]
+    assert r1.applied is False and r1.failed is None
+    assert r2.applied is True
+    assert r0.late is None  # the bootstrap: no guard hid it
+    assert r1.late is False  # covered, in time
+    assert r2.late is None  # a refresh: the held reply stood in for it
+    assert rt.record.n_miss == 0
+
+
+def test_a_failed_refresh_leaves_the_held_reply() -> None:
+    # One counted failure would end the episode: a failed refresh must not count.
+    rt = _adaptive(max_failed_rounds=1)
+    _held_and_refreshing(rt)
+    rt.handle(ReplyFailed(2, "server error"), 0.9)
+    assert rt.poll(0.9) == []  # no halt, no new request: the held reply still hands off
+    assert rt.phase is Phase.RUNNING
+    assert rt.record.rounds[2].failed is not None
+    assert "server error" in rt.record.rounds[2].failed
+    rt.handle(UnitDone(0), 1.5)
+    cmds = rt.poll(1.5)
+    assert cmds[0] == Execute(1, FORWARD, 1, Role.GUARD)  # round 1's guard
+    assert rt.tail == (RIGHT, FORWARD)
+    assert rt.record.rounds[1].applied is True
+    assert rt.record.n_halt == 0 and rt.phase is Phase.RUNNING
+
+
+def _trained(config: BudgetConfig) -> LatencyBudget:
+    """A confident carried budget whose latencies lie exactly on 0.3 + 0.1 frames."""
+    budget = LatencyBudget(config)
+    for f in (1, 2, 3, 4, 1, 2):
+        budget.update(0.3 + 0.1 * f, f, 0.0)
+    assert budget.confident
+    return budget
+
+
+def _covered_round(budget: LatencyBudget) -> Runtime:
+    """A confident model: psi for the next 1-frame request is 0.3 + 0.1 = 0.4 (no delta), the
+    guard is one 1 s unit ending at 1.5, so just-in-time sensing senses at 1.5 - 0.4 = 1.1,
+    under the guard (a covered round)."""
+    rt = _adaptive(budget)
+    assert rt.budget is budget
+    assert _bootstrap(rt, (FORWARD, LEFT, FORWARD), 0.5) == [Execute(0, FORWARD, 0, Role.GUARD)]
+    assert rt.record.rounds[0].psi == pytest.approx(0.4)
+    at = rt.next_deadline()
+    assert at == pytest.approx(1.1)
+    assert at is not None
+    (sense,) = rt.poll(at)
+    assert isinstance(sense, Sense) and sense.round == 1 and sense.pending == (FORWARD,)
+    assert sense.progress == pytest.approx(0.6)
+    rt.handle(RequestSent(1), at)
+    return rt
+
+
+def test_a_covered_round_after_its_guard_ran_out_is_late() -> None:
+    cfg = make_config("livevln-adaptive", "navida", ONE_S).budget
+    budget = _trained(cfg)
+    rt = _covered_round(budget)
+    rt.handle(UnitDone(0), 1.5)  # the guard ends as predicted, with no reply: a miss
+    assert rt.poll(1.5) == [Execute(1, LEFT, 0, Role.BACKUP)]
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 1.8)
+    rt.poll(1.8)
+    assert rt.record.rounds[1].late is True
+    assert budget.model is not None
+    assert budget.model.miss_level == pytest.approx(
+        cfg.target_miss + cfg.aci_gain * (cfg.target_miss - 1.0))
+
+
+def test_a_covered_round_in_time_is_not_late() -> None:
+    cfg = make_config("livevln-adaptive", "navida", ONE_S).budget
+    budget = _trained(cfg)
+    rt = _covered_round(budget)
+    rt.handle(ReplyReceived(1, (FORWARD, RIGHT)), 1.4)
+    assert rt.poll(1.4) == []
+    rt.handle(UnitDone(0), 1.5)
+    assert rt.poll(1.5)[0] == Execute(1, FORWARD, 1, Role.GUARD)
+    assert rt.record.rounds[1].late is False
+    assert budget.model is not None
+    assert budget.model.miss_level == pytest.approx(cfg.target_miss * (1.0 + cfg.aci_gain))
+
+
+def test_a_guard_that_ends_early_scores_its_late_round_longer() -> None:
+    """The guard ends 0.2 s before its predicted end: a reply 0.7 s after sensing is scored
+    0.9 s, the latency that the guard's predicted end would have had to cover."""
+    budget = _trained(make_config("livevln-adaptive", "navida", ONE_S).budget)
+    rt = _covered_round(budget)
+    rt.handle(UnitDone(0), 1.3)
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 1.8)
+    assert rt.record.rounds[1].late is True
+    assert budget.model is not None
+    assert budget.model.largest() == pytest.approx(0.9)  # the trained ones are <= 0.7
+
+
+def test_a_guard_that_ends_early_scores_its_round_in_time_longer() -> None:
+    cfg = make_config("livevln-adaptive", "navida", ONE_S).budget
+    budget = _trained(cfg)
+    rt = _covered_round(budget)
+    rt.handle(ReplyReceived(1, (FORWARD, RIGHT)), 1.25)  # 0.15 s
+    rt.handle(UnitDone(0), 1.3)  # 0.2 s early: scored 0.35 s
+    assert rt.record.rounds[1].late is False
+    t1 = rt.record.rounds[1].t_sense
+    twins = {}
+    for scored in (0.35, 0.15):
+        twin = LatencyModel(cfg)
+        for f in (1, 2, 3, 4, 1, 2):
+            twin.add(0.3 + 0.1 * f, f, 0.0)
+        twin.new_episode()
+        twin.add(0.5, 1, 0.0)  # the bootstrap
+        twin.feedback(False)  # round 1 came in time
+        twin.add(scored, 1, t1)
+        twins[scored] = twin.budget(2, 1.5)
+    assert budget.model is not None
+    assert budget.model.budget(2, 1.5) == pytest.approx(twins[0.35])
+    assert twins[0.35] != pytest.approx(twins[0.15])
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "A refresh still in flight at the handoff becomes the next round's request (runtime.py "
+    "_handoff: 'a refresh still in flight is the next round's request'), which the guard just "
+    "released must hide. Here it was sensed under round 0's guard and answered 0.5 s after "
+    "round 1's guard ran out (a miss, a backup), yet it stays covered=False: "
+    "RoundRecord.late is None (its docstring: 'sensed under a guard: whether the guard ran "
+    "out before the reply'), ACI gets no feedback and its sample is not amended, so misses "
+    "of this kind never reach the 'long-run share of late replies' the model controls"))
+def test_a_refresh_that_rolls_over_into_the_next_guard_and_misses_it_is_late() -> None:
+    rt = _adaptive()
+    _held_and_refreshing(rt)
+    rt.handle(UnitDone(0), 1.5)  # handoff of round 1; the refresh (round 2) still in flight
+    assert rt.poll(1.5) == [Execute(1, FORWARD, 1, Role.GUARD)]
+    assert rt.in_flight == 2
+    rt.handle(UnitDone(1), 2.5)  # round 1's guard ran out: a miss
+    assert rt.poll(2.5) == [Execute(2, RIGHT, 1, Role.BACKUP)]
+    rt.handle(ReplyReceived(2, (FORWARD, RIGHT, FORWARD, FORWARD)), 3.0)
+    rt.poll(3.0)
+    assert rt.record.n_miss == 1
+    assert rt.record.rounds[2].late is True
+
+
+# ---- 7. carrying the model across episodes ----------------------------------------------------
+
+
+def _received(rounds: list[RoundRecord]) -> int:
+    return sum(r.t_recv is not None for r in rounds)
+
+
+def test_livevln_adaptive_carries_its_model_through_a_session() -> None:
+    profile = load_profile("navida-g1")
+    preset = PRESETS[profile.navigator]
+    first, second = generate_route(0, 0, preset), generate_route(0, 1, preset)
+    carried: dict[str, LatencyBudget] = {}
+    r1 = run_episode("livevln-adaptive", profile, first, 0, carried=carried)
+    assert list(carried) == ["livevln-adaptive"]
+    budget = carried["livevln-adaptive"]
+    assert budget.model is not None
+    n1 = budget.model.n_model
+    # Every reply is a sample; each episode's bootstrap is left out.
+    assert n1 == _received(r1.record.rounds) - 1 > 0
+    r2 = run_episode("livevln-adaptive", profile, second, 0, carried=carried)
+    assert carried["livevln-adaptive"] is budget
+    assert _received(r1.record.rounds) + _received(r2.record.rounds) <= budget.config.window
+    assert budget.model.n_model == n1 + _received(r2.record.rounds) - 1 > n1
+    # A runtime that does not carry its budget adds nothing, and leaves the others alone.
+    run_episode("livevln", profile, first, 0, carried=carried)
+    assert list(carried) == ["livevln-adaptive"]
+    assert budget.model.n_model == n1 + _received(r2.record.rounds) - 1
+
+
+# ---- 8. RTC's frozen budget after a cold start ------------------------------------------------
+
+
+def test_lerobot_rtc_freezes_for_every_latency_since_the_start() -> None:
+    assert make_config("lerobot-rtc", "navida").freeze_window is None
+    assert make_config("rtc-freeze", "navida").freeze_window == 10
+    profile = load_profile("cold-start")
+    episode = generate_route(0, 0, PRESETS[profile.navigator])
+    results = {name: run_episode(name, profile, episode, 0).record.rounds
+               for name in ("lerobot-rtc", "rtc-freeze")}
+    for name, rounds in results.items():
+        replied = [r for r in rounds if r.l_si is not None]
+        assert len(replied) > 12, name
+        warmup = replied[0].l_si
+        assert warmup is not None and warmup > profile.warmup_extra_s
+        # Every later pass is warm: all under the first.
+        assert all(r.l_si is not None and r.l_si < warmup for r in replied[1:]), name
+        window = None if name == "lerobot-rtc" else 10
+        seen: list[float] = []
+        after_ten = 0
+        for r in rounds:
+            if r.l_si is not None:
+                seen.append(r.l_si)
+            if r.psi is None:
+                continue
+            # The freeze budget: the max of the latencies received so far (of the last 10).
+            assert r.psi == pytest.approx(max(seen if window is None else seen[-window:]))
+            if name == "lerobot-rtc":
+                assert r.psi >= warmup
+            elif len(seen) > 10:
+                assert r.psi < warmup  # the warm-up pass has left the window
+                after_ten += 1
+        assert name == "lerobot-rtc" or after_ten > 0
+
+
+# ---- 9. continuous motion refuses refresh -----------------------------------------------------
+
+
+def test_continuous_motion_refuses_refresh() -> None:
+    with pytest.raises(ConfigError, match="continuous motion"):
+        RuntimeConfig(name="x", horizon=3, refresh=True, stop_margin_s=0.1)
+    with pytest.raises(ConfigError, match="continuous motion"):
+        make_config("livevln-adaptive", "navida", stop_margin_s=0.1)
+    RuntimeConfig(name="x", horizon=3, refresh=True)  # discrete: fine
+    profile = load_profile("navida-g1")
+    discrete = runtime_config("livevln-adaptive", profile, MotionMode.DISCRETE)
+    continuous = runtime_config("livevln-adaptive", profile, MotionMode.CONTINUOUS)
+    assert discrete.refresh is True and discrete.stop_margin_s == 0.0
+    assert continuous.refresh is False and continuous.stop_margin_s > 0.0
