@@ -75,7 +75,7 @@ def test_a_time_that_never_varies_is_left_out() -> None:
     a, b, c = fit.coef
     assert c == 0.0
     assert a == pytest.approx(0.3, abs=1e-6) and b == pytest.approx(0.2, abs=1e-6)
-    assert fit.frames_seen == (1, 5)
+    assert fit.slope and fit.most_frames == 5
 
 
 def test_frames_that_never_vary_are_left_out() -> None:
@@ -84,7 +84,7 @@ def test_frames_that_never_vary_are_left_out() -> None:
     a, b, c = fit.coef
     assert b == 0.0 and c == 0.0
     assert a == pytest.approx(_weighted_mean(latencies, 0.98))
-    assert fit.frames_seen == (2, 2)
+    assert not fit.slope and fit.most_frames == 2
 
 
 def test_a_negative_slope_on_frames_is_dropped() -> None:
@@ -117,13 +117,6 @@ def test_without_a_slope_the_budget_grows_in_proportion_to_more_frames_than_seen
     assert sure.budget(6, 0.0) == pytest.approx(3.0 * base)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "LatencyModel.budget says the not-confident budget is 'scaled up with the frames while "
-    "no slope is known', and _fit_line keeps frames 'where they vary among the samples'. "
-    "Frames 2, 2, 2, 3 do vary, but their weighted variance (0.19) is under the hard-coded "
-    "0.25, so the slope is left out (b = 0); and the scale-up only applies when fewest == "
-    "most frames (2 != 3). The budget for 9 frames is then the same as for 3, although no "
-    "slope is known"))
 def test_a_budget_without_a_known_slope_grows_past_the_frames_seen() -> None:
     model = LatencyModel(BudgetConfig(min_samples=10))
     for f in (1, 2, 2, 2, 3):  # latency = 0.3 + 0.2 frames; the first (bootstrap) left out
@@ -200,13 +193,6 @@ def test_student_t_against_tables(level: float, dof: int, table: float) -> None:
     (0.99, 2, (2 * 0.99 - 1) * math.sqrt(2 / (4 * 0.99 * 0.01)), 0.04),
     (0.99, 3, 4.541, 0.01),  # tables
 ])
-@pytest.mark.xfail(strict=True, reason=(
-    "student_t's docstring promises the Cornish-Fisher expansion is 'within 4% for dof >= 2, "
-    "1% for dof >= 3' with no condition on the level, but it holds only up to about 0.98: at "
-    "0.99 it is 7.2% low for dof 2 (6.46 vs 6.96) and 1.9% low for dof 3 (4.45 vs 4.54); at "
-    "the 1 - 1e-4 that upper_quantile reaches once ACI drives alpha <= 0 it is 49% low for "
-    "dof 2 (36.3 vs 70.7). It always errs low, i.e. the normal bound is anti-conservative "
-    "when a confident model has 4 or 5 samples"))
 def test_student_t_accuracy_as_documented_at_higher_levels(level: float, dof: int,
                                                            exact: float,
                                                            tolerance: float) -> None:
@@ -334,7 +320,8 @@ def _held_and_refreshing(rt: Runtime) -> None:
     assert rt.tail == (LEFT, FORWARD)
     rt.handle(RequestSent(1), 0.5)
     rt.handle(ReplyReceived(1, (FORWARD, RIGHT, FORWARD)), 0.6)
-    assert rt.committed == (FORWARD,)  # round 1's guard, held
+    # Round 1's guard is held, but not committed: a refresh may replace it.
+    assert rt.held is not None and rt.committed == ()
     (refresh,) = rt.poll(0.6)
     assert isinstance(refresh, Sense) and refresh.round == 2
     assert refresh.pending == (FORWARD,)  # the same slot as round 1: after the running unit
@@ -349,7 +336,7 @@ def test_a_refresh_replaces_the_held_reply() -> None:
     # model now expects, so no second refresh.
     rt.handle(ReplyReceived(2, (LEFT, FORWARD, FORWARD)), 1.35)
     assert rt.poll(1.35) == []
-    assert rt.committed[0] == LEFT
+    assert rt.held is not None and rt.held[0] == LEFT  # the refresh's guard waits for the handoff
     rt.handle(UnitDone(0), 1.5)
     cmds = rt.poll(1.5)
     assert kinds(cmds) == ["Execute", "Sense"]
@@ -470,14 +457,6 @@ def test_a_guard_that_ends_early_scores_its_round_in_time_longer() -> None:
     assert twins[0.35] != pytest.approx(twins[0.15])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "A refresh still in flight at the handoff becomes the next round's request (runtime.py "
-    "_handoff: 'a refresh still in flight is the next round's request'), which the guard just "
-    "released must hide. Here it was sensed under round 0's guard and answered 0.5 s after "
-    "round 1's guard ran out (a miss, a backup), yet it stays covered=False: "
-    "RoundRecord.late is None (its docstring: 'sensed under a guard: whether the guard ran "
-    "out before the reply'), ACI gets no feedback and its sample is not amended, so misses "
-    "of this kind never reach the 'long-run share of late replies' the model controls"))
 def test_a_refresh_that_rolls_over_into_the_next_guard_and_misses_it_is_late() -> None:
     rt = _adaptive()
     _held_and_refreshing(rt)

@@ -18,14 +18,13 @@ soon as any other sample is there.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
 from statistics import NormalDist
 
 from livevln.core.config import BudgetConfig
-
-_Z = NormalDist()
 
 
 @dataclass(slots=True)
@@ -40,7 +39,8 @@ class Sample:
 class _Fit:
     coef: tuple[float, float, float]  # a, b (per frame), c (per second of episode time)
     residuals: tuple[float, ...]  # sorted
-    frames_seen: tuple[int, int]  # the fewest and the most frames among the samples
+    slope: bool  # whether the line has a slope on frames
+    most_frames: int  # the most frames among the samples
 
 
 class LatencyModel:
@@ -102,10 +102,9 @@ class LatencyModel:
         else:
             margin = fit.residuals[-1]
         estimate = a + b * frames + c * t + margin
-        fewest, most = fit.frames_seen
-        if fewest == most and frames > most:
+        if not fit.slope and frames > fit.most_frames:
             # No slope to go by yet: as if all of the latency grew with the frames.
-            estimate *= frames / most
+            estimate *= frames / fit.most_frames
         return max(0.0, estimate)
 
     def largest(self) -> float:
@@ -145,7 +144,7 @@ def _fit_line(samples: list[Sample], forget: float) -> _Fit:
     full = dict(zip(names, coef, strict=True))
     a, b, c = full.get("a", 0.0), full.get("b", 0.0), full.get("c", 0.0)
     residuals = sorted(s.latency - (a + b * s.frames + c * s.t) for s in samples)
-    return _Fit((a, b, c), tuple(residuals), (int(min(frames)), int(max(frames))))
+    return _Fit((a, b, c), tuple(residuals), "b" in names, int(max(frames)))
 
 
 def _spread(values: list[float], weights: list[float]) -> float:
@@ -192,9 +191,66 @@ def upper_quantile(ordered: tuple[float, ...] | list[float], level: float) -> fl
     return max(empirical, mean + student_t(level, n - 2) * s * math.sqrt(1.0 + 1.0 / n))
 
 
+@functools.lru_cache(maxsize=4096)
 def student_t(level: float, dof: int) -> float:
-    """Student's t quantile by the Cornish-Fisher expansion around the normal one (within 4%
-    for dof >= 2, 1% for dof >= 3)."""
-    z = _Z.inv_cdf(level)
-    return (z + (z**3 + z) / (4 * dof) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * dof**2)
-            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * dof**3))
+    """Student's t quantile at ``level`` (in (0.5, 1)) for ``dof`` degrees of freedom: Newton's
+    method on P(T > t) = I_x(dof/2, 1/2) / 2, x = dof / (dof + t^2) (the regularized
+    incomplete beta function, below), from the Cornish-Fisher expansion around the normal
+    quantile, kept inside a bracket that halves when a step leaves it."""
+    tail = 1.0 - level
+    z = NormalDist().inv_cdf(level)
+    t = max(1e-6, z + (z**3 + z) / (4 * dof))
+    lo, hi = 0.0, math.inf
+    log_norm = (math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2)
+                - 0.5 * math.log(dof * math.pi))
+    for _ in range(60):
+        excess = _t_tail(t, dof) - tail
+        if excess > 0:
+            lo = t
+        else:
+            hi = t
+        pdf = math.exp(log_norm - (dof + 1) / 2 * math.log1p(t * t / dof))
+        step = t + excess / pdf
+        if not lo < step < hi:
+            step = 0.5 * (lo + hi) if math.isfinite(hi) else 2.0 * t
+        if abs(step - t) < 1e-10 * max(1.0, t):
+            return step
+        t = step
+    return t
+
+
+def _t_tail(t: float, dof: int) -> float:
+    """P(T > t) for t >= 0."""
+    return 0.5 * _betainc(dof / 2.0, 0.5, dof / (dof + t * t))
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), by its continued fraction
+    (modified Lentz), on the side of x where it converges fast."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+                     + a * math.log(x) + b * math.log1p(-x))
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - front * _beta_fraction(b, a, 1.0 - x) / b
+    return front * _beta_fraction(a, b, x) / a
+
+
+def _beta_fraction(a: float, b: float, x: float) -> float:
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    out = d
+    for m in range(1, 300):
+        for num in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                    -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            out *= c * d
+        if abs(c * d - 1.0) < 1e-12:
+            break
+    return out

@@ -211,6 +211,11 @@ class Runtime:
         return tuple(q.unit for q in self._queue)
 
     @property
+    def held(self) -> tuple[ActionUnit, ...] | None:
+        """The guard a reply that came before its handoff will release then, if one waits."""
+        return None if self._held is None else self._held.guard
+
+    @property
     def tail(self) -> tuple[ActionUnit, ...]:
         """The revisable tail: held, never released unless as a backup."""
         return tuple(q.unit for q in self._tail)
@@ -233,9 +238,10 @@ class Runtime:
     @property
     def committed(self) -> tuple[ActionUnit, ...]:
         """Units that will run after the executing one, whatever replies come: the released
-        queue, then the guard a held reply releases at handoff. A controller that carries speed
-        across unit boundaries may carry it into these, never past them. For replacing runtimes
-        only the queued units the request in flight keeps (a reply replaces the rest)."""
+        queue, then the guard a held reply releases at handoff (not with ``refresh``, where a
+        newer reply may replace it). A controller that carries speed across unit boundaries
+        may carry it into these, never past them. For replacing runtimes only the queued units
+        the request in flight keeps (a reply replaces the rest)."""
         if self._done:
             return ()
         if self.config.apply is ApplyMode.REPLACE:
@@ -243,7 +249,7 @@ class Runtime:
             # commitment never shrinks under a base that planned to carry speed into it.
             n_kept = max(0, self._promised_until - self._next_seq)
             return tuple(q.unit for q in list(self._queue)[:n_kept])
-        held = () if self._held is None else self._held.guard
+        held = () if self._held is None or self.config.refresh else self._held.guard
         return (*(q.unit for q in self._queue), *held)
 
     @property
@@ -529,8 +535,12 @@ class Runtime:
         t_guard = self.durations.total(held.guard)
         self._guard_end = now + t_guard
         self._issue_from_queue(now)
-        if self._done or self._inflight is not None:
-            return  # a refresh still in flight is the next round's request
+        if self._inflight is not None:
+            # A refresh still in flight is the next round's request: this guard must hide it.
+            self._inflight.covered = True
+            return
+        if self._done:
+            return
         if self.config.sense is SenseTrigger.HANDOFF:
             self._request(now)
         elif self.config.sense is SenseTrigger.JIT:
