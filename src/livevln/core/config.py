@@ -56,7 +56,8 @@ class Estimator(enum.Enum):
     SRTT = "srtt"  # RFC 6298: psi = SRTT + k RTTVAR + delta
     QUANTILE = "quantile"  # a recent quantile of l_SI + delta
     MAX = "max"  # max over a window (RTC's rule) + delta
-    ADAPTIVE = "adaptive"  # ours: frames-aware quantile at a controlled miss rate (budget.py)
+    ADAPTIVE = "adaptive"  # ours: a latency model's quantile at a controlled miss rate
+    # (latency_model.py)
 
 
 @dataclass(frozen=True, slots=True)

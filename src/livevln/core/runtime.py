@@ -490,7 +490,8 @@ class Runtime:
         # What runs before the handoff: the units started so far and the released queue.
         units = self._align(held, rec, kept=[q.unit for q in self._queue])
         if fallback and (rec.agreed is False or not units):
-            rec.failed = "a refresh that disagreed with the steps run in its place"
+            rec.failed = ("a refresh that disagreed with the steps run in its place"
+                          if rec.agreed is False else "a refresh fully covered by units run")
             return False
         if rec.agreed is False:
             # The reply's first steps are not what the robot did in their place: the rest was

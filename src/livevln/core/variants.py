@@ -156,8 +156,9 @@ VARIANT_HELP: dict[str, str] = {
     "livevln-srtt": "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
     "livevln-jit": "ours: just-in-time sensing at the last boundary that still leaves psi",
     "livevln-ours": "ours: SRTT budget and just-in-time sensing together",
-    "livevln-adaptive": "ours: frames-aware latency quantile whose level holds late replies to "
-                        "2% of rounds, just-in-time sensing",
+    "livevln-adaptive": "ours: a latency model of frames and episode time, kept across episodes, "
+                        "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
+                        "while a reply is held, backups through the tail",
 }
 
 
