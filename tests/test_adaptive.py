@@ -549,3 +549,34 @@ def test_continuous_motion_refuses_refresh() -> None:
     continuous = runtime_config("livevln-adaptive", profile, MotionMode.CONTINUOUS)
     assert discrete.refresh is True and discrete.stop_margin_s == 0.0
     assert continuous.refresh is False and continuous.stop_margin_s > 0.0
+
+
+def test_a_deep_refresh_replaces_the_released_queue_behind_the_running_unit() -> None:
+    """A refresh sensed with more of the running unit left than its likely latency freezes only
+    that unit: its reply replaces the released queue and the held reply at once."""
+    # A bimodal server, known from earlier episodes: 36 passes of 0.2 s, 4 of 1.5 s, over
+    # frames 1-3 (no slope). The 98% budget covers the slow mode (1.5 s: guards of 2 units
+    # of 1 s); the 30% quantile a refresh expects is the fast one (0.2 s).
+    budget = LatencyBudget(BudgetConfig(estimator=Estimator.ADAPTIVE, carry=True))
+    for i in range(40):
+        budget.update(1.5 if i % 10 == 9 else 0.2, 1 + i % 3, 0.0)
+    rt = _adaptive(budget)
+    cmds = _bootstrap(rt, (FORWARD, LEFT, FORWARD), 0.2)
+    assert cmds[0] == Execute(0, FORWARD, 0, Role.GUARD) and rt.queue == (LEFT,)
+    sense_at = rt.next_deadline()
+    assert sense_at is not None and 0.2 < sense_at < 1.2  # just in time, inside the first unit
+    (sense,) = rt.poll(sense_at)
+    assert isinstance(sense, Sense) and sense.pending == (FORWARD, LEFT)
+    rt.handle(RequestSent(1), sense_at)
+    rt.handle(ReplyReceived(1, (FORWARD, RIGHT)), sense_at + 0.05)  # held, early
+    (refresh,) = rt.poll(sense_at + 0.05)
+    # The running unit has more left than 0.2 s: only it is frozen.
+    assert isinstance(refresh, Sense) and refresh.pending == (FORWARD,)
+    rt.handle(RequestSent(2), sense_at + 0.05)
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD, FORWARD)), sense_at + 0.1)
+    assert rt.held is None and rt.queue[0] == RIGHT  # released behind the running unit
+    rt.poll(sense_at + 0.1)
+    rt.handle(UnitDone(0), 1.2)
+    assert rt.poll(1.2)[0] == Execute(1, RIGHT, 2, Role.GUARD)
+    r1, r2 = rt.record.rounds[1:3]
+    assert r1.applied is False and r2.applied is True and r2.pending == 1

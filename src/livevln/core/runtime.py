@@ -123,6 +123,7 @@ class _InFlight:
     frames: int = 1  # frames the request carries: steps finished since the last sense, + 1
     covered: bool = False  # sensed while a released unit ran: a guard was sized to hide it
     shift: float | None = None  # how much earlier than predicted its guard ran out, once known
+    deep: bool = False  # a refresh that may replace the released queue behind its frozen part
     sent: bool = False
 
 
@@ -354,7 +355,7 @@ class Runtime:
         rec.n_units = len(units)
         held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
         if self._held is not None:
-            self._on_refresh(held, rec, now)
+            self._on_refresh(held, rec, now, flight.deep)
             return
         if not units:
             self._fail_round(rec, "empty continuation", now)
@@ -370,15 +371,39 @@ class Runtime:
             else:
                 self._maybe_refresh(now)
 
-    def _on_refresh(self, held: _Held, rec: RoundRecord, now: float) -> None:
+    def _on_refresh(self, held: _Held, rec: RoundRecord, now: float, deep: bool) -> None:
         """The reply to a refresh, sensed while ``self._held`` waited for its handoff: a
         newer plan of the same units' successors, which replaces the held one; one that
-        cannot (empty, disagreeing) is dropped and the held reply stays."""
+        cannot (empty, disagreeing) is dropped and the held reply stays. A deep refresh's
+        plan starts after the running unit: it replaces the released queue too, and hands
+        off at once (what of the queue started meanwhile must agree with it)."""
         if not held.units:
             rec.failed = "empty continuation (a refresh: the held reply stays)"
-        elif self._split(held, rec, now, fallback=True):
-            self._held = held
+        elif self._split(held, rec, now, fallback=True, replace_queue=deep):
+            if deep:
+                self._early_handoff(held, now)
+            else:
+                self._held = held
             self._maybe_refresh(now)
+
+    def _early_handoff(self, held: _Held, now: float) -> None:
+        """A refresh's reply is released behind the queued units it froze; the rest of the
+        queue and the held reply are dropped; the next round is sensed just in time."""
+        self._held = None
+        self._amend = None  # the old guard's round is no longer what this guard hides
+        self._rounds[held.round].applied = True
+        n_kept = max(0, held.kept_until_seq - self._next_seq)
+        kept = list(self._queue)[:n_kept]
+        self._queue = deque([*kept, *(_Queued(u, held.round, held.t_obs) for u in held.guard)])
+        self._tail = [_Queued(u, held.round, held.t_obs) for u in held.tail]
+        self._backups_in_row = 0
+        current = self._current
+        start = now + (0.0 if current is None else max(
+            0.0, self.durations.tau(current.unit) - (now - current.t_issue)))
+        start += self.durations.total([q.unit for q in kept])
+        t_guard = self.durations.total(held.guard)
+        self._guard_end = start + t_guard
+        self._sense_at = start + self._jit_offset(held.guard, t_guard, start)
 
     def _maybe_refresh(self, now: float) -> None:
         """While a reply is held and a unit runs: sense again when a reply to a fresh
@@ -387,10 +412,15 @@ class Runtime:
         if (not self.config.refresh or current is None or self._held is None
                 or self._inflight is not None):
             return
-        left = max(0.0, self.durations.tau(current.unit) - (now - current.t_issue))
-        left += self.durations.total([q.unit for q in self._queue])
-        if left >= self.budget.refresh_budget(self._frames_now(), now - self.record.t_start):
-            self._request(now)
+        running_left = max(0.0, self.durations.tau(current.unit) - (now - current.t_issue))
+        left = running_left + self.durations.total([q.unit for q in self._queue])
+        expect = self.budget.refresh_budget(self._frames_now(), now - self.record.t_start)
+        if self._queue and running_left >= expect:
+            # Likely back before the queue starts: its reply replaces the queue and the held
+            # reply, behind the running unit.
+            self._request(now, frozen=0)
+        elif left >= expect:
+            self._request(now)  # its reply replaces the held reply
 
     def _on_failed(self, event: ReplyFailed, now: float) -> None:
         flight = self._inflight
@@ -479,16 +509,20 @@ class Runtime:
             self._tail.pop(0)
         return _Queued(step, head.source_round, head.t_obs)
 
-    def _split(self, held: _Held, rec: RoundRecord, now: float, fallback: bool = False
-               ) -> bool:
+    def _split(self, held: _Held, rec: RoundRecord, now: float, fallback: bool = False,
+               replace_queue: bool = False) -> bool:
         """Decide, as the reply arrives, what its handoff will release: drop the steps that
         other units fill before it (backups, the released queue in skip mode), then split guard
         and tail. Nothing else can run before the handoff, so the decision stands, and a motion
         controller may plan across the handoff (``committed``). False: the round failed.
         ``fallback``: a held reply stands in for this one (a refresh), so a reply that cannot
         be used is only recorded as failed."""
-        # What runs before the handoff: the units started so far and the released queue.
-        units = self._align(held, rec, kept=[q.unit for q in self._queue])
+        # What runs before the handoff: the units started so far and the released queue (a
+        # deep refresh replaces the queue: only the units started so far).
+        n_kept = (max(0, held.kept_until_seq - self._next_seq) if replace_queue
+                  else len(self._queue))
+        kept = [q.unit for q in list(self._queue)[:n_kept]]
+        units = self._align(held, rec, kept=kept)
         if fallback and (rec.agreed is False or not units):
             rec.failed = ("a refresh that disagreed with the steps run in its place"
                           if rec.agreed is False else "a refresh fully covered by units run")
@@ -506,7 +540,7 @@ class Runtime:
             return False
         cfg = self.config
         # The next request senses after the running and released units finish (at least).
-        ahead = sum(u.steps for u in (*self._running_units(), *(q.unit for q in self._queue)))
+        ahead = sum(u.steps for u in (*self._running_units(), *kept))
         psi = self.budget.psi(self._frames_now() + ahead, now - self.record.t_start)
         rec.psi = psi
         if cfg.guard is GuardRule.BUDGET:
@@ -662,8 +696,10 @@ class Runtime:
         elif cfg.sense is SenseTrigger.EVERY and self._issued_since_send >= cfg.resend_every:
             self._request(now)
 
-    def _request(self, now: float) -> None:
-        """Sense now and ask for the continuation after the pending prefix of this mode."""
+    def _request(self, now: float, frozen: int | None = None) -> None:
+        """Sense now and ask for the continuation after the pending prefix of this mode
+        (``frozen``: after the running unit and the first ``frozen`` queued units only, a
+        refresh whose reply replaces the rest of the queue)."""
         cfg = self.config
         current = self._current
         running = () if current is None else (current.unit,)
@@ -672,7 +708,11 @@ class Runtime:
             tau = self.durations.tau(current.unit)
             progress = min(0.99, max(0.0, (now - current.t_issue) / tau)) if tau > 0 else 0.0
         queued = [q.unit for q in self._queue]
-        if cfg.prefix is PrefixMode.FORCE:
+        if frozen is not None:
+            pending = (*running, *queued[:frozen])
+            obs_steps = self._started_steps + total_steps(queued[:frozen])
+            kept_until = self._next_seq + frozen
+        elif cfg.prefix is PrefixMode.FORCE:
             pending = (*running, *queued)
             obs_steps = self._started_steps + total_steps(queued)
             kept_until = self._next_seq + len(queued)
@@ -702,7 +742,8 @@ class Runtime:
         # Covered: a guard was sized to hide this request (not a refresh, which a held reply
         # stands in for).
         covered = current is not None and current.role is Role.GUARD and self._held is None
-        self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered)
+        self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
+                                   deep=frozen is not None)
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
