@@ -72,7 +72,7 @@ from pathlib import Path
 from queue import Empty
 from typing import Any, NamedTuple
 
-import numpy as np
+from procstat import cpu_s, pct, proc_status
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
@@ -274,20 +274,13 @@ class Server:
             time.sleep(0.01)
 
     def rss_kb(self) -> int:
-        with open(f"/proc/{self.pid}/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
-        return 0
+        return proc_status(self.pid)["rss_kb"]
 
     def cpu_s(self) -> float:
-        """User + system CPU seconds of the whole process (every thread)."""
-        with open(f"/proc/{self.pid}/stat", encoding="ascii") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return cpu_s(self.pid)
 
     def fds(self) -> int:
-        return len(os.listdir(f"/proc/{self.pid}/fd"))
+        return proc_status(self.pid)["fds"]
 
     def reset_peak(self) -> int:
         """The RSS now (kB), from which the peak is counted again."""
@@ -607,10 +600,6 @@ class Hostiles:
 
 
 # ---- reporting -------------------------------------------------------------------------------
-
-
-def pct(values: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
 def ms(seconds: float) -> str:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import re
 import sys
 import tempfile
@@ -39,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
+from procstat import pct, proc_status
 
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
 from livevln.adapters.timemodel import load_profile
@@ -202,19 +201,6 @@ def session(k: int, args: Args, url: str, out: Path, deadline: float, ledger: Le
 # ---- the server, from outside ---------------------------------------------------------------
 
 
-def proc_status(pid: int | str) -> dict[str, int]:
-    """VmRSS (kB), open file descriptors and threads of a process, from /proc."""
-    out = {"rss_kb": 0, "fds": 0, "threads": 0}
-    with open(f"/proc/{pid}/status", encoding="ascii") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                out["rss_kb"] = int(line.split()[1])
-            elif line.startswith("Threads:"):
-                out["threads"] = int(line.split()[1])
-    out["fds"] = len(os.listdir(f"/proc/{pid}/fd"))
-    return out
-
-
 class LogDrain:
     """Reads the server's stderr (a pipe nobody else reads would fill and block it) and counts
     the errors it sent to clients and the tracebacks it logged."""
@@ -237,10 +223,6 @@ class LogDrain:
 
 
 # ---- reporting -----------------------------------------------------------------------------
-
-
-def pct(values: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
 def drift(first: float, last: float) -> float:

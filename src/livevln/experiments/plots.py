@@ -26,6 +26,17 @@ LANE_COLOURS = {"sense": "#4c72b0", "infer": "#dd8452", "guard": "#55a868", "bac
                 "gap": "#f2c4c4"}
 
 
+def _save(plt: Any, fig: Any, path: Path, layout: bool = True) -> Path:
+    """Lay ``fig`` out (unless its labels were already placed on the laid-out figure), write
+    it to ``path`` and free it."""
+    if layout:
+        fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def timeline(episodes: Sequence[tuple[str, dict[str, Any]]], path: Path, until: float | None = None
              ) -> Path:
     """Sense / inference / execution lanes per runtime for one episode (like the paper's Fig. 1).
@@ -57,11 +68,7 @@ def timeline(episodes: Sequence[tuple[str, dict[str, Any]]], path: Path, until: 
         if until is not None:
             ax.set_xlim(0, until)
     axes[-1, 0].set_xlabel("time since episode start (s); shaded: visible gap, red: backup unit")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def trajectories(scene: Any, grid: Any, reference: Sequence[tuple[float, float]],
@@ -93,11 +100,7 @@ def trajectories(scene: Any, grid: Any, reference: Sequence[tuple[float, float]]
     ax.set_aspect("equal")
     ax.legend(fontsize=7, loc="best")
     ax.set_title(textwrap.fill(title, 80), fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def odometry_paths(paths: dict[str, Sequence[Sequence[float]]], path: Path, title: str = ""
@@ -116,11 +119,7 @@ def odometry_paths(paths: dict[str, Sequence[Sequence[float]]], path: Path, titl
     ax.set_ylabel("y (m, odometry)")
     ax.legend(fontsize=7, loc="best")
     ax.set_title(textwrap.fill(title, 80), fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
@@ -137,11 +136,7 @@ def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
                   rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("waiting ratio eta_wait (%)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def speed_plot(series: Sequence[tuple[str, list[list[float]]]], path: Path, title: str) -> Path:
@@ -157,11 +152,7 @@ def speed_plot(series: Sequence[tuple[str, list[list[float]]]], path: Path, titl
     bottom.set_xlabel("time since episode start (s)")
     top.legend(fontsize=8, loc="upper right")
     top.set_title("\n".join(textwrap.wrap(title, 120)), fontsize=9, loc="left")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 FRONTIER_COLOUR = "#c44e52"
@@ -256,10 +247,7 @@ def pareto_chart(points: Sequence[tuple[str, float, float]], on_frontier: Sequen
                                  fontsize=8, color="0.35", style="italic"))
         _place_labels(fig, axes[1], near, points, on_frontier)
     _place_labels(fig, ax, labelled, points, on_frontier, avoid)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, layout=False)
 
 
 def _frontier_order(points: Sequence[tuple[str, float, float]], on_frontier: Sequence[str]
