@@ -60,8 +60,8 @@ class LatencyModel:
 
     @property
     def n_model(self) -> int:
-        """Samples the fit uses."""
-        return len(self._usable())
+        """Samples the fit uses (one residual each; the fit is kept until a sample changes)."""
+        return len(self._fitted().residuals) if self._samples else 0
 
     @property
     def confident(self) -> bool:
