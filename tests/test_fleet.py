@@ -18,7 +18,9 @@ from livevln.adapters.timemodel.server import ContinuousServer, ServerModel, Sta
 from livevln.cli.main import main
 from livevln.core import (
     Execute,
+    Halt,
     ReplyReceived,
+    ReplyStreamed,
     RequestSent,
     Runtime,
     Sense,
@@ -139,6 +141,28 @@ def test_a_continuous_deadline_server_prefills_the_urgent_prompt_first() -> None
     lazy, urgent = _job(0, 0.0, 1, 3, 1, deadline=9.0), _job(1, 0.0, 1, 1, 1, deadline=1.0)
     _drain(ContinuousServer(stepped), [lazy, urgent])
     assert urgent.t_end is not None and lazy.t_end is not None and urgent.t_end < lazy.t_end
+
+
+def test_a_continuous_server_streams_each_unit_once_its_tokens_are_decoded() -> None:
+    stepped = ServerModel(batching="continuous", max_batch=8, pass_s=0.001, prompt_tokens=10,
+                          prefill_per_token_s=0.001, tokens_per_unit=2,
+                          decode_per_token_s=0.01)
+    server = ContinuousServer(stepped)
+    job = _job(0, 0.0, units=3)  # 7 tokens: units at the 2nd, 4th and 6th, the end at the 7th
+    server.arrive(job)
+    streamed: list[tuple[float, int]] = []
+    while job.t_end is None:
+        t = server.next_time()
+        assert t is not None
+        server.advance(t)
+        streamed += [(t, j.streamed) for j in server.take_streamed()]
+    assert [n for _, n in streamed] == [1, 2, 3]
+    times = [t for t, _ in streamed]
+    assert times == sorted(times) and times[-1] < job.t_end
+    assert times[0] == pytest.approx(stepped.alone_s(1, 1, 3) - 5 * (0.001 + 0.01))
+    static = StaticServer(MODEL)
+    _drain(static, [_job(1, 0.0, units=3)])
+    assert static.take_streamed() == []  # whole passes: the reply comes whole
 
 
 def test_a_profile_gives_server_or_inference_not_both() -> None:
@@ -320,6 +344,67 @@ def test_need_by_is_now_for_a_robot_standing_still_and_the_end_of_its_units_unde
     assert cmds[0] == Execute(0, FORWARD, 0, Role.GUARD)
     sense = next(c for c in cmds if isinstance(c, Sense))
     assert rt.need_by(sense.round) == pytest.approx(1.5)  # the guard's 1 s unit ends at 1.5
+
+
+def _streamed_bootstrap(name: str) -> Runtime:
+    rt = Runtime(make_config(name, "navida", ONE_S))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyStreamed(0, (FORWARD,)), 0.3)
+    return rt
+
+
+def test_a_waiting_robot_starts_on_the_streamed_first_unit_and_the_reply_continues_it() -> None:
+    rt = _streamed_bootstrap("livevln-fleet")
+    assert rt.poll(0.3) == [Execute(0, FORWARD, 0, Role.GUARD)]
+    rt.handle(ReplyReceived(0, (FORWARD, LEFT, RIGHT)), 0.6)
+    rt.poll(0.6)
+    first = rt.record.rounds[0]
+    assert first.dropped_steps == 1 and first.agreed is True and first.t_issue == 0.3
+    rt.handle(UnitDone(0), 1.3)
+    assert Execute(1, LEFT, 0, Role.GUARD) in rt.poll(1.3)
+    assert rt.record.t_wait == pytest.approx(0.3) and rt.record.n_miss == 0
+    # The paper's runtime takes whole replies: it waits for the reply.
+    paper = _streamed_bootstrap("livevln")
+    assert paper.poll(0.3) == [] and paper.executing is None
+
+
+def test_streamed_units_run_only_where_they_agree_with_what_the_robot_did() -> None:
+    rt = _streamed_bootstrap("livevln-fleet")
+    rt.handle(UnitDone(0), 1.3)  # the reply is not there: a miss, and the robot waits
+    assert isinstance(rt.poll(1.3)[-1], Halt) and rt.record.n_miss == 1
+    rt.handle(ReplyStreamed(0, (FORWARD, LEFT)), 1.4)  # the next streamed unit: at once
+    assert rt.poll(1.4) == [Execute(1, LEFT, 0, Role.GUARD)]
+    rt.handle(UnitDone(1), 2.4)  # no streamed unit left: a second miss, waiting again
+    rt.poll(2.4)
+    # A stream whose steps differ from those the robot ran is not run.
+    rt.handle(ReplyStreamed(0, (LEFT, LEFT, RIGHT)), 2.5)
+    assert rt.poll(2.5) == [] and rt.executing is None
+    assert rt.record.n_miss == 2
+
+
+def test_in_a_fleet_only_the_streaming_runtime_runs_units_before_their_reply() -> None:
+    early: dict[str, int] = {}
+    original = FleetDriver.run
+
+    def spy(self: FleetDriver) -> Any:
+        run = original(self)
+        records = [e.record for e in run.episodes]
+        early[name] = sum(1 for rec in records for u in rec.units
+                          if (r := rec.rounds[u.source_round]).t_recv is not None
+                          and u.t_issue < r.t_recv)
+        # The simulated navigator streams what its reply then holds.
+        assert not [r for rec in records for r in rec.rounds if r.agreed is False]
+        return run
+
+    FleetDriver.run = spy  # type: ignore[method-assign]
+    try:
+        for name in ("livevln-adaptive", "livevln-fleet"):
+            fleet_point(load_profile("fleet-7b"), name, 4, _config(duration_s=60.0))
+    finally:
+        FleetDriver.run = original  # type: ignore[method-assign]
+    assert early["livevln-adaptive"] == 0 and early["livevln-fleet"] > 0
 
 
 def test_the_economy_releases_whole_replies_once_the_server_reports_queueing() -> None:

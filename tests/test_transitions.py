@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import helpers
 import pytest
 from helpers import runtime
 
@@ -11,6 +12,7 @@ from livevln.core import (
     Abort,
     ReplyFailed,
     ReplyReceived,
+    ReplyStreamed,
     RequestSent,
     Runtime,
     Start,
@@ -77,6 +79,8 @@ def _event(kind: type, rt: Runtime) -> object:
         return RequestSent(rnd)
     if kind is ReplyReceived:
         return ReplyReceived(rnd, (FORWARD, LEFT))
+    if kind is ReplyStreamed:
+        return ReplyStreamed(rnd, (FORWARD,))
     if kind is ReplyFailed:
         return ReplyFailed(rnd, "garbage")
     if kind is UnitDone:
@@ -84,7 +88,7 @@ def _event(kind: type, rt: Runtime) -> object:
     return Abort("test")
 
 
-EVENT_TYPES = (Start, RequestSent, ReplyReceived, ReplyFailed, UnitDone, Abort)
+EVENT_TYPES = (Start, RequestSent, ReplyReceived, ReplyStreamed, ReplyFailed, UnitDone, Abort)
 
 
 def test_every_phase_is_reachable() -> None:
@@ -98,7 +102,8 @@ def test_every_phase_event_pair(phase: Phase, kind: type) -> None:
     rt = BUILDERS[phase]()
     allowed = TRANSITIONS[phase].get(kind)
     event = _event(kind, rt)
-    if kind is ReplyReceived and phase is not Phase.DONE and rt.in_flight is not None:
+    if (kind in (ReplyReceived, ReplyStreamed) and phase is not Phase.DONE
+            and rt.in_flight is not None):
         rt.handle(RequestSent(rt.in_flight), 0.7)  # a reply is only legal once sent
     if allowed is None:
         with pytest.raises(LocalProtocolError) as err:
@@ -108,6 +113,25 @@ def test_every_phase_event_pair(phase: Phase, kind: type) -> None:
     else:
         rt.handle(event, 0.7)  # type: ignore[arg-type]
         assert rt.phase in allowed
+
+
+@pytest.mark.parametrize("phase", list(Phase))
+def test_a_streamed_reply_to_a_runtime_that_uses_it_moves_as_the_table_says(
+        phase: Phase, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(globals(), "runtime",
+                        lambda name: helpers.runtime(name, use_streamed=True))
+    rt = BUILDERS[phase]()
+    allowed = TRANSITIONS[phase].get(ReplyStreamed)
+    if phase is Phase.IDLE:
+        assert allowed is None
+        return
+    assert allowed is not None
+    if phase is not Phase.DONE and rt.in_flight is not None:
+        rt.handle(RequestSent(rt.in_flight), 0.7)
+    rt.handle(_event(ReplyStreamed, rt), 0.7)  # type: ignore[arg-type]
+    assert rt.phase in allowed
+    if phase in (Phase.BOOTSTRAP, Phase.WAITING):
+        assert rt.phase is Phase.RUNNING  # standing still, it starts on the streamed unit
 
 
 def test_event_contents_are_checked() -> None:

@@ -169,6 +169,9 @@ class RuntimeConfig:
     # ECONOMY_REPLIES replies) reaches this, release whole replies and stop refreshing, so a
     # loaded server gets fewer requests (None: never).
     economy_queue_s: float | None = None
+    # A robot with nothing to run starts on the first units of the reply it waits for as the
+    # server streams them (ReplyStreamed), instead of backing up or standing still.
+    use_streamed: bool = False
 
     def __post_init__(self) -> None:
         require_finite(self, "runtime")
@@ -206,5 +209,8 @@ class RuntimeConfig:
         if self.refresh and self.stop_margin_s > 0:
             raise ConfigError("runtime.refresh cannot be used with continuous motion: the held "
                               "guard is promised to the base (stop_margin_s > 0)")
+        if self.use_streamed and self.apply is ApplyMode.REPLACE:
+            raise ConfigError("runtime.use_streamed needs apply=hold: a replacing queue takes "
+                              "whole replies")
         if self.apply is ApplyMode.REPLACE and self.keep_tail:
             raise ConfigError("runtime.keep_tail needs apply=hold: a replacing queue has no tail")

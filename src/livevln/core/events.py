@@ -53,6 +53,19 @@ class ReplyReceived:
 
 
 @dataclass(frozen=True, slots=True)
+class ReplyStreamed:
+    """The navigator has decoded the first ``units`` of ``round``'s reply and streams them
+    ahead of the rest (a server that streams tokens); its ReplyReceived follows, with all."""
+
+    round: int
+    units: tuple[ActionUnit, ...]
+
+    def __post_init__(self) -> None:
+        if not all(isinstance(u, ActionUnit) for u in self.units):
+            raise TypeError("ReplyStreamed.units must be ActionUnit instances")
+
+
+@dataclass(frozen=True, slots=True)
 class ReplyFailed:
     """``round`` will get no usable reply (unreadable answer, server error, deadline passed)."""
 
@@ -74,7 +87,7 @@ class Abort:
     reason: str
 
 
-Event = Start | RequestSent | ReplyReceived | ReplyFailed | UnitDone | Abort
+Event = Start | RequestSent | ReplyReceived | ReplyStreamed | ReplyFailed | UnitDone | Abort
 
 
 # ---- commands out -----------------------------------------------------------------------

@@ -34,6 +34,7 @@ from livevln.core.events import (
     Outcome,
     ReplyFailed,
     ReplyReceived,
+    ReplyStreamed,
     RequestSent,
     Role,
     Sense,
@@ -70,6 +71,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
     Phase.BOOTSTRAP: {
         RequestSent: frozenset({Phase.BOOTSTRAP}),
         ReplyReceived: frozenset({Phase.BOOTSTRAP, Phase.RUNNING, Phase.DONE}),
+        ReplyStreamed: frozenset({Phase.BOOTSTRAP, Phase.RUNNING, Phase.DONE}),
         ReplyFailed: frozenset({Phase.BOOTSTRAP, Phase.DONE}),
         Abort: frozenset({Phase.DONE}),
         Tick: frozenset({Phase.BOOTSTRAP, Phase.DONE}),
@@ -77,6 +79,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
     Phase.RUNNING: {
         RequestSent: frozenset({Phase.RUNNING}),
         ReplyReceived: frozenset({Phase.RUNNING, Phase.DONE}),
+        ReplyStreamed: frozenset({Phase.RUNNING}),
         ReplyFailed: frozenset({Phase.RUNNING, Phase.DONE}),
         UnitDone: _ANY_RUN,
         Abort: frozenset({Phase.DONE}),
@@ -85,6 +88,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
     Phase.BACKUP: {
         RequestSent: frozenset({Phase.BACKUP}),
         ReplyReceived: frozenset({Phase.BACKUP, Phase.DONE}),
+        ReplyStreamed: frozenset({Phase.BACKUP}),
         ReplyFailed: frozenset({Phase.BACKUP, Phase.DONE}),
         UnitDone: _ANY_RUN,
         Abort: frozenset({Phase.DONE}),
@@ -93,6 +97,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
     Phase.WAITING: {
         RequestSent: frozenset({Phase.WAITING}),
         ReplyReceived: frozenset({Phase.WAITING, Phase.RUNNING, Phase.DONE}),
+        ReplyStreamed: frozenset({Phase.WAITING, Phase.RUNNING, Phase.DONE}),
         ReplyFailed: frozenset({Phase.WAITING, Phase.DONE}),
         Abort: frozenset({Phase.DONE}),
         Tick: frozenset({Phase.WAITING, Phase.DONE}),
@@ -101,6 +106,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
         # Messages still in flight when the episode ended are ignored, never applied.
         RequestSent: frozenset({Phase.DONE}),
         ReplyReceived: frozenset({Phase.DONE}),
+        ReplyStreamed: frozenset({Phase.DONE}),
         ReplyFailed: frozenset({Phase.DONE}),
         UnitDone: frozenset({Phase.DONE}),
         Abort: frozenset({Phase.DONE}),
@@ -129,6 +135,7 @@ class _InFlight:
     shift: float | None = None  # how much earlier than predicted its guard ran out, once known
     deep: bool = False  # a refresh that may replace the released queue behind its frozen part
     sent: bool = False
+    streamed: tuple[ActionUnit, ...] = ()  # its reply's first units, streamed ahead of it
 
 
 @dataclass(slots=True)
@@ -305,6 +312,8 @@ class Runtime:
             self._on_sent(event, now)
         elif isinstance(event, ReplyReceived):
             self._on_reply(event, now)
+        elif isinstance(event, ReplyStreamed):
+            self._on_streamed(event, now)
         elif isinstance(event, ReplyFailed):
             self._on_failed(event, now)
         elif isinstance(event, UnitDone):
@@ -392,6 +401,38 @@ class Runtime:
                 self._boundary(now)
             else:
                 self._maybe_refresh(now)
+
+    def _on_streamed(self, event: ReplyStreamed, now: float) -> None:
+        """The first units of the awaited reply (``use_streamed``): kept for the boundary
+        that finds nothing else to run; a robot standing still starts on them at once."""
+        flight = self._inflight
+        if not self.config.use_streamed or flight is None or flight.round != event.round:
+            return
+        if not flight.sent:
+            raise LocalProtocolError(f"streamed reply for round {event.round} before its "
+                                     "RequestSent")
+        units = truncate_at_stop(event.units)
+        if len(units) > len(flight.streamed):
+            flight.streamed = units
+        if self._current is None and not self._queue and self._held is None:
+            item = self._streamed_next()
+            if item is not None:
+                self._issue(item, Role.GUARD, now)
+
+    def _streamed_next(self) -> _Queued | None:
+        """The next unit of the awaited reply's streamed units, after the steps the robot ran
+        since the point that reply applies from (which must agree with it); None if there is
+        none. Not for a deep refresh, whose reply replaces a queue."""
+        flight = self._inflight
+        if flight is None or flight.deep or not flight.streamed:
+            return None
+        ran = self._started_steps - flight.obs_steps
+        if ran < 0:
+            return None
+        rest, dropped = drop_steps(flight.streamed, ran)
+        if expand(dropped) != self._prims[flight.obs_steps:self._started_steps] or not rest:
+            return None
+        return _Queued(rest[0], flight.round, flight.t_sense)
 
     def _on_refresh(self, held: _Held, rec: RoundRecord, now: float, deep: bool) -> None:
         """The reply to a refresh, sensed while ``self._held`` waited for its handoff: a
@@ -486,10 +527,18 @@ class Runtime:
         if self._held is not None:
             self._handoff(now)
             return
+        streamed = self._streamed_next()
+        last = self.record.units[-1] if self.record.units else None
+        if streamed is not None and last is not None and last.source_round == streamed.source_round:
+            self._issue(streamed, Role.GUARD, now)  # the next streamed unit: no new miss
+            return
         # The released queue is exhausted and no reply is there: a miss.
         self.record.n_miss += 1
         if self._inflight is not None:
             self._late_round = self._inflight.round
+        if streamed is not None:
+            self._issue(streamed, Role.GUARD, now)  # the awaited reply's first units, streamed
+            return
         backup = self._backup_candidate(now)
         if backup is not None:
             self._backups_in_row += 1

@@ -95,7 +95,7 @@ def _livevln_adaptive(p: NavigatorPreset) -> dict[str, Any]:
 
 def _livevln_fleet(p: NavigatorPreset) -> dict[str, Any]:
     # 0.2 s: the threshold of 0.05-0.5 s that let the most simulated robots share fleet-7b.
-    return {**_livevln_adaptive(p), "economy_queue_s": 0.2}
+    return {**_livevln_adaptive(p), "economy_queue_s": 0.2, "use_streamed": True}
 
 
 def _lerobot_async(p: NavigatorPreset) -> dict[str, Any]:
@@ -166,7 +166,8 @@ VARIANT_HELP: dict[str, str] = {
                         "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
                         "while a reply is held, backups through the tail",
     "livevln-fleet": "ours, load-aware: livevln-adaptive until the server reports 0.2 s of "
-                     "queueing, then whole replies and no refreshes (fewer requests)",
+                     "queueing, then whole replies and no refreshes (fewer requests); a "
+                     "waiting robot starts on a streamed reply's first units",
 }
 
 

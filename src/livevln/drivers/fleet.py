@@ -149,6 +149,8 @@ class FleetDriver:
         elif which == -1:
             for job in self.server.advance(t):
                 self._deliver(job, t)
+            for job in self.server.take_streamed():
+                self._stream(job, t)
         else:
             self._step_robot(self._robots[which])
 
@@ -165,6 +167,14 @@ class FleetDriver:
         timing = {**flight.reply.timing, "queue_s": job.queue_s, "batch": float(job.batch)}
         reply = dataclasses.replace(flight.reply, timing=timing)
         robot.driver.deliver(reply, t + flight.back_s - robot.offset)
+
+    def _stream(self, job: ServerJob, t: float) -> None:
+        """The first ``job.streamed`` units of a request still being decoded go back ahead."""
+        flight: _Flight = job.key
+        robot = flight.robot
+        if self._robots.get(robot.index) is robot:
+            robot.driver.deliver_streamed(flight.reply.round, flight.reply.units[:job.streamed],
+                                          t + flight.back_s - robot.offset)
 
     def _step_robot(self, robot: _Robot) -> None:
         robot.driver.step()

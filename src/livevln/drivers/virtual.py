@@ -11,6 +11,7 @@ from livevln.core.events import (
     End,
     Execute,
     Halt,
+    ReplyStreamed,
     RequestSent,
     Sense,
     Start,
@@ -28,7 +29,8 @@ from livevln.ports.timing import TimingModel
 from livevln.ports.velocity import VelocityRobot
 
 # A control tick ends a unit when it finds it done: it ranks as a unit end.
-_RANKS = {"sent": RANK_SENT, "reply": RANK_REPLY, "done": RANK_DONE, "tick": RANK_DONE}
+_RANKS = {"sent": RANK_SENT, "reply": RANK_REPLY, "streamed": RANK_REPLY, "done": RANK_DONE,
+          "tick": RANK_DONE}
 SETTLE_TICKS = 1000
 """After the episode ends, a base still moving is stepped to rest for at most this many ticks."""
 
@@ -195,6 +197,11 @@ class VirtualDriver:
         """A routed request's reply reaches the robot at (episode) time ``t``."""
         self._at(t, "reply", reply)
 
+    def deliver_streamed(self, round: int, units: tuple[ActionUnit, ...], t: float) -> None:
+        """A routed request's first ``units``, streamed ahead of its reply, reach the robot
+        at (episode) time ``t``."""
+        self._at(t, "streamed", ReplyStreamed(round, units))
+
     def finish(self) -> EpisodeRecord:
         """The episode has ended: bring a moving base to rest; the record."""
         self._settle_base()
@@ -248,6 +255,8 @@ class VirtualDriver:
             latency = self.timing.inference_s(frames=frames, units=len(reply.units), t=now,
                                               steps=steps)
             self._at(now + latency, "reply", reply)
+        elif kind == "streamed":
+            self._feed(payload, now)
         elif kind == "reply":
             reply = payload
             self.trace.replies.append((now, reply))

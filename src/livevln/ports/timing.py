@@ -57,6 +57,7 @@ class ServerJob:
     t_end: float | None = None
     batch: int = 0  # requests in its pass (the most running beside it, stepped)
     queue_s: float = 0.0  # what the server reports: the time the others cost it
+    streamed: int = 0  # units whose tokens it has decoded so far (a server that streams)
 
 
 @runtime_checkable
@@ -74,6 +75,11 @@ class SharedServer(Protocol):
 
     def advance(self, t: float) -> list[ServerJob]:
         """Handle what happens at ``t``; the jobs whose pass ended at ``t``."""
+        ...
+
+    def take_streamed(self) -> list[ServerJob]:
+        """The unfinished jobs that have decoded more units (``streamed``) since the last
+        call: a server that streams tokens sends those units ahead of the reply."""
         ...
 
     def busy_s(self, t: float) -> float:

@@ -145,6 +145,7 @@ class _Server:
         self._busy: list[tuple[float, float]] = []  # (start, end) of every pass or step
         self._t_end: float | None = None  # the running pass's or step's end
         self._t_wake: float | None = None  # an idle server's next start, once it has a job
+        self._streamed: list[ServerJob] = []
 
     def next_time(self) -> float | None:
         return self._t_end if self._t_end is not None else self._t_wake
@@ -155,6 +156,10 @@ class _Server:
 
     def images(self, frames: int, steps: int) -> int:
         return self.model.images(frames, steps)
+
+    def take_streamed(self) -> list[ServerJob]:
+        out, self._streamed = self._streamed, []
+        return out
 
     def busy_s(self, t: float) -> float:
         """Seconds the server computed within [0, t]."""
@@ -171,7 +176,8 @@ class _Server:
 class StaticServer(_Server):
     """Whole passes (the SharedServer port): an idle server that receives a request waits up
     to ``batch_window_s`` for company (or until ``max_batch`` wait), then runs one pass over
-    the first ``max_batch``; a request that arrives during a pass waits for its end."""
+    the first ``max_batch``; a request that arrives during a pass waits for its end. Its
+    replies come whole, at the pass's end (it streams nothing)."""
 
     def __init__(self, model: ServerModel, seed: int = 0) -> None:
         super().__init__(model, seed)
@@ -218,7 +224,8 @@ class ContinuousServer(_Server):
     and encoding, and one decode step (``decode_batch_share`` more per extra sequence). Each
     request draws one jitter factor when admitted: it scales its prefill and encoding, and
     its share of the step's fixed and decode cost, so a request alone takes ``alone_s`` times
-    its factor, as it does for a robot alone (``simulate``)."""
+    its factor, as it does for a robot alone (``simulate``). It streams: a step that completes
+    a unit's tokens of an unfinished request reports it (``take_streamed``)."""
 
     def __init__(self, model: ServerModel, seed: int = 0) -> None:
         super().__init__(model, seed)
@@ -281,8 +288,15 @@ class ContinuousServer(_Server):
     def _finish_step(self, t: float) -> list[ServerJob]:
         for seq, chunk in self._plan:
             seq.prefill -= chunk
+        per_unit = self.model.tokens_per_unit
         for seq in self._decoding:
             seq.decode -= 1
+            job = seq.job
+            decoded = self.model.tokens_per_unit * job.units + 1 - seq.decode
+            units = decoded // per_unit if per_unit > 0 else 0
+            if seq.decode > 0 and units > job.streamed:  # the finished reply comes at its end
+                job.streamed = units
+                self._streamed.append(job)
         finished = [q for q in self._running if q.prefill == 0 and q.decode == 0]
         self._running = [q for q in self._running if q.decode > 0]
         self._t_end = None
