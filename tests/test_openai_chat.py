@@ -4,6 +4,7 @@ chat-completions contract and checks every request against it."""
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import json
 import re
@@ -29,8 +30,13 @@ from livevln.adapters.navigators.openai_chat import (
     server_message,
 )
 from livevln.adapters.navigators.remote import ServerError
+from livevln.adapters.robots.route import RouteRobot
+from livevln.adapters.robots.timed import TimedRobot
+from livevln.adapters.timemodel import load_profile
+from livevln.core import Runtime, make_config
 from livevln.core.errors import ConfigError
 from livevln.core.units import STOP, ActionUnit, Kind
+from livevln.drivers.realtime import RealtimeDriver
 from livevln.ports.navigator import NavRequest, Observation, supports_prefix
 
 KEY = "sk-test-0123456789abcdef"
@@ -59,9 +65,11 @@ class ChatServer:
 
     def __init__(self, answer: Callable[[str | None, int], str], models: tuple[str, ...] =
                  ("navida-7b",), key: str = "", strict: bool = False, status: int = 200,
-                 delay_s: float = 0.0, instruction: str = INSTRUCTION) -> None:
+                 delay_s: float = 0.0, instruction: str = INSTRUCTION,
+                 chunk_delay_s: float = 0.0) -> None:
         self.answer, self.models, self.key, self.strict = answer, models, key, strict
         self.status, self.delay_s, self.instruction = status, delay_s, instruction
+        self.chunk_delay_s = chunk_delay_s  # between the chunks of a streamed answer
         self.seen: list[dict[str, Any]] = []  # per valid chat request: model, prefix, images
         self.violations: list[str] = []
         server = self
@@ -77,12 +85,35 @@ class ChatServer:
                 self._send(*server.chat_answer(self))
 
             def _send(self, status: int, doc: dict[str, Any]) -> None:
+                if "stream" in doc:
+                    self._stream(doc["stream"])
+                    return
                 data = json.dumps(doc).encode()
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
                 self.end_headers()
                 self.wfile.write(data)
+
+            def _stream(self, text: str) -> None:
+                """vLLM's event stream: a role chunk, a chunk per few characters, one with
+                the finish reason, then [DONE]; the connection closes at its end."""
+                self.send_response(200)
+                self.send_header("Content-Type", "text/event-stream; charset=utf-8")
+                self.end_headers()
+                deltas = [{"role": "assistant", "content": ""}]
+                deltas += [{"content": text[i:i + 4]} for i in range(0, len(text), 4)]
+                for delta in deltas:
+                    self._event({"index": 0, "delta": delta, "finish_reason": None})
+                    time.sleep(server.chunk_delay_s)
+                self._event({"index": 0, "delta": {}, "finish_reason": "stop"})
+                self.wfile.write(b"data: [DONE]\n\n")
+
+            def _event(self, choice: dict[str, Any]) -> None:
+                chunk = {"id": "chatcmpl-1", "object": "chat.completion.chunk", "created": 0,
+                         "model": server.models[0], "choices": [choice]}
+                self.wfile.write(b"data: " + json.dumps(chunk).encode() + b"\n\n")
+                self.wfile.flush()
 
         self.http = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.port = self.http.server_address[1]
@@ -136,6 +167,8 @@ class ChatServer:
             return error(400, f"bad request: {exc}")
         self.seen.append(seen)
         text = self.answer(seen["prefix"], seen["images"])
+        if body.get("stream") is True:
+            return 200, {"stream": text}
         return 200, {"id": "chatcmpl-1", "object": "chat.completion", "created": 0,
                      "model": body["model"],
                      "choices": [{"index": 0, "finish_reason": "stop",
@@ -172,7 +205,8 @@ class ChatServer:
             prefix = messages[1]["content"]
         else:
             assert not body.get("continue_final_message")
-        return {"model": body["model"], "prefix": prefix, "images": images}
+        return {"model": body["model"], "prefix": prefix, "images": images,
+                "stream": body.get("stream") is True}
 
 
 Serve = Callable[..., ChatServer]
@@ -218,6 +252,29 @@ def test_the_prefix_is_a_final_assistant_message_and_the_continuation_follows_it
     nav.reset()
     nav.infer(request(3))
     assert server.seen[-1]["images"] == 1
+
+
+def test_a_streamed_answer_settles_each_unit_once_text_follows_it(serve: Serve) -> None:
+    three = "forward 50 cm, turn left 30 degree, forward 25 cm"
+    server = serve(lambda prefix, n: " turn right 15 degree, stop" if prefix else three)
+    nav = open_chat_navigator(server.url())
+    told: list[tuple[ActionUnit, ...]] = []
+    reply = nav.infer_streaming(request(1), told.append)
+    fwd2, left2 = ActionUnit(Kind.FORWARD, 2), ActionUnit(Kind.TURN_LEFT, 2)
+    assert told == [(fwd2,), (fwd2, left2)]  # the last unit comes with the reply
+    assert reply.readable and reply.units == (fwd2, left2, ActionUnit(Kind.FORWARD))
+    assert reply == dataclasses.replace(nav.infer(request(1)), timing=reply.timing)
+    told.clear()
+    after = nav.infer_streaming(request(2, pending=(ActionUnit(Kind.FORWARD, 2),)), told.append)
+    assert told == [(ActionUnit(Kind.TURN_RIGHT, 1),)]  # the prefix is not streamed back
+    assert after.units == (ActionUnit(Kind.TURN_RIGHT, 1), STOP)
+    assert [s["stream"] for s in server.seen] == [True, False, True]
+
+
+def test_a_streamed_answer_is_bounded_and_a_broken_stream_is_a_miss(serve: Serve) -> None:
+    server = serve(lambda prefix, n: "forward 25 cm, " * 100_000)  # 1.5 MB of text
+    reply = open_chat_navigator(server.url()).infer_streaming(request(1), lambda units: None)
+    assert not reply.readable and "larger than" in reply.text
 
 
 def test_an_answer_that_restarts_instead_of_continuing_is_unreadable(serve: Serve) -> None:
@@ -383,6 +440,35 @@ def test_livevln_run_drives_the_simulated_robot_through_the_chat_server(
     assert episode["metrics"]["n_steps"] >= 6
     for path in out.rglob("*"):  # the key is in no file of the run folder
         assert not path.is_file() or KEY.encode() not in path.read_bytes(), path
+
+
+class CameraRobot(RouteRobot):
+    """A route robot with a camera: its frames carry a small RGB image."""
+
+    def sense(self, in_progress: Any = None) -> dict[str, Any]:
+        return {"rgb": FRAME["rgb"], "position": super().sense(in_progress)}
+
+
+@pytest.mark.parametrize("name", ["livevln", "livevln-fleet"])
+def test_a_waiting_robot_moves_on_the_streamed_first_unit_only_with_a_runtime_that_uses_it(
+        serve: Serve, name: str) -> None:
+    """In real time, over a real event stream: the bootstrap's first unit starts before the
+    whole reply has come for the runtime that uses streamed units, after it for the paper's."""
+    server = serve(lambda prefix, n: ("forward 25 cm, turn left 15 degree, forward 25 cm"
+                                      if prefix is None else " stop"), chunk_delay_s=0.04)
+    nav = open_chat_navigator(server.url())
+    profile = load_profile("navida-g1")
+    runtime = Runtime(make_config(name, "navida", profile.duration_prior(), step_limit=6))
+    scale = 0.1  # units of ~1 s take ~0.1 s; the stream's 13 chunks take ~0.5 s of wall time
+    robot = TimedRobot(CameraRobot(), profile.for_episode(0, 1), scale)
+    record = RealtimeDriver(runtime, nav, robot, instruction=INSTRUCTION, time_scale=scale).run()
+    first, boot = record.units[0], record.rounds[0]
+    assert boot.t_recv is not None and first.source_round == 0
+    if name == "livevln-fleet":
+        assert first.t_issue < boot.t_recv and boot.agreed is True and boot.dropped_steps >= 1
+    else:
+        assert first.t_issue >= boot.t_recv and boot.dropped_steps == 0
+    assert all(s["stream"] == (name == "livevln-fleet") for s in server.seen)
 
 
 def test_a_key_echoed_json_escaped_or_as_a_query_name_is_not_shown() -> None:

@@ -15,6 +15,7 @@ from livevln.core.events import (
     End,
     Execute,
     Halt,
+    ReplyStreamed,
     RequestSent,
     Sense,
     Start,
@@ -22,10 +23,17 @@ from livevln.core.events import (
 )
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
+from livevln.core.units import ActionUnit
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.replies import RANK_DONE, RANK_REPLY, RANK_SENT, order_key, reply_event
 from livevln.drivers.status import CONNECTION_STATES, Status, snapshot
-from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
+from livevln.ports.navigator import (
+    Navigator,
+    NavReply,
+    NavRequest,
+    Observation,
+    supports_streaming,
+)
 from livevln.ports.robot import CommitAware, Robot
 
 
@@ -49,6 +57,13 @@ class _Replied:
 
 
 @dataclass(frozen=True, slots=True)
+class _Streamed:
+    round: int
+    units: tuple[ActionUnit, ...]
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
 class _Fault:
     """The robot failed outside a unit (sensing): the episode ends, the robot halted."""
 
@@ -57,7 +72,8 @@ class _Fault:
 
 
 _STOP = object()
-_RANKS = {_Fault: RANK_SENT, _Sent: RANK_SENT, _Replied: RANK_REPLY, _Done: RANK_DONE}
+_RANKS = {_Fault: RANK_SENT, _Sent: RANK_SENT, _Replied: RANK_REPLY, _Streamed: RANK_REPLY,
+          _Done: RANK_DONE}
 
 
 def arrival_order(items: list[Any]) -> list[Any]:
@@ -100,6 +116,8 @@ class RealtimeDriver:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         self.runtime = runtime
         self.navigator = navigator
+        # A runtime that starts on streamed units, on a navigator that streams them.
+        self._streams = runtime.config.use_streamed and supports_streaming(navigator)
         self.robot = robot
         self._commit_aware = robot if isinstance(robot, CommitAware) else None
         self.time_scale = time_scale
@@ -173,7 +191,14 @@ class RealtimeDriver:
             )
             self._events.put(_Sent(command.round, self.now()))
             try:
-                reply = self.navigator.infer(request)
+                if self._streams:
+                    def on_units(units: tuple[ActionUnit, ...], r: int = command.round) -> None:
+                        self._events.put(_Streamed(r, units, self.now()))
+
+                    reply = self.navigator.infer_streaming(  # type: ignore[attr-defined]
+                        request, on_units)
+                else:
+                    reply = self.navigator.infer(request)
             except Exception as exc:  # the port must not raise; if it does, it is a miss
                 reply = NavReply(command.round, (), False, f"{type(exc).__name__}: {exc}")
             self._events.put(_Replied(reply, self.now()))
@@ -317,6 +342,9 @@ class RealtimeDriver:
         elif isinstance(item, _Sent):
             if self.runtime.in_flight == item.round:
                 self._feed(RequestSent(item.round), item.t)
+        elif isinstance(item, _Streamed):
+            if self.runtime.in_flight == item.round:
+                self._feed(ReplyStreamed(item.round, item.units), item.t)
         elif isinstance(item, _Replied):
             reply = item.reply
             self.reply_timing[reply.round] = dict(reply.timing)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -45,6 +45,18 @@ def supports_prefix(navigator: object) -> bool:
     """Whether a navigator continues after a forced ``pending`` prefix (the default) or must
     run in skip mode (``supports_prefix = False``: it answers from the frame alone)."""
     return bool(getattr(navigator, "supports_prefix", True))
+
+
+OnUnits = Callable[[tuple[ActionUnit, ...]], None]
+"""Called with a reply's first units as a streaming navigator settles them (each call with
+more of them than the last)."""
+
+
+def supports_streaming(navigator: object) -> bool:
+    """Whether a navigator streams its reply's first units ahead of it:
+    ``infer_streaming(request, on_units) -> NavReply``, ``infer`` that also calls
+    ``on_units`` (from the calling thread) with the units settled so far."""
+    return callable(getattr(navigator, "infer_streaming", None))
 
 
 @runtime_checkable

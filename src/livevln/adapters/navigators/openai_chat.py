@@ -28,6 +28,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +38,7 @@ from livevln.adapters.navigators.remote import ServerError
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit
 from livevln.core.validation import require_finite
-from livevln.ports.navigator import NavReply, NavRequest
+from livevln.ports.navigator import NavReply, NavRequest, OnUnits
 
 log = logging.getLogger("livevln.openai_chat")
 
@@ -199,6 +200,45 @@ class ChatNavigator:
         except urllib.error.HTTPError as exc:
             return int(exc.code), _read(exc) if exc.fp is not None else b""
 
+    def _call_stream(self, body: dict[str, Any], on_text: Callable[[str], None]
+                     ) -> tuple[int, bytes, str | None]:
+        """POST a streaming chat request: (status, the body of an answer that is not a
+        stream, the streamed text or None). Each server-sent chunk's text, the whole text so
+        far, goes to ``on_text``. Raises as ``_call`` does."""
+        headers = {"Accept": "text/event-stream", "Content-Type": "application/json"}
+        if self.config.api_key:
+            headers["Authorization"] = f"Bearer {self.config.api_key}"
+        request = urllib.request.Request(self.config.base_url + "/chat/completions",
+                                         data=json.dumps(body).encode(), method="POST",
+                                         headers=headers)
+        try:
+            with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
+                status = int(reply.status)
+                if not reply.headers.get("Content-Type", "").startswith("text/event-stream"):
+                    return status, _read(reply), None
+                return status, b"", _event_stream(reply, on_text)
+        except urllib.error.HTTPError as exc:
+            return int(exc.code), _read(exc) if exc.fp is not None else b"", None
+
+    def _settler(self, request: NavRequest, prefix: str, on_units: OnUnits
+                 ) -> Callable[[str], None]:
+        """What hands the settled units of the text so far to ``on_units``, once each."""
+        told = 0
+
+        def on_text(text: str) -> None:
+            nonlocal told
+            parsed = self.grammar.parse(prefix + text)
+            # Text after the last unit (the next one begun) settles it; else it may grow.
+            settled: tuple[ActionUnit, ...] | None = (
+                parsed.units if not parsed.complete else parsed.units[:-1])
+            if prefix and settled is not None:
+                settled = after_prefix(settled, request.pending)
+            if settled and len(settled) > told:
+                told = len(settled)
+                on_units(settled)
+
+        return on_text
+
     def _scrub(self, text: str) -> str:
         """``text`` (a server's words) without the API key, should the server echo it."""
         key = self.config.api_key
@@ -299,6 +339,15 @@ class ChatNavigator:
         return body
 
     def infer(self, request: NavRequest) -> NavReply:
+        return self._infer(request, None)
+
+    def infer_streaming(self, request: NavRequest, on_units: OnUnits) -> NavReply:
+        """``infer`` with ``"stream": true``: the units settled so far go to ``on_units`` as
+        the server streams the answer (a unit is settled once text follows it). A server that
+        answers whole instead is read as ``infer`` reads it."""
+        return self._infer(request, on_units)
+
+    def _infer(self, request: NavRequest, on_units: OnUnits | None) -> NavReply:
         started = time.perf_counter()
         if not self.model:
             try:
@@ -313,8 +362,14 @@ class ChatNavigator:
         self.history.append(current)
         prefix = self.forced_prefix(request)
         body = self.body(request, images, prefix)
+        streamed: str | None = None
         try:
-            status, raw = self._call("POST", "/chat/completions", body)
+            if on_units is None:
+                status, raw = self._call("POST", "/chat/completions", body)
+            else:
+                body["stream"] = True
+                status, raw, streamed = self._call_stream(
+                    body, self._settler(request, prefix, on_units))
         except OSError as exc:
             return self._failed(request, f"chat server unreachable: {self._unreachable(exc)}")
         except http.client.HTTPException as exc:
@@ -324,7 +379,7 @@ class ChatNavigator:
         if status != 200:
             return self._failed(request, self._refused(status, raw, prefix), timing)
         self.calls += 1
-        text, usage = chat_answer(raw)
+        text, usage = (streamed, {}) if streamed is not None else chat_answer(raw)
         if text is None:
             return self._failed(request, "bad chat answer: no choices[0].message.content "
                                          "text", timing)
@@ -358,6 +413,31 @@ class ChatNavigator:
                 ) -> NavReply:
         self.failures.append(why)
         return NavReply(request.round, (), False, why, timing or {})
+
+
+def _event_stream(reply: Any, on_text: Callable[[str], None]) -> str:
+    """The text of a chat-completions event stream (``data: {chunk}`` lines, each with
+    ``choices[0].delta.content``, until ``data: [DONE]``), told to ``on_text`` as it grows.
+    Raises http.client.HTTPException on a stream over MAX_REPLY_BYTES or an unreadable chunk."""
+    text, size = "", 0
+    for line in reply:
+        size += len(line)
+        if size > MAX_REPLY_BYTES:
+            raise http.client.HTTPException(f"answer larger than {MAX_REPLY_BYTES} bytes")
+        line = line.strip()
+        if not line.startswith(b"data:"):
+            continue  # blank lines between events, comments, other fields
+        data = line[5:].strip()
+        if data == b"[DONE]":
+            break
+        try:
+            delta = json.loads(data)["choices"][0]["delta"].get("content") or ""
+        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+            raise http.client.HTTPException(f"unreadable stream chunk: {data[:80]!r}") from None
+        if isinstance(delta, str) and delta:
+            text += delta
+            on_text(text)
+    return text
 
 
 def _read(reply: Any) -> bytes:
