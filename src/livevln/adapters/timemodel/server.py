@@ -292,7 +292,7 @@ class ContinuousServer(_Server):
         for seq in self._decoding:
             seq.decode -= 1
             job = seq.job
-            decoded = self.model.tokens_per_unit * job.units + 1 - seq.decode
+            decoded = per_unit * job.units + 1 - seq.decode
             units = decoded // per_unit if per_unit > 0 else 0
             if seq.decode > 0 and units > job.streamed:  # the finished reply comes at its end
                 job.streamed = units
