@@ -384,6 +384,24 @@ def test_streamed_units_run_only_where_they_agree_with_what_the_robot_did() -> N
     assert rt.record.n_miss == 2
 
 
+def test_a_streamed_unit_supersedes_the_old_tail_no_backup_runs_from_it() -> None:
+    rt = _fleet_runtime()
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD,) * 6), 0.5)  # a guard of one, a tail of five
+    rt.poll(0.5)
+    rt.handle(RequestSent(1), 0.5)
+    rt.handle(ReplyStreamed(1, (LEFT,)), 1.4)
+    rt.handle(UnitDone(0), 1.5)  # the guard ran out: the streamed unit, not the old tail
+    assert rt.poll(1.5) == [Execute(1, LEFT, 1, Role.GUARD)] and rt.tail == ()
+    rt.handle(UnitDone(1), 2.5)  # nothing more streamed: wait, rather than back up
+    assert isinstance(rt.poll(2.5)[-1], Halt)
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT, RIGHT)), 2.8)
+    assert Execute(2, RIGHT, 1, Role.GUARD) in rt.poll(2.8)
+    assert rt.record.rounds[1].agreed is True and rt.record.n_disagree == 0
+
+
 def test_in_a_fleet_only_the_streaming_runtime_runs_units_before_their_reply() -> None:
     early: dict[str, int] = {}
     original = FleetDriver.run

@@ -66,10 +66,11 @@ class ChatServer:
     def __init__(self, answer: Callable[[str | None, int], str], models: tuple[str, ...] =
                  ("navida-7b",), key: str = "", strict: bool = False, status: int = 200,
                  delay_s: float = 0.0, instruction: str = INSTRUCTION,
-                 chunk_delay_s: float = 0.0) -> None:
+                 chunk_delay_s: float = 0.0, cut_stream: bool = False) -> None:
         self.answer, self.models, self.key, self.strict = answer, models, key, strict
         self.status, self.delay_s, self.instruction = status, delay_s, instruction
         self.chunk_delay_s = chunk_delay_s  # between the chunks of a streamed answer
+        self.cut_stream = cut_stream  # the connection drops before the stream's end
         self.seen: list[dict[str, Any]] = []  # per valid chat request: model, prefix, images
         self.violations: list[str] = []
         server = self
@@ -106,12 +107,15 @@ class ChatServer:
                 for delta in deltas:
                     self._event({"index": 0, "delta": delta, "finish_reason": None})
                     time.sleep(server.chunk_delay_s)
+                if server.cut_stream:
+                    return
                 self._event({"index": 0, "delta": {}, "finish_reason": "stop"})
+                self._event(None)  # OpenAI's usage chunk (stream_options): no choices
                 self.wfile.write(b"data: [DONE]\n\n")
 
-            def _event(self, choice: dict[str, Any]) -> None:
+            def _event(self, choice: dict[str, Any] | None) -> None:
                 chunk = {"id": "chatcmpl-1", "object": "chat.completion.chunk", "created": 0,
-                         "model": server.models[0], "choices": [choice]}
+                         "model": server.models[0], "choices": [choice] if choice else []}
                 self.wfile.write(b"data: " + json.dumps(chunk).encode() + b"\n\n")
                 self.wfile.flush()
 
@@ -275,6 +279,11 @@ def test_a_streamed_answer_is_bounded_and_a_broken_stream_is_a_miss(serve: Serve
     server = serve(lambda prefix, n: "forward 25 cm, " * 100_000)  # 1.5 MB of text
     reply = open_chat_navigator(server.url()).infer_streaming(request(1), lambda units: None)
     assert not reply.readable and "larger than" in reply.text
+    cut = serve(lambda prefix, n: "forward 25 cm, turn left 15 degree", cut_stream=True)
+    told: list[tuple[ActionUnit, ...]] = []
+    reply = open_chat_navigator(cut.url()).infer_streaming(request(1), told.append)
+    assert not reply.readable and "ended before data: [DONE]" in reply.text
+    assert told == [(ActionUnit(Kind.FORWARD),)]  # what was settled stays settled
 
 
 def test_an_answer_that_restarts_instead_of_continuing_is_unreadable(serve: Serve) -> None:

@@ -411,13 +411,20 @@ class Runtime:
         if not flight.sent:
             raise LocalProtocolError(f"streamed reply for round {event.round} before its "
                                      "RequestSent")
-        units = truncate_at_stop(event.units)
-        if len(units) > len(flight.streamed):
+        units, known = truncate_at_stop(event.units), expand(flight.streamed)
+        steps = expand(units)
+        if len(steps) > len(known) and steps[:len(known)] == known:  # only a stream that grows
             flight.streamed = units
         if self._current is None and not self._queue and self._held is None:
             item = self._streamed_next()
             if item is not None:
-                self._issue(item, Role.GUARD, now)
+                self._issue_streamed(item, now)
+
+    def _issue_streamed(self, item: _Queued, now: float) -> None:
+        """Run a streamed unit: the reply it starts supersedes the previous plan's tail, which
+        no backup may take from any more."""
+        self._tail = []
+        self._issue(item, Role.GUARD, now)
 
     def _streamed_next(self) -> _Queued | None:
         """The next unit of the awaited reply's streamed units, after the steps the robot ran
@@ -530,14 +537,14 @@ class Runtime:
         streamed = self._streamed_next()
         last = self.record.units[-1] if self.record.units else None
         if streamed is not None and last is not None and last.source_round == streamed.source_round:
-            self._issue(streamed, Role.GUARD, now)  # the next streamed unit: no new miss
+            self._issue_streamed(streamed, now)  # the next streamed unit: no new miss
             return
         # The released queue is exhausted and no reply is there: a miss.
         self.record.n_miss += 1
         if self._inflight is not None:
             self._late_round = self._inflight.round
         if streamed is not None:
-            self._issue(streamed, Role.GUARD, now)  # the awaited reply's first units, streamed
+            self._issue_streamed(streamed, now)  # the awaited reply's first units, streamed
             return
         backup = self._backup_candidate(now)
         if backup is not None:

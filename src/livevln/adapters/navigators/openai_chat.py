@@ -418,9 +418,13 @@ class ChatNavigator:
 def _event_stream(reply: Any, on_text: Callable[[str], None]) -> str:
     """The text of a chat-completions event stream (``data: {chunk}`` lines, each with
     ``choices[0].delta.content``, until ``data: [DONE]``), told to ``on_text`` as it grows.
-    Raises http.client.HTTPException on a stream over MAX_REPLY_BYTES or an unreadable chunk."""
+    Raises http.client.HTTPException on a stream over MAX_REPLY_BYTES, one that ends before
+    ``[DONE]``, or a chunk that is not JSON with ``choices``."""
     text, size = "", 0
-    for line in reply:
+    while True:
+        line = reply.readline(MAX_REPLY_BYTES + 1 - size)
+        if not line:
+            raise http.client.HTTPException("the stream ended before data: [DONE]")
         size += len(line)
         if size > MAX_REPLY_BYTES:
             raise http.client.HTTPException(f"answer larger than {MAX_REPLY_BYTES} bytes")
@@ -429,15 +433,18 @@ def _event_stream(reply: Any, on_text: Callable[[str], None]) -> str:
             continue  # blank lines between events, comments, other fields
         data = line[5:].strip()
         if data == b"[DONE]":
-            break
+            return text
         try:
-            delta = json.loads(data)["choices"][0]["delta"].get("content") or ""
-        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+            chunk = json.loads(data)
+            choices = chunk["choices"]
+        except (ValueError, KeyError, TypeError):
             raise http.client.HTTPException(f"unreadable stream chunk: {data[:80]!r}") from None
-        if isinstance(delta, str) and delta:
-            text += delta
+        # A chunk without choices (usage, content filters) or without text carries none.
+        delta = choices[0].get("delta") if choices and isinstance(choices[0], dict) else None
+        content = delta.get("content") if isinstance(delta, dict) else None
+        if isinstance(content, str) and content:
+            text += content
             on_text(text)
-    return text
 
 
 def _read(reply: Any) -> bytes:
