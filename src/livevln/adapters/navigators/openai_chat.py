@@ -182,18 +182,23 @@ class ChatNavigator:
 
     # ---- HTTP ----------------------------------------------------------------------------
 
-    def _call(self, method: str, path: str, body: dict[str, Any] | None) -> tuple[int, bytes]:
-        """One HTTP call: (status, body). Raises OSError when nothing answered (URLError is
-        one), http.client.HTTPException when the answer was not HTTP or too large."""
-        headers = {"Accept": "application/json"}
+    def _request(self, method: str, path: str, body: dict[str, Any] | None, accept: str
+                 ) -> urllib.request.Request:
+        """The HTTP request: JSON ``body`` if any, the key as a Bearer token."""
+        headers = {"Accept": accept}
         data = None
         if body is not None:
             data = json.dumps(body).encode()
             headers["Content-Type"] = "application/json"
         if self.config.api_key:
             headers["Authorization"] = f"Bearer {self.config.api_key}"
-        request = urllib.request.Request(self.config.base_url + path, data=data, method=method,
-                                         headers=headers)
+        return urllib.request.Request(self.config.base_url + path, data=data, method=method,
+                                      headers=headers)
+
+    def _call(self, method: str, path: str, body: dict[str, Any] | None) -> tuple[int, bytes]:
+        """One HTTP call: (status, body). Raises OSError when nothing answered (URLError is
+        one), http.client.HTTPException when the answer was not HTTP or too large."""
+        request = self._request(method, path, body, "application/json")
         try:
             with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
                 return int(reply.status), _read(reply)
@@ -205,12 +210,7 @@ class ChatNavigator:
         """POST a streaming chat request: (status, the body of an answer that is not a
         stream, the streamed text or None). Each server-sent chunk's text, the whole text so
         far, goes to ``on_text``. Raises as ``_call`` does."""
-        headers = {"Accept": "text/event-stream", "Content-Type": "application/json"}
-        if self.config.api_key:
-            headers["Authorization"] = f"Bearer {self.config.api_key}"
-        request = urllib.request.Request(self.config.base_url + "/chat/completions",
-                                         data=json.dumps(body).encode(), method="POST",
-                                         headers=headers)
+        request = self._request("POST", "/chat/completions", body, "text/event-stream")
         try:
             with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
                 status = int(reply.status)
