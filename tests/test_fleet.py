@@ -14,7 +14,12 @@ from typing import Any
 import pytest
 
 from livevln.adapters.timemodel import ProfileError, load_profile, parse_profile
-from livevln.adapters.timemodel.server import ContinuousServer, ServerModel, StaticServer
+from livevln.adapters.timemodel.server import (
+    ContinuousServer,
+    ServerModel,
+    StaticServer,
+    make_server,
+)
 from livevln.cli.main import main
 from livevln.core import (
     Execute,
@@ -29,11 +34,15 @@ from livevln.core import (
     make_config,
 )
 from livevln.core.config import DurationPrior
-from livevln.core.events import Role
+from livevln.core.events import Outcome, Role
 from livevln.core.units import FORWARD, LEFT, RIGHT
+from livevln.core.variants import PRESETS
 from livevln.drivers.fleet import FleetDriver
 from livevln.drivers.replies import reply_event
+from livevln.drivers.virtual import VirtualDriver
 from livevln.experiments.fleet import FleetConfig, capacity, fleet_point, run_fleet
+from livevln.experiments.routes import generate_route
+from livevln.experiments.runner import episode_driver
 from livevln.ports.navigator import NavReply
 from livevln.ports.timing import ServerJob
 
@@ -217,28 +226,40 @@ def test_blocking_alone_on_fleet_3b_waits_like_the_papers_native_navida_row() ->
 
 
 def test_a_reply_whose_episode_ended_is_dropped_and_the_next_episode_starts_clean() -> None:
-    """A STOP in a guard ends the episode while a request is still at a slow server: its
-    reply must not reach the robot's next episode."""
+    """A step limit ends the episode while a request is still at a slow server: its reply
+    must not reach the robot's next episode."""
     profile = load_profile("fleet-3b")
     slow = dataclasses.replace(profile, server=dataclasses.replace(
         profile.server, pass_s=3.0))  # every reply comes long after the guard ends
-    run: dict[str, Any] = {}
+    server = make_server(slow.server)
+    preset = PRESETS[slow.navigator]
+    episodes: list[int] = []
+    fleet: FleetDriver
+
+    def next_episode(r: int) -> VirtualDriver | None:
+        if len(episodes) == 3:
+            return None
+        episodes.append(len(episodes))
+        route = generate_route(0, len(episodes), preset, "short")
+        driver, _, _ = episode_driver("livevln", slow, route, 0, route=fleet, step_limit=6)
+        return driver
+
+    stale = []
     original = FleetDriver._deliver
 
     def spy(self: FleetDriver, job: ServerJob, t: float) -> None:
-        flight = job.key
-        run.setdefault("stale", 0)
-        if self._robots.get(flight.robot.index) is not flight.robot:
-            run["stale"] += 1
+        stale.append(self._robots.get(job.key.robot.index) is not job.key.robot)
         original(self, job, t)
 
+    fleet = FleetDriver(server, next_episode, [0.0])
     FleetDriver._deliver = spy  # type: ignore[method-assign]
     try:
-        point = fleet_point(slow, "livevln", 1, _config(duration_s=90.0))
+        run = fleet.run()
     finally:
         FleetDriver._deliver = original  # type: ignore[method-assign]
-    assert run["stale"] > 0  # some replies came back to an ended episode ...
-    assert point["episodes"] >= 1  # ... and the robot went on with its next ones
+    assert any(stale)  # some replies came back to an ended episode ...
+    assert [e.record.outcome for e in run.episodes] == [Outcome.STEP_LIMIT] * 3
+    assert all(e.record.n_stale == 0 for e in run.episodes)  # ... but no next episode's
 
 
 def test_a_refresh_that_rolls_over_is_needed_when_the_new_guard_runs_out() -> None:

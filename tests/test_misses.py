@@ -115,21 +115,34 @@ def test_a_late_reply_that_disagrees_with_the_backup_is_not_run() -> None:
     assert (m["n_disagree"], m["n_failed"], m["n_round"], m["n_request"]) == (1, 1, 2, 3)
 
 
-def test_a_reply_that_arrives_while_the_final_stop_guard_runs_is_not_a_round() -> None:
+def test_no_round_is_asked_once_a_stop_runs_whatever_the_reply_says() -> None:
+    """A STOP in the released guard ends the episode before any unit of a later reply: the
+    runtime asks the server nothing more (a request then only loads a shared server)."""
     rt = Runtime(make_config("livevln", "streamvln", ONE_S, budget=BudgetConfig(delta_s=0.6)))
     rt.handle(Start(), 0.0)
     rt.poll(0.0)
     rt.handle(RequestSent(0), 0.0)
     rt.handle(ReplyReceived(0, (FORWARD, STOP)), 0.5)  # psi 1.1 s: the guard is [F, STOP]
-    assert kinds(rt.poll(0.5)) == ["Execute", "Sense"]
-    rt.handle(RequestSent(1), 0.5)
-    rt.handle(ReplyReceived(1, (LEFT, FORWARD)), 1.0)  # held: STOP comes first
+    assert rt.queue == (STOP,) and kinds(rt.poll(0.5)) == ["Execute"]
+    assert rt.in_flight is None
     rt.handle(UnitDone(0), 1.5)
     rt.poll(1.5)
-    assert rt.phase is Phase.DONE and rt.record.outcome is not None
+    assert rt.phase is Phase.DONE and rt.record.stop_issued
     m = continuity_metrics(rt.record)
-    assert (m["n_round"], m["n_request"], m["n_discarded"]) == (1, 2, 1)
-    assert [r.applied for r in rt.record.rounds] == [True, False]
+    assert (m["n_round"], m["n_request"], m["n_discarded"]) == (1, 1, 0)
+
+
+@pytest.mark.parametrize(("variant", "where"), [("livevln", "tail"), ("rtc-freeze", "queue")])
+def test_a_stop_a_reply_may_still_revise_is_asked_past(variant: str, where: str) -> None:
+    """A STOP in the revisable tail, or in the part of a replacing runtime's queue that its
+    next reply replaces, is not final: the next round is asked as usual."""
+    rt = Runtime(make_config(variant, "navida", ONE_S))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD, LEFT, STOP)), 0.5)
+    assert STOP in getattr(rt, where)
+    assert kinds(rt.poll(0.5)) == ["Execute", "Sense"] and rt.in_flight == 1
 
 
 def test_a_disagreement_drops_the_tail_the_backups_followed() -> None:

@@ -831,6 +831,12 @@ class Runtime:
             kept_until = self._next_seq
         if cfg.apply is ApplyMode.REPLACE:
             kept_until = max(kept_until, self._promised_until)
+        # A STOP that runs whatever the reply says ends the episode before any of its units.
+        n_kept = (len(queued) if cfg.apply is not ApplyMode.REPLACE and not deep
+                  else max(0, kept_until - self._next_seq))
+        if any(u.is_stop for u in queued[:n_kept]):
+            return
+        if cfg.apply is ApplyMode.REPLACE:
             self._promised_until = kept_until
         rnd = self._next_round
         self._next_round += 1
