@@ -303,6 +303,27 @@ def test_capacity_is_the_last_size_before_the_limit_is_first_passed() -> None:
     assert capacity(curve, 0.5) == 8
 
 
+def test_the_capacity_is_exact_to_one_robot_and_a_mean_over_the_seeds() -> None:
+    profile = load_profile("fleet-3b")
+    config = _config(runtimes=("livevln",), robots=(1, 2, 8), seeds=2, duration_s=60.0)
+    entry = run_fleet(profile, config)["runtimes"]["livevln"]
+    sizes = [p["robots"] for p in entry["curve"]]
+    best = entry["capacity"]
+    assert 2 <= best < 8 and sizes[:2] == [1, 2] and sizes[-1] == 8
+    # Every size from the capacity up to the first one over the limit was run, none past it.
+    assert sizes[2:-1] == list(range(3, sizes[-2] + 1)) and sizes[-2] == best + 1
+    assert entry["curve"][-2]["eta_wait"] > config.eta_limit
+    two = next(p for p in entry["curve"] if p["robots"] == 2)
+    alone = [fleet_point(profile, "livevln", 2, dataclasses.replace(config, seed=s))
+             for s in (0, 1)]
+    assert two["eta_wait_by_seed"] == [p["eta_wait"] for p in alone]
+    assert two["eta_wait"] == pytest.approx(sum(two["eta_wait_by_seed"]) / 2)
+    assert two["episodes"] == sum(p["episodes"] for p in alone)
+    assert entry["capacity_every_seed"] <= best
+    unrefined = run_fleet(profile, dataclasses.replace(config, refine=False))
+    assert [p["robots"] for p in unrefined["runtimes"]["livevln"]["curve"]] == [1, 2, 8]
+
+
 def test_a_fleet_needs_a_server_profile() -> None:
     with pytest.raises(Exception, match="no \\[server\\] table"):
         run_fleet(load_profile("navida-g1"), _config())

@@ -19,7 +19,8 @@ def fleet(args: argparse.Namespace, command: str) -> int:
 
     console = make_console(stderr=args.fmt != "table")
     config = FleetConfig(runtimes=args.runtimes, robots=args.robots or ROBOTS,
-                         duration_s=args.duration, seed=args.seed, eta_limit=args.eta_limit,
+                         duration_s=args.duration, seed=args.seed, seeds=args.seeds,
+                         refine=not args.no_refine, eta_limit=args.eta_limit,
                          max_batch=args.max_batch,
                          batch_window_s=None if args.batch_window_ms is None
                          else args.batch_window_ms / 1000.0,
@@ -29,17 +30,19 @@ def fleet(args: argparse.Namespace, command: str) -> int:
     started = time.perf_counter()
     with Progress(console=console, transient=True) as bar:
         for profile in profiles:
-            task = bar.add_task(profile.name,
-                                total=len(config.runtimes) * sum(set(config.robots)))
+            # Refined sizes are not known ahead: the bar counts the sizes asked for.
+            task = bar.add_task(profile.name, total=len(config.runtimes)
+                                * sum(set(config.robots)) * config.seeds)
 
             def advance(n: int, task: TaskID = task) -> None:
-                bar.advance(task, n)
+                bar.advance(task, n * config.seeds)
 
             docs.append(run_fleet(profile, config, advance))
     elapsed = time.perf_counter() - started
     render_tables([t for doc in docs for t in fleet_tables(doc)], args.fmt, make_console())
     console.print(f"{len(profiles)} profile(s) x {len(config.runtimes)} runtime(s) x "
-                  f"{len(set(config.robots))} fleet size(s) in {elapsed:.1f} s of wall time")
+                  f"{len(set(config.robots))} fleet size(s) x {config.seeds} seed(s) in "
+                  f"{elapsed:.1f} s of wall time")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(documents_json(docs))

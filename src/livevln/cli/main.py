@@ -395,7 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
             "episodes back to back for --duration seconds of fleet time, and print per fleet "
             "size the waiting ratio eta_wait, the waiting after the bootstrap round, misses, "
             "requests per second and the server's utilisation; then the capacity: the most "
-            "robots whose eta_wait (and every smaller fleet's) stays within --eta-limit. Every "
+            "robots whose eta_wait (and every smaller fleet's) stays within --eta-limit, exact to "
+            "one robot (the sizes between the last one within and the next are run too). Every "
             "robot's episodes, start time and timing draws are the same for every runtime and "
             "fleet size. Every number is simulated."
         ),
@@ -421,6 +422,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the capacity's bound on eta_wait, in (0, 1) (default: 0.05)")
     fleet.add_argument("--seed", type=int, default=0, help="seed of routes, starts and timings "
                                                             "(default: 0)")
+    fleet.add_argument("--seeds", type=_positive, default=1, metavar="K",
+                       help="run every point on seeds SEED..SEED+K-1 and report their mean, "
+                            "the worst seed and the capacity on every seed (default: 1)")
+    fleet.add_argument("--no-refine", action="store_true",
+                       help="only the sizes of --robots; by default every size between a "
+                            "runtime's capacity and the next size is run too, so that the "
+                            "capacity is exact")
     fleet.add_argument("--max-batch", type=_positive, default=None, metavar="K",
                        help="override the server's max_batch (1: one request at a time)")
     fleet.add_argument("--batch-window-ms", type=_batch_window_ms, default=None, metavar="MS",

@@ -45,6 +45,8 @@ class FleetConfig:
     robots: tuple[int, ...] = ROBOTS
     duration_s: float = 300.0  # fleet time each fleet size runs
     seed: int = 0
+    seeds: int = 1  # each point is the mean over seeds seed .. seed + seeds - 1
+    refine: bool = True  # also run every size between the capacity and the next size run
     eta_limit: float = 0.05  # the capacity: the most robots at eta_wait <= this
     stagger_s: float = 2.0  # robots start at uniform times in [0, stagger_s)
     max_batch: int | None = None  # overrides of the profile's [server]
@@ -56,6 +58,8 @@ class FleetConfig:
             raise ConfigError("fleet: no runtime given")
         if not self.robots or min(self.robots) < 1:
             raise ConfigError(f"fleet: robot counts must be >= 1, got {list(self.robots)}")
+        if self.seeds < 1:
+            raise ConfigError(f"fleet: seeds must be >= 1, got {self.seeds}")
         if not self.duration_s > self.stagger_s >= 0:
             raise ConfigError(f"fleet: duration_s ({self.duration_s}) must be longer than the "
                               f"robots' staggered start ({self.stagger_s} s)")
@@ -153,12 +157,27 @@ def hash_seed(seed: int, robots: int) -> int:
     return random.Random(f"server:{seed}:{robots}").getrandbits(32)
 
 
-def capacity(curve: list[dict[str, Any]], limit: float) -> int:
+def seeds_point(profile: Profile, runtime: str, robots: int, config: FleetConfig
+                ) -> dict[str, Any]:
+    """The point's mean over the config's seeds (episodes: their sum), with each seed's
+    waiting ratio (``eta_wait_by_seed``) and the worst (``eta_wait_max``)."""
+    points = [fleet_point(profile, runtime, robots, dataclasses.replace(config, seed=s))
+              for s in range(config.seed, config.seed + config.seeds)]
+    out: dict[str, Any] = {"robots": robots, "episodes": sum(p["episodes"] for p in points)}
+    for key in points[0]:
+        if key not in out:
+            out[key] = statistics.fmean(p[key] for p in points)
+    out["eta_wait_by_seed"] = [p["eta_wait"] for p in points]
+    out["eta_wait_max"] = max(out["eta_wait_by_seed"])
+    return out
+
+
+def capacity(curve: list[dict[str, Any]], limit: float, key: str = "eta_wait") -> int:
     """The most robots of the curve whose waiting ratio, and every smaller fleet's, is within
-    ``limit`` (0: not even one robot)."""
+    ``limit`` (0: not even one robot); ``key="eta_wait_max"``: on every seed."""
     best = 0
     for point in sorted(curve, key=lambda p: p["robots"]):
-        if not point["eta_wait"] <= limit:
+        if not point[key] <= limit:
             break
         best = point["robots"]
     return best
@@ -166,20 +185,38 @@ def capacity(curve: list[dict[str, Any]], limit: float) -> int:
 
 def run_fleet(profile: Profile, config: FleetConfig,
               progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Every runtime of ``config`` at every fleet size: the ``livevln fleet --json`` document."""
+    """Every runtime of ``config`` at every fleet size, then (``refine``) at every size
+    between its capacity and the next size run, so that the capacity is exact: the
+    ``livevln fleet --json`` document. ``progress`` gets each finished point's robots."""
     model = server_model(profile, config)
     runtimes: dict[str, Any] = {}
+    sizes = sorted(set(config.robots))
+
+    def point(name: str, n: int) -> dict[str, Any]:
+        p = seeds_point(profile, name, n, config)
+        if progress is not None:
+            progress(n)
+        return p
+
     for name in config.runtimes:
-        curve = []
-        for n in sorted(set(config.robots)):
-            curve.append(fleet_point(profile, name, n, config))
-            if progress is not None:
-                progress(n)
-        runtimes[name] = {"capacity": capacity(curve, config.eta_limit), "curve": curve}
+        curve = [point(name, n) for n in sizes]
+        best = capacity(curve, config.eta_limit)
+        above = next((n for n in sizes if n > best), None)
+        if config.refine and above is not None and best > 0:
+            for n in range(best + 1, above):
+                curve.append(point(name, n))
+                if not curve[-1]["eta_wait"] <= config.eta_limit:
+                    break
+            curve.sort(key=lambda p: p["robots"])
+        runtimes[name] = {"capacity": capacity(curve, config.eta_limit),
+                          "capacity_every_seed": capacity(curve, config.eta_limit,
+                                                          "eta_wait_max"),
+                          "curve": curve}
     settings = {
         "profile": profile.to_dict(), "server": model.to_dict(),
-        "runtimes": list(config.runtimes), "robots": sorted(set(config.robots)),
-        "duration_s": config.duration_s, "seed": config.seed, "eta_limit": config.eta_limit,
+        "runtimes": list(config.runtimes), "robots": sizes, "refine": config.refine,
+        "duration_s": config.duration_s, "seed": config.seed, "seeds": config.seeds,
+        "eta_limit": config.eta_limit,
         "stagger_s": config.stagger_s, "scenario": "fleet (simulated)",
         "livevln_version": __version__,
     }
@@ -191,6 +228,7 @@ def run_fleet(profile: Profile, config: FleetConfig,
 CURVE_COLUMNS = (
     ("robots", "robots", "{:d}"),
     ("eta_wait", "eta_wait", "{:.1%}"),
+    ("eta_wait_max", "worst seed", "{:.1%}"),
     ("t_wait_after_boot", "T_wait after boot s", "{:.3f}"),
     ("n_miss", "misses", "{:.2f}"),
     ("n_request", "requests/episode", "{:.1f}"),
@@ -211,13 +249,14 @@ def fleet_tables(doc: dict[str, Any]) -> list[TableData]:
     limit = cfg["eta_limit"]
     summary = TableData(
         f"{name}: robots per server at eta_wait <= {limit:.0%} (simulated, "
-        f"{cfg['duration_s']:.0f} s of fleet time per size)",
-        ["runtime", "capacity", "eta_wait at 1 robot", "requests/s at 1 robot"])
+        f"{cfg['duration_s']:.0f} s of fleet time per size, mean of {cfg['seeds']} seed(s))",
+        ["runtime", "capacity", "on every seed", "eta_wait at 1 robot",
+         "requests/s at 1 robot"])
     tables = [summary]
     for runtime, entry in doc["runtimes"].items():
         curve = entry["curve"]
         one = next((p for p in curve if p["robots"] == 1), None)
-        summary.rows.append([runtime, str(entry["capacity"]),
+        summary.rows.append([runtime, str(entry["capacity"]), str(entry["capacity_every_seed"]),
                              "-" if one is None else f"{one['eta_wait']:.1%}",
                              "-" if one is None else f"{one['requests_per_s']:.2f}"])
         table = TableData(f"{name}, {runtime}: per fleet size",
