@@ -225,6 +225,15 @@ def test_blocking_alone_on_fleet_3b_waits_like_the_papers_native_navida_row() ->
     assert point["eta_wait"] == pytest.approx(0.305, abs=0.02)  # the native row: 30.5%
 
 
+def test_one_robot_keeps_the_server_busy_for_its_episodes_server_seconds() -> None:
+    """One robot running episodes back to back: the server is busy for what each episode
+    costs it, out of each episode's time."""
+    point = fleet_point(load_profile("fleet-3b"), "livevln", 1, _config(duration_s=200.0))
+    assert 0 < point["server_s_per_episode"] < point["t_episode"]
+    assert point["utilisation"] == pytest.approx(
+        point["server_s_per_episode"] / point["t_episode"], rel=0.1)
+
+
 def test_a_reply_whose_episode_ended_is_dropped_and_the_next_episode_starts_clean() -> None:
     """A step limit ends the episode while a request is still at a slow server: its reply
     must not reach the robot's next episode."""
@@ -340,7 +349,8 @@ def test_the_fleet_command_writes_the_documented_json_and_report(tmp_path: Path)
     for entry in doc["runtimes"].values():
         assert isinstance(entry["capacity"], int)
         assert [p["robots"] for p in entry["curve"]] == [1, 2]
-        for key in ("eta_wait", "t_wait_after_boot", "n_miss", "requests_per_s", "utilisation"):
+        for key in ("eta_wait", "t_wait_after_boot", "n_miss", "requests_per_s", "utilisation",
+                    "server_s_per_episode"):
             assert all(isinstance(p[key], float) for p in entry["curve"])
     report = tmp_path / "report"
     assert (report / "img" / "capacity-fleet-3b.png").stat().st_size > 0

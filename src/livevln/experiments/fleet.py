@@ -139,7 +139,12 @@ def _point(robots: int, run: FleetRun, server: SharedServer, t0: float, t1: floa
         out[name] = statistics.fmean(m[name] for m in metrics) if metrics else float("nan")
     within = [i for i, t in enumerate(run.arrived) if t0 <= t < t1]
     out["requests_per_s"] = len(within) / (t1 - t0)
-    out["utilisation"] = min(1.0, (server.busy_s(t1) - server.busy_s(t0)) / (t1 - t0))
+    busy = server.busy_s(t1) - server.busy_s(t0)
+    out["utilisation"] = min(1.0, busy / (t1 - t0))
+    # What an episode costs the server at this load (a batch's time shared by its requests):
+    # t_episode over it is how many robots would keep the server busy all the time.
+    out["server_s_per_episode"] = (busy / len(within) * out["n_request"] if within and metrics
+                                   else float("nan"))
     queues = sorted(run.queue_s[i] for i in within)
     out["queue_s_p50"] = _quantile(queues, 0.5)
     out["queue_s_p95"] = _quantile(queues, 0.95)
@@ -234,6 +239,7 @@ CURVE_COLUMNS = (
     ("n_request", "requests/episode", "{:.1f}"),
     ("requests_per_s", "requests/s", "{:.2f}"),
     ("utilisation", "utilisation", "{:.0%}"),
+    ("server_s_per_episode", "server s/episode", "{:.2f}"),
     ("queue_s_p50", "queue p50 s", "{:.2f}"),
     ("queue_s_p95", "queue p95 s", "{:.2f}"),
     ("batch_mean", "batch", "{:.1f}"),
