@@ -143,6 +143,26 @@ def test_a_continuous_server_alone_takes_its_documented_time_and_shared_steps_co
     assert a.queue_s > 0 and b.queue_s > 0 and a.batch == b.batch == 2
 
 
+def test_a_continuous_server_reporting_admission_says_only_the_wait_for_its_first_step() -> None:
+    """As vLLM's queue_time_ms: two requests admitted at once share every step and each costs
+    the other, yet neither waited to be admitted; a third past max_batch did."""
+    stepped = ServerModel(batching="continuous", max_batch=2, pass_s=0.002, prompt_tokens=10,
+                          prefill_per_token_s=0.001, tokens_per_unit=2,
+                          decode_per_token_s=0.01, decode_batch_share=0.1,
+                          queue_report="admission")
+    a, b, c = _job(0, 0.0), _job(1, 0.0), _job(2, 0.0)
+    _drain(ContinuousServer(stepped), [a, b, c])
+    assert a.queue_s == b.queue_s == 0.0
+    assert a.t_start is not None and c.t_start is not None and a.t_end is not None
+    assert c.queue_s == pytest.approx(c.t_start - c.t_arrive) and c.t_start >= a.t_end
+    shared = dataclasses.replace(stepped, queue_report="shared")
+    a2, b2 = _job(0, 0.0), _job(1, 0.0)
+    _drain(ContinuousServer(shared), [a2, b2])
+    assert a2.queue_s > 0 and b2.queue_s > 0  # the same steps, reported as what they cost
+    with pytest.raises(ProfileError, match="queue_report"):
+        ServerModel(queue_report="total")
+
+
 def test_a_continuous_deadline_server_prefills_the_urgent_prompt_first() -> None:
     stepped = ServerModel(batching="continuous", max_batch=8, step_tokens=30, pass_s=0.001,
                           prompt_tokens=0, tokens_per_frame=30, prefill_per_token_s=0.001,

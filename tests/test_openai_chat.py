@@ -33,10 +33,11 @@ from livevln.adapters.navigators.remote import ServerError
 from livevln.adapters.robots.route import RouteRobot
 from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.timemodel import load_profile
-from livevln.core import Runtime, make_config
+from livevln.core import ReplyReceived, Runtime, make_config
 from livevln.core.errors import ConfigError
 from livevln.core.units import STOP, ActionUnit, Kind
 from livevln.drivers.realtime import RealtimeDriver
+from livevln.drivers.replies import reply_event
 from livevln.ports.navigator import NavRequest, Observation, supports_prefix
 
 KEY = "sk-test-0123456789abcdef"
@@ -44,7 +45,10 @@ FRAME = {"rgb": [[[10, 20, 30]] * 8] * 8}
 INSTRUCTION = "walk past the sofa and stop at the kitchen door"
 # What the OpenAI API itself takes; a strict server refuses anything else, as OpenAI does.
 OPENAI_FIELDS = {"model", "messages", "temperature", "max_tokens", "max_completion_tokens",
-                 "n", "stop", "stream", "top_p", "seed", "user"}
+                 "n", "stop", "stream", "stream_options", "top_p", "seed", "user"}
+
+
+USAGE = {"prompt_tokens": 40, "completion_tokens": 5, "total_tokens": 45}
 
 
 def request(round_: int = 1, pending: tuple[ActionUnit, ...] = ()) -> NavRequest:
@@ -66,11 +70,14 @@ class ChatServer:
     def __init__(self, answer: Callable[[str | None, int], str], models: tuple[str, ...] =
                  ("navida-7b",), key: str = "", strict: bool = False, status: int = 200,
                  delay_s: float = 0.0, instruction: str = INSTRUCTION,
-                 chunk_delay_s: float = 0.0, cut_stream: bool = False) -> None:
+                 chunk_delay_s: float = 0.0, cut_stream: bool = False,
+                 queue_time_ms: float | None = None) -> None:
         self.answer, self.models, self.key, self.strict = answer, models, key, strict
         self.status, self.delay_s, self.instruction = status, delay_s, instruction
         self.chunk_delay_s = chunk_delay_s  # between the chunks of a streamed answer
         self.cut_stream = cut_stream  # the connection drops before the stream's end
+        # vLLM's --enable-per-request-metrics: every answer's metrics carry this queue time.
+        self.queue_time_ms = queue_time_ms
         self.seen: list[dict[str, Any]] = []  # per valid chat request: model, prefix, images
         self.violations: list[str] = []
         server = self
@@ -87,7 +94,7 @@ class ChatServer:
 
             def _send(self, status: int, doc: dict[str, Any]) -> None:
                 if "stream" in doc:
-                    self._stream(doc["stream"])
+                    self._stream(doc["stream"], doc["usage_chunk"])
                     return
                 data = json.dumps(doc).encode()
                 self.send_response(status)
@@ -96,9 +103,10 @@ class ChatServer:
                 self.end_headers()
                 self.wfile.write(data)
 
-            def _stream(self, text: str) -> None:
+            def _stream(self, text: str, usage_chunk: bool) -> None:
                 """vLLM's event stream: a role chunk, a chunk per few characters, one with
-                the finish reason, then [DONE]; the connection closes at its end."""
+                the finish reason, the usage chunk when asked for (stream_options), then
+                [DONE]; the connection closes at its end."""
                 self.send_response(200)
                 self.send_header("Content-Type", "text/event-stream; charset=utf-8")
                 self.end_headers()
@@ -110,12 +118,15 @@ class ChatServer:
                 if server.cut_stream:
                     return
                 self._event({"index": 0, "delta": {}, "finish_reason": "stop"})
-                self._event(None)  # OpenAI's usage chunk (stream_options): no choices
+                if usage_chunk:  # no choices; vLLM's metrics come with it
+                    self._event(None, {"usage": USAGE, **server.metrics()})
                 self.wfile.write(b"data: [DONE]\n\n")
 
-            def _event(self, choice: dict[str, Any] | None) -> None:
+            def _event(self, choice: dict[str, Any] | None,
+                       extra: dict[str, Any] | None = None) -> None:
                 chunk = {"id": "chatcmpl-1", "object": "chat.completion.chunk", "created": 0,
-                         "model": server.models[0], "choices": [choice] if choice else []}
+                         "model": server.models[0], "choices": [choice] if choice else [],
+                         **(extra or {})}
                 self.wfile.write(b"data: " + json.dumps(chunk).encode() + b"\n\n")
                 self.wfile.flush()
 
@@ -172,13 +183,21 @@ class ChatServer:
         self.seen.append(seen)
         text = self.answer(seen["prefix"], seen["images"])
         if body.get("stream") is True:
-            return 200, {"stream": text}
+            options = body.get("stream_options") or {}
+            return 200, {"stream": text, "usage_chunk": options.get("include_usage") is True}
         return 200, {"id": "chatcmpl-1", "object": "chat.completion", "created": 0,
                      "model": body["model"],
                      "choices": [{"index": 0, "finish_reason": "stop",
                                   "message": {"role": "assistant", "content": text}}],
-                     "usage": {"prompt_tokens": 40, "completion_tokens": 5,
-                               "total_tokens": 45}}
+                     "usage": USAGE, **self.metrics()}
+
+    def metrics(self) -> dict[str, Any]:
+        """vLLM's per-request metrics object, when the server was started to send it."""
+        if self.queue_time_ms is None:
+            return {}
+        return {"metrics": {"time_to_first_token_ms": 80.0, "generation_time_ms": 40.0,
+                            "queue_time_ms": self.queue_time_ms, "mean_itl_ms": 9.0,
+                            "tokens_per_second": 100.0}}
 
     def _check(self, body: dict[str, Any]) -> dict[str, Any]:
         """The request as the contract wants it: one user message of image_url parts (base64
@@ -284,6 +303,26 @@ def test_a_streamed_answer_is_bounded_and_a_broken_stream_is_a_miss(serve: Serve
     reply = open_chat_navigator(cut.url()).infer_streaming(request(1), told.append)
     assert not reply.readable and "ended before data: [DONE]" in reply.text
     assert told == [(ActionUnit(Kind.FORWARD),)]  # what was settled stays settled
+
+
+def test_vllms_per_request_queue_time_is_the_replys_queue_s_whole_or_streamed(
+        serve: Serve) -> None:
+    """vLLM started with --enable-per-request-metrics puts metrics.queue_time_ms in the answer,
+    or in the usage chunk of a stream that asked for it: the reply reports it as queue_s, the
+    queueing the load-aware runtime goes by. A server without it reports none."""
+    server = serve(continuing, queue_time_ms=250.0)
+    nav = open_chat_navigator(server.url())
+    whole = nav.infer(request(1))
+    streamed = nav.infer_streaming(request(2), lambda units: None)
+    assert whole.timing["queue_s"] == streamed.timing["queue_s"] == pytest.approx(0.25)
+    assert streamed.timing["new_tokens"] == 5  # the usage chunk was read
+    event = reply_event(whole)
+    assert isinstance(event, ReplyReceived) and event.queue_s == pytest.approx(0.25)
+    plain = serve(continuing)
+    assert "queue_s" not in open_chat_navigator(plain.url()).infer(request(1)).timing
+    for bad in (None, -1.0, "12", True, float("nan")):
+        doc = {"choices": [{"message": {"content": "stop"}}], "metrics": {"queue_time_ms": bad}}
+        assert chat_answer(json.dumps(doc).encode()) == ("stop", {})
 
 
 def test_an_answer_that_restarts_instead_of_continuing_is_unreadable(serve: Serve) -> None:

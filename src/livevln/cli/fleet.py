@@ -24,7 +24,7 @@ def fleet(args: argparse.Namespace, command: str) -> int:
                          max_batch=args.max_batch,
                          batch_window_s=None if args.batch_window_ms is None
                          else args.batch_window_ms / 1000.0,
-                         policy=args.policy)
+                         policy=args.policy, queue_report=args.queue_report)
     profiles = [load_profile(p) for p in args.profile]
     docs: list[dict[str, Any]] = []
     started = time.perf_counter()

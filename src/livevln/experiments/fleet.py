@@ -52,6 +52,7 @@ class FleetConfig:
     max_batch: int | None = None  # overrides of the profile's [server]
     batch_window_s: float | None = None
     policy: str | None = None
+    queue_report: str | None = None
 
     def __post_init__(self) -> None:
         if not self.runtimes:
@@ -92,6 +93,8 @@ def server_model(profile: Profile, config: FleetConfig) -> ServerModel:
         changes["batch_window_s"] = config.batch_window_s
     if config.policy is not None:
         changes["policy"] = config.policy
+    if config.queue_report is not None:
+        changes["queue_report"] = config.queue_report
     model = dataclasses.replace(profile.server, **changes)
     if model.batch_window_s > 0 and model.max_batch == 1:
         raise ConfigError(f"profile {profile.name!r}: a batching window needs max_batch > 1 "

@@ -21,6 +21,7 @@ import base64
 import http.client
 import json
 import logging
+import math
 import re
 import socket
 import ssl
@@ -206,10 +207,10 @@ class ChatNavigator:
             return int(exc.code), _read(exc) if exc.fp is not None else b""
 
     def _call_stream(self, body: dict[str, Any], on_text: Callable[[str], None]
-                     ) -> tuple[int, bytes, str | None]:
+                     ) -> tuple[int, bytes, tuple[str, dict[str, float]] | None]:
         """POST a streaming chat request: (status, the body of an answer that is not a
-        stream, the streamed text or None). Each server-sent chunk's text, the whole text so
-        far, goes to ``on_text``. Raises as ``_call`` does."""
+        stream, the streamed text and report or None). Each server-sent chunk's text, the
+        whole text so far, goes to ``on_text``. Raises as ``_call`` does."""
         request = self._request("POST", "/chat/completions", body, "text/event-stream")
         try:
             with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
@@ -362,12 +363,13 @@ class ChatNavigator:
         self.history.append(current)
         prefix = self.forced_prefix(request)
         body = self.body(request, images, prefix)
-        streamed: str | None = None
+        streamed: tuple[str, dict[str, float]] | None = None
         try:
             if on_units is None:
                 status, raw = self._call("POST", "/chat/completions", body)
             else:
-                body["stream"] = True
+                # include_usage: the last chunk carries usage (and vLLM's metrics with it).
+                body["stream"], body["stream_options"] = True, {"include_usage": True}
                 status, raw, streamed = self._call_stream(
                     body, self._settler(request, prefix, on_units))
         except OSError as exc:
@@ -379,7 +381,7 @@ class ChatNavigator:
         if status != 200:
             return self._failed(request, self._refused(status, raw, prefix), timing)
         self.calls += 1
-        text, usage = (streamed, {}) if streamed is not None else chat_answer(raw)
+        text, usage = streamed if streamed is not None else chat_answer(raw)
         if text is None:
             return self._failed(request, "bad chat answer: no choices[0].message.content "
                                          "text", timing)
@@ -415,12 +417,14 @@ class ChatNavigator:
         return NavReply(request.round, (), False, why, timing or {})
 
 
-def _event_stream(reply: Any, on_text: Callable[[str], None]) -> str:
+def _event_stream(reply: Any, on_text: Callable[[str], None]) -> tuple[str, dict[str, float]]:
     """The text of a chat-completions event stream (``data: {chunk}`` lines, each with
-    ``choices[0].delta.content``, until ``data: [DONE]``), told to ``on_text`` as it grows.
-    Raises http.client.HTTPException on a stream over MAX_REPLY_BYTES, one that ends before
-    ``[DONE]``, or a chunk that is not JSON with ``choices``."""
+    ``choices[0].delta.content``, until ``data: [DONE]``), told to ``on_text`` as it grows,
+    and what its chunks report (``answer_report``: vLLM sends usage and metrics in the last
+    one). Raises http.client.HTTPException on a stream over MAX_REPLY_BYTES, one that ends
+    before ``[DONE]``, or a chunk that is not JSON with ``choices``."""
     text, size = "", 0
+    report: dict[str, float] = {}
     while True:
         line = reply.readline(MAX_REPLY_BYTES + 1 - size)
         if not line:
@@ -433,12 +437,13 @@ def _event_stream(reply: Any, on_text: Callable[[str], None]) -> str:
             continue  # blank lines between events, comments, other fields
         data = line[5:].strip()
         if data == b"[DONE]":
-            return text
+            return text, report
         try:
             chunk = json.loads(data)
             choices = chunk["choices"]
         except (ValueError, KeyError, TypeError):
             raise http.client.HTTPException(f"unreadable stream chunk: {data[:80]!r}") from None
+        report.update(answer_report(chunk))
         # A chunk without choices (usage, content filters) or without text carries none.
         delta = choices[0].get("delta") if choices and isinstance(choices[0], dict) else None
         content = delta.get("content") if isinstance(delta, dict) else None
@@ -503,19 +508,33 @@ def model_ids(raw: bytes) -> list[str] | None:
 
 
 def chat_answer(raw: bytes) -> tuple[str | None, dict[str, float]]:
-    """The text of ``choices[0].message.content`` (None when there is none) and the token
-    counts of ``usage``."""
+    """The text of ``choices[0].message.content`` (None when there is none) and what the
+    answer reports (``answer_report``)."""
     try:
         doc = json.loads(raw)
         content = doc["choices"][0]["message"]["content"]
     except (ValueError, KeyError, IndexError, TypeError):
         return None, {}
-    usage = doc.get("usage") if isinstance(doc, dict) else None
-    counts: dict[str, float] = {}
+    return (content if isinstance(content, str) else None), answer_report(doc)
+
+
+def answer_report(doc: Any) -> dict[str, float]:
+    """The token counts of an answer's (or a stream chunk's) ``usage``, and ``queue_s`` from
+    vLLM's per-request ``metrics.queue_time_ms`` (``--enable-per-request-metrics``): the
+    request's wait before the server began it. What is missing or not a number is left out."""
+    out: dict[str, float] = {}
+    if not isinstance(doc, dict):
+        return out
+    usage = doc.get("usage")
     if isinstance(usage, dict):
         for key, name in (("prompt_tokens", "prompt_tokens"),
                           ("completion_tokens", "new_tokens")):
             value = usage.get(key)
             if isinstance(value, int) and not isinstance(value, bool):
-                counts[name] = float(value)
-    return (content if isinstance(content, str) else None), counts
+                out[name] = float(value)
+    metrics = doc.get("metrics")
+    queue = metrics.get("queue_time_ms") if isinstance(metrics, dict) else None
+    if (isinstance(queue, (int, float)) and not isinstance(queue, bool)
+            and math.isfinite(queue) and queue >= 0):
+        out["queue_s"] = queue / 1000.0
+    return out

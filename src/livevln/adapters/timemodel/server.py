@@ -7,8 +7,8 @@ bound by reading the weights once per step, so a batch decodes its longest answe
 time that grows only by ``decode_batch_share`` per extra sequence. That is where batching pays.
 
 Two servers run a ``ServerModel`` (``BATCHING``): whole passes, or vLLM's steps. Which waiting
-requests go first is the ``policy`` (``POLICIES``). ``queue_s`` of a request is what the other
-requests cost it: the wait for its pass (static), or its time beyond its time alone (steps).
+requests go first is the ``policy`` (``POLICIES``). ``queue_s`` of a request is what the server
+reports of the others' cost to it (``QUEUE_REPORTS``).
 """
 
 from __future__ import annotations
@@ -40,6 +40,13 @@ last), ties by arrival, as a server with priority scheduling does (vLLM's
 ``--scheduling-policy priority``)."""
 
 
+QUEUE_REPORTS = ("shared", "admission")
+"""What a reply's ``queue_s`` says: ``shared``, what the other requests cost it (the wait for its
+pass on a static server; on a continuous one, its time beyond its time alone); ``admission``,
+only its wait before its first pass or step, what vLLM reports (``metrics.queue_time_ms``,
+``--enable-per-request-metrics``) and ``livevln serve`` too. On a static server the two agree."""
+
+
 @dataclass(frozen=True, slots=True)
 class ServerModel:
     """``[server]`` of a profile (docs/profiles.md)."""
@@ -60,6 +67,7 @@ class ServerModel:
     policy: str = "fcfs"  # which waiting requests a pass takes (POLICIES)
     batching: str = "static"  # whole passes, or vLLM's steps (BATCHING)
     step_tokens: int = 2048  # continuous: prompt tokens prefilled per step at most
+    queue_report: str = "shared"  # what a reply's queue_s says (QUEUE_REPORTS)
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
@@ -74,6 +82,9 @@ class ServerModel:
                                f"got {self.batching!r}")
         if self.step_tokens < 1:
             raise ProfileError(f"server.step_tokens must be >= 1, got {self.step_tokens}")
+        if self.queue_report not in QUEUE_REPORTS:
+            raise ProfileError(f"server.queue_report must be one of {', '.join(QUEUE_REPORTS)}, "
+                               f"got {self.queue_report!r}")
         if self.history not in HISTORIES:
             raise ProfileError(f"server.history must be one of {', '.join(HISTORIES)}, "
                                f"got {self.history!r}")
@@ -303,6 +314,9 @@ class ContinuousServer(_Server):
         for seq in finished:
             job = seq.job
             job.t_end = t
+            if self.model.queue_report == "admission":
+                job.queue_s = (t if job.t_start is None else job.t_start) - job.t_arrive
+                continue
             # Sharing steps with others, not only waiting for admission, is what they cost it.
             alone = self.model.alone_s(job.frames, job.images, job.units) * seq.jitter
             job.queue_s = max(0.0, (t - job.t_arrive) - alone)
