@@ -24,6 +24,7 @@ from livevln.cli.main import main
 from livevln.core import (
     Execute,
     Halt,
+    Phase,
     ReplyReceived,
     ReplyStreamed,
     RequestSent,
@@ -34,6 +35,7 @@ from livevln.core import (
     make_config,
 )
 from livevln.core.config import DurationPrior
+from livevln.core.errors import ConfigError
 from livevln.core.events import Outcome, Role
 from livevln.core.units import FORWARD, LEFT, RIGHT
 from livevln.core.variants import PRESETS
@@ -129,18 +131,21 @@ def test_a_continuous_server_alone_takes_its_documented_time_and_shared_steps_co
     stepped = ServerModel(batching="continuous", max_batch=8, step_tokens=25, pass_s=0.002,
                           encode_per_frame_s=0.05, prompt_tokens=10, tokens_per_frame=20,
                           prefill_per_token_s=0.001, tokens_per_unit=2,
-                          decode_per_token_s=0.01, decode_batch_share=0.1, max_frames=9)
+                          decode_per_token_s=0.01, decode_batch_share=0.1, max_frames=9,
+                          queue_report="shared")
     alone = _job(0, 0.0, frames=1, images=2, units=3)  # 50 prompt tokens: 2 steps of 25
     _drain(ContinuousServer(stepped), [alone])
     assert alone.t_end == pytest.approx(stepped.alone_s(1, 2, 3))
     assert alone.t_end == pytest.approx(2 * 0.002 + 0.05 + 0.05 + 7 * (0.002 + 0.01))
     assert alone.queue_s == pytest.approx(0.0, abs=1e-12)
+    assert alone.itl_s == pytest.approx(0.002 + 0.01)  # a decode step: 7 tokens, 6 gaps
     a, b = _job(0, 0.0, 1, 2, 3), _job(1, 0.0, 1, 2, 3)
     _drain(ContinuousServer(stepped), [a, b])
     assert a.t_end is not None and b.t_end is not None
     assert min(a.t_end, b.t_end) > alone.t_end  # they share the steps
     assert max(a.t_end, b.t_end) < 2 * alone.t_end  # decoding together is cheaper
     assert a.queue_s > 0 and b.queue_s > 0 and a.batch == b.batch == 2
+    assert a.itl_s is not None and a.itl_s > alone.itl_s  # its tokens come slower
 
 
 def test_a_continuous_server_reporting_admission_says_only_the_wait_for_its_first_step() -> None:
@@ -513,6 +518,41 @@ def test_the_economy_releases_whole_replies_once_the_server_reports_queueing() -
     # busy one runs the whole reply before asking again.
     assert busy.record.rounds[0].guard == 3 and busy.tail == ()
     assert quiet.record.rounds[0].guard == 1 and quiet.tail == (LEFT, RIGHT)
+
+
+def test_the_economy_starts_once_the_decode_runs_at_half_the_fastest_speed_seen() -> None:
+    """Behind vLLM the queue time stays near zero under continuous batching; what shows the
+    load is the decode's time between tokens (itl_s). The fastest one seen is carried with
+    the latency budget into the robot's next episodes."""
+    ratio = make_config("livevln-fleet", "navida").economy_itl_ratio
+    assert ratio == 2.0
+
+    def episode(itls: list[float], budget: Any = None) -> Runtime:
+        rt = Runtime(make_config("livevln-fleet", "navida", ONE_S), budget=budget)
+        rt.handle(Start(), 0.0)
+        t = 0.0
+        for i, itl in enumerate(itls):
+            rt.poll(t)
+            assert rt.in_flight == i
+            rt.handle(RequestSent(i), t)
+            t += 0.5
+            rt.handle(ReplyReceived(i, (FORWARD,) * 3, queue_s=0.0, itl_s=itl), t)
+            rt.poll(t)
+            while rt.executing is not None and rt.in_flight is None:
+                t += 1.0
+                rt.handle(UnitDone(rt.executing), t)
+                rt.poll(t)
+                if rt.phase is Phase.DONE:
+                    break
+        return rt
+
+    first = episode([0.010, 0.012, 0.011])
+    assert first.budget.itl_floor == pytest.approx(0.010) and not first.economy
+    slow = episode([0.019, 0.021, 0.022], budget=first.budget)  # a median of 2.1x the fastest
+    assert slow.economy and slow.budget.itl_floor == pytest.approx(0.010)
+    assert not episode([0.019, 0.021, 0.022]).economy  # without the floor: 1.1x its own
+    with pytest.raises(ConfigError, match="economy_itl_ratio"):
+        make_config("livevln-fleet", "navida", economy_itl_ratio=1.0)
 
 
 def test_serve_profile_prices_a_requests_prompt_history_as_virtual_time_does() -> None:

@@ -307,17 +307,20 @@ def test_a_streamed_answer_is_bounded_and_a_broken_stream_is_a_miss(serve: Serve
 
 def test_vllms_per_request_queue_time_is_the_replys_queue_s_whole_or_streamed(
         serve: Serve) -> None:
-    """vLLM started with --enable-per-request-metrics puts metrics.queue_time_ms in the answer,
-    or in the usage chunk of a stream that asked for it: the reply reports it as queue_s, the
-    queueing the load-aware runtime goes by. A server without it reports none."""
+    """vLLM started with --enable-per-request-metrics puts metrics (queue_time_ms, mean_itl_ms)
+    in the answer, or in the usage chunk of a stream that asked for it: the reply reports them
+    as queue_s and itl_s, the load the load-aware runtime goes by. A server without the flag
+    reports neither."""
     server = serve(continuing, queue_time_ms=250.0)
     nav = open_chat_navigator(server.url())
     whole = nav.infer(request(1))
     streamed = nav.infer_streaming(request(2), lambda units: None)
     assert whole.timing["queue_s"] == streamed.timing["queue_s"] == pytest.approx(0.25)
     assert streamed.timing["new_tokens"] == 5  # the usage chunk was read
+    assert whole.timing["itl_s"] == streamed.timing["itl_s"] == pytest.approx(0.009)
     event = reply_event(whole)
     assert isinstance(event, ReplyReceived) and event.queue_s == pytest.approx(0.25)
+    assert event.itl_s == pytest.approx(0.009)
     plain = serve(continuing)
     assert "queue_s" not in open_chat_navigator(plain.url()).infer(request(1)).timing
     for bad in (None, -1.0, "12", True, float("nan")):

@@ -436,10 +436,11 @@ def build_parser() -> argparse.ArgumentParser:
     fleet.add_argument("--policy", choices=("fcfs", "deadline"), default=None,
                        help="override the server's policy: fcfs, or deadline (the requests "
                             "needed soonest first, as vLLM's priority scheduling)")
-    fleet.add_argument("--queue-report", choices=("shared", "admission"), default=None,
-                       help="override what the server's replies report as queue_s: shared "
-                            "(what the other requests cost it) or admission (only the wait "
-                            "before its first step, as vLLM and livevln serve report)")
+    fleet.add_argument("--queue-report", choices=("admission", "shared"), default=None,
+                       help="override what the server's replies report as queue_s: admission "
+                            "(the wait before a request's first step, as vLLM and livevln "
+                            "serve report; the default) or shared (what the other requests "
+                            "cost it, which no real server reports: an upper bound)")
     _format_option(fleet)
     fleet.add_argument("--json", type=Path, metavar="PATH",
                        help="write the results as JSON (one document, or a list for several "

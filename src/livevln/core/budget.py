@@ -25,6 +25,7 @@ class LatencyBudget:
         self._rttvar = 0.0
         self._recent: deque[float] = deque(maxlen=config.window)
         self.model = LatencyModel(config) if config.estimator is Estimator.ADAPTIVE else None
+        self.itl_floor: float | None = None  # the fastest decode (time per token) seen
 
     @property
     def n_samples(self) -> int:
@@ -40,6 +41,11 @@ class LatencyBudget:
         """A budget carried into a new episode (``BudgetConfig.carry``)."""
         if self.model is not None:
             self.model.new_episode()
+
+    def observe_itl(self, itl_s: float) -> None:
+        """A server's report of a reply's mean time between decoded tokens."""
+        if math.isfinite(itl_s) and itl_s > 0:
+            self.itl_floor = itl_s if self.itl_floor is None else min(self.itl_floor, itl_s)
 
     def update(self, latency_s: float, frames: int = 1, t: float = 0.0) -> Sample | None:
         """One measured latency, of a request of ``frames`` frames sensed at episode time

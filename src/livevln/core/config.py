@@ -169,6 +169,11 @@ class RuntimeConfig:
     # ECONOMY_REPLIES replies) reaches this, release whole replies and stop refreshing, so a
     # loaded server gets fewer requests (None: never).
     economy_queue_s: float | None = None
+    # ... or once the decode's reported mean time between tokens (the median itl_s of the last
+    # ECONOMY_REPLIES replies) reaches this many times the fastest the robot has seen: other
+    # requests' prefill shares the server's steps (vLLM reports it; its queue time does not
+    # show that load). None: never.
+    economy_itl_ratio: float | None = None
     # A robot with nothing to run starts on the first units of the reply it waits for as the
     # server streams them (ReplyStreamed), instead of backing up or standing still.
     use_streamed: bool = False
@@ -200,6 +205,9 @@ class RuntimeConfig:
         if self.economy_queue_s is not None and self.economy_queue_s < 0:
             raise ConfigError(
                 f"runtime.economy_queue_s must be >= 0, got {self.economy_queue_s}")
+        if self.economy_itl_ratio is not None and not self.economy_itl_ratio > 1:
+            raise ConfigError(
+                f"runtime.economy_itl_ratio must be > 1, got {self.economy_itl_ratio}")
         if self.max_failed_rounds < 1:
             raise ConfigError(
                 f"runtime.max_failed_rounds must be >= 1, got {self.max_failed_rounds}"

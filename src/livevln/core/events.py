@@ -46,6 +46,7 @@ class ReplyReceived:
     round: int
     units: tuple[ActionUnit, ...]
     queue_s: float | None = None  # the server's report: how long the request waited there
+    itl_s: float | None = None  # ... and its decode's mean time between tokens
 
     def __post_init__(self) -> None:
         if not all(isinstance(u, ActionUnit) for u in self.units):

@@ -119,6 +119,11 @@ ECONOMY_REPLIES = 5
 """Replies whose reported queueing the load-aware economy goes by (``economy_queue_s``)."""
 
 
+def _median(values: deque[float]) -> float:
+    """The upper median (of an even count, the larger middle value)."""
+    return sorted(values)[len(values) // 2]
+
+
 def default_backup_check(unit: ActionUnit) -> bool:
     """A backup may move but never end the episode: STOP is not a valid backup."""
     return not unit.is_stop
@@ -205,6 +210,7 @@ class Runtime:
         self._amend: Sample | None = None  # ADAPTIVE: a covered sample awaiting its shift
         self._deadline_end: float | None = None
         self._queueing: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # servers' queue_s
+        self._itls: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # ... and itl_s
         self._need_by: dict[int, float] = {}
 
     # ---- public API ----------------------------------------------------------------------
@@ -289,11 +295,15 @@ class Runtime:
 
     @property
     def economy(self) -> bool:
-        """Load-aware: the server reports enough queueing to spare it requests."""
-        limit = self.config.economy_queue_s
-        if limit is None or not self._queueing:
-            return False
-        return sorted(self._queueing)[len(self._queueing) // 2] >= limit
+        """Load-aware: the server reports enough queueing, or a decode slowed enough by the
+        other requests, to spare it requests."""
+        cfg = self.config
+        if (cfg.economy_queue_s is not None and self._queueing
+                and _median(self._queueing) >= cfg.economy_queue_s):
+            return True
+        floor = self.budget.itl_floor
+        return (cfg.economy_itl_ratio is not None and bool(self._itls) and floor is not None
+                and _median(self._itls) >= cfg.economy_itl_ratio * floor)
 
     def handle(self, event: Event, now: float) -> None:
         before = self.phase
@@ -372,6 +382,9 @@ class Runtime:
         rec.t_recv = now
         if event.queue_s is not None:
             self._queueing.append(event.queue_s)
+        if event.itl_s is not None and event.itl_s > 0:
+            self._itls.append(event.itl_s)
+            self.budget.observe_itl(event.itl_s)
         latency = now - flight.t_sense
         if flight.covered:
             rec.late = self._late_round == flight.round

@@ -95,7 +95,8 @@ def _livevln_adaptive(p: NavigatorPreset) -> dict[str, Any]:
 
 def _livevln_fleet(p: NavigatorPreset) -> dict[str, Any]:
     # 0.2 s: the threshold of 0.05-0.5 s that let the most simulated robots share fleet-7b.
-    return {**_livevln_adaptive(p), "economy_queue_s": 0.2, "use_streamed": True}
+    return {**_livevln_adaptive(p), "economy_queue_s": 0.2, "economy_itl_ratio": 2.0,
+            "use_streamed": True}
 
 
 def _lerobot_async(p: NavigatorPreset) -> dict[str, Any]:

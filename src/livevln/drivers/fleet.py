@@ -165,6 +165,8 @@ class FleetDriver:
         if self._robots.get(robot.index) is not robot:
             return  # its episode ended while the request was out: a stale reply
         timing = {**flight.reply.timing, "queue_s": job.queue_s, "batch": float(job.batch)}
+        if job.itl_s is not None:
+            timing["itl_s"] = job.itl_s
         reply = dataclasses.replace(flight.reply, timing=timing)
         robot.driver.deliver(reply, t + flight.back_s - robot.offset)
 

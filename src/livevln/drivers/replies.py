@@ -20,18 +20,20 @@ TIE_S = 1e-9
 
 def reply_event(reply: NavReply, time_scale: float = 1.0) -> ReplyReceived | ReplyFailed:
     """A usable reply is received; an unreadable or empty one is a failed round (a miss).
-    The server's ``queue_s`` is in wall seconds: divided by ``time_scale``, profile seconds,
-    the core's."""
+    The server's ``queue_s`` and ``itl_s`` are in wall seconds: divided by ``time_scale``,
+    profile seconds, the core's."""
     if reply.readable and reply.units:
         queue_s = _queue_s(reply.timing.get("queue_s"))
+        itl_s = _queue_s(reply.timing.get("itl_s"))
         return ReplyReceived(reply.round, reply.units,
-                             None if queue_s is None else queue_s / time_scale)
+                             None if queue_s is None else queue_s / time_scale,
+                             None if itl_s is None else itl_s / time_scale)
     why = "unreadable answer" if not reply.readable else "empty answer"
     return ReplyFailed(reply.round, f"{why}: {reply.text}" if reply.text else why)
 
 
 def _queue_s(value: object) -> float | None:
-    """A server's queueing report, if it is a usable one (a finite number >= 0)."""
+    """A server's timing report, if it is a usable one (a finite number >= 0)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
     return float(value) if math.isfinite(value) and value >= 0 else None

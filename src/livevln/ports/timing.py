@@ -57,6 +57,7 @@ class ServerJob:
     t_end: float | None = None
     batch: int = 0  # requests in its pass (the most running beside it, stepped)
     queue_s: float = 0.0  # what the server reports: the time the others cost it
+    itl_s: float | None = None  # ... and its decode's mean inter-token time (stepped)
     streamed: int = 0  # units whose tokens it has decoded so far (a server that streams)
 
 

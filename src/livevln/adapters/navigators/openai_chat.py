@@ -519,9 +519,10 @@ def chat_answer(raw: bytes) -> tuple[str | None, dict[str, float]]:
 
 
 def answer_report(doc: Any) -> dict[str, float]:
-    """The token counts of an answer's (or a stream chunk's) ``usage``, and ``queue_s`` from
-    vLLM's per-request ``metrics.queue_time_ms`` (``--enable-per-request-metrics``): the
-    request's wait before the server began it. What is missing or not a number is left out."""
+    """The token counts of an answer's (or a stream chunk's) ``usage``, and from vLLM's
+    per-request ``metrics`` (``--enable-per-request-metrics``) ``queue_s``, the request's wait
+    before the server began it (``queue_time_ms``), and ``itl_s``, its decode's mean time
+    between tokens (``mean_itl_ms``). What is missing or not a number is left out."""
     out: dict[str, float] = {}
     if not isinstance(doc, dict):
         return out
@@ -533,8 +534,10 @@ def answer_report(doc: Any) -> dict[str, float]:
             if isinstance(value, int) and not isinstance(value, bool):
                 out[name] = float(value)
     metrics = doc.get("metrics")
-    queue = metrics.get("queue_time_ms") if isinstance(metrics, dict) else None
-    if (isinstance(queue, (int, float)) and not isinstance(queue, bool)
-            and math.isfinite(queue) and queue >= 0):
-        out["queue_s"] = queue / 1000.0
+    if isinstance(metrics, dict):
+        for key, name in (("queue_time_ms", "queue_s"), ("mean_itl_ms", "itl_s")):
+            value = metrics.get(key)
+            if (isinstance(value, int | float) and not isinstance(value, bool)
+                    and math.isfinite(value) and value >= 0):
+                out[name] = value / 1000.0
     return out

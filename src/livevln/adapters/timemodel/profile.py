@@ -445,7 +445,7 @@ def _server(sec: _Section) -> ServerModel | None:
         policy=sec.text("policy", "fcfs"),
         batching=sec.text("batching", "static"),
         step_tokens=sec.integer("step_tokens", 2048, low=1, high=10_000_000),
-        queue_report=sec.text("queue_report", "shared"),
+        queue_report=sec.text("queue_report", "admission"),
     )
     sec.done()
     return model

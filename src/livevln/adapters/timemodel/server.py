@@ -40,11 +40,13 @@ last), ties by arrival, as a server with priority scheduling does (vLLM's
 ``--scheduling-policy priority``)."""
 
 
-QUEUE_REPORTS = ("shared", "admission")
-"""What a reply's ``queue_s`` says: ``shared``, what the other requests cost it (the wait for its
-pass on a static server; on a continuous one, its time beyond its time alone); ``admission``,
-only its wait before its first pass or step, what vLLM reports (``metrics.queue_time_ms``,
-``--enable-per-request-metrics``) and ``livevln serve`` too. On a static server the two agree."""
+QUEUE_REPORTS = ("admission", "shared")
+"""What a reply's ``queue_s`` says: ``admission``, its wait before its first pass or step, what
+vLLM reports (``metrics.queue_time_ms``, ``--enable-per-request-metrics``) and ``livevln serve``
+too; ``shared``, what the other requests cost it (on a continuous server, its time beyond its
+time alone), which no server we know reports: the most a load-aware runtime could learn. On a
+static server the two agree. A continuous server also reports each reply's mean time between
+decoded tokens (``itl_s``, vLLM's ``mean_itl_ms``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,7 +69,7 @@ class ServerModel:
     policy: str = "fcfs"  # which waiting requests a pass takes (POLICIES)
     batching: str = "static"  # whole passes, or vLLM's steps (BATCHING)
     step_tokens: int = 2048  # continuous: prompt tokens prefilled per step at most
-    queue_report: str = "shared"  # what a reply's queue_s says (QUEUE_REPORTS)
+    queue_report: str = "admission"  # what a reply's queue_s says (QUEUE_REPORTS)
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
@@ -224,6 +226,7 @@ class _Sequence:
     decode: int  # tokens still to decode
     jitter: float  # its factor on what it costs a step (``ServerModel.jitter``)
     encoded: bool = False
+    t_first: float | None = None  # when its first token was decoded
 
 
 class ContinuousServer(_Server):
@@ -302,6 +305,8 @@ class ContinuousServer(_Server):
         per_unit = self.model.tokens_per_unit
         for seq in self._decoding:
             seq.decode -= 1
+            if seq.t_first is None:
+                seq.t_first = t
             job = seq.job
             decoded = per_unit * job.units + 1 - seq.decode
             units = decoded // per_unit if per_unit > 0 else 0
@@ -314,6 +319,9 @@ class ContinuousServer(_Server):
         for seq in finished:
             job = seq.job
             job.t_end = t
+            tokens = self.model.tokens_per_unit * job.units + 1
+            if seq.t_first is not None and tokens > 1:  # vLLM's mean_itl_ms
+                job.itl_s = (t - seq.t_first) / (tokens - 1)
             if self.model.queue_report == "admission":
                 job.queue_s = (t if job.t_start is None else job.t_start) - job.t_arrive
                 continue
