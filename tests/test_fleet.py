@@ -42,7 +42,13 @@ from livevln.core.variants import PRESETS
 from livevln.drivers.fleet import FleetDriver
 from livevln.drivers.replies import reply_event
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.fleet import FleetConfig, capacity, fleet_point, run_fleet
+from livevln.experiments.fleet import (
+    FleetConfig,
+    capacity,
+    fleet_json,
+    fleet_point,
+    run_fleet,
+)
 from livevln.experiments.routes import generate_route
 from livevln.experiments.runner import episode_driver
 from livevln.ports.navigator import NavReply
@@ -164,6 +170,13 @@ def test_a_continuous_server_reporting_admission_says_only_the_wait_for_its_firs
     a2, b2 = _job(0, 0.0), _job(1, 0.0)
     _drain(ContinuousServer(shared), [a2, b2])
     assert a2.queue_s > 0 and b2.queue_s > 0  # the same steps, reported as what they cost
+    # As vLLM schedules: a request begins when its first prompt tokens go through a step;
+    # long prompts that fill the step's token budget make the later ones wait for it.
+    chunked = dataclasses.replace(stepped, max_batch=8, step_tokens=25, tokens_per_frame=40)
+    jobs = [_job(i, 0.0) for i in range(4)]  # 50 prompt tokens each: two steps apiece
+    _drain(ContinuousServer(chunked), jobs)
+    waits = [j.queue_s for j in jobs]
+    assert waits[0] == 0.0 and waits == sorted(waits) and len(set(waits)) == 4
     with pytest.raises(ProfileError, match="queue_report"):
         ServerModel(queue_report="total")
 
@@ -358,6 +371,23 @@ def test_the_capacity_is_exact_to_one_robot_and_a_mean_over_the_seeds() -> None:
     assert [p["robots"] for p in unrefined["runtimes"]["livevln"]["curve"]] == [1, 2, 8]
 
 
+def test_refinement_also_runs_below_the_first_size_and_for_every_seed() -> None:
+    """A grid whose first size is already over the limit is refined from one robot up; the
+    capacity on every seed is exact too; a point without episodes is null in the JSON."""
+    profile = load_profile("fleet-3b")
+    entry = run_fleet(profile, _config(robots=(4, 8), seeds=2, duration_s=60.0)
+                      )["runtimes"]["livevln"]
+    sizes = [p["robots"] for p in entry["curve"]]
+    assert sizes[0] == 1 and sizes[-2:] == [4, 8] and 1 <= entry["capacity"] <= 3
+    assert sizes == sorted(set(sizes))
+    every = entry["capacity_every_seed"]
+    assert every + 1 in sizes  # the size that first fails on some seed was run
+    empty = run_fleet(profile, _config(robots=(1,), duration_s=2.5, refine=False))
+    text = fleet_json([empty])
+    doc = json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in the JSON"))
+    assert doc["runtimes"]["livevln"]["curve"][0]["eta_wait"] is None
+
+
 def test_a_fleet_needs_a_server_profile() -> None:
     with pytest.raises(Exception, match="no \\[server\\] table"):
         run_fleet(load_profile("navida-g1"), _config())
@@ -518,6 +548,24 @@ def test_the_economy_releases_whole_replies_once_the_server_reports_queueing() -
     # busy one runs the whole reply before asking again.
     assert busy.record.rounds[0].guard == 3 and busy.tail == ()
     assert quiet.record.rounds[0].guard == 1 and quiet.tail == (LEFT, RIGHT)
+
+
+def test_every_request_tells_its_navigator_when_its_reply_is_needed() -> None:
+    """The driver passes the core's need_by on as NavRequest.need_by_s, seconds from the
+    request: 0 for the bootstrap (the robot stands still), the released units' time under a
+    guard, None for a refresh a held reply stands in for."""
+    profile = load_profile("navida-g1")
+    preset = PRESETS[profile.navigator]
+    driver, _, _ = episode_driver("livevln-adaptive", profile,
+                                  generate_route(0, 3, preset, "short"), 0)
+    record = driver.run()
+    requests = driver.trace.requests
+    assert len(requests) == len(record.rounds) > 3
+    assert requests[0].need_by_s == 0.0
+    guarded = [r for r in requests[1:] if r.need_by_s is not None]
+    assert guarded and all(r.need_by_s > 0 for r in guarded)
+    refreshes = [r for r in requests if r.need_by_s is None]
+    assert refreshes  # livevln-adaptive refreshes on this profile
 
 
 def test_the_economy_starts_once_the_decode_runs_at_half_the_fastest_speed_seen() -> None:

@@ -132,6 +132,40 @@ def test_no_round_is_asked_once_a_stop_runs_whatever_the_reply_says() -> None:
     assert (m["n_round"], m["n_request"], m["n_discarded"]) == (1, 1, 0)
 
 
+def test_a_released_stop_a_deep_refresh_may_still_replace_is_refreshed_not_asked_past() -> None:
+    """With refreshes, a deep refresh (the running unit frozen) replaces the released queue,
+    STOP included: the useless ordinary round is not asked, the deep refresh still is, and
+    its reply turns the robot instead of stopping it."""
+    rt = Runtime(make_config("livevln", "navida", ONE_S, refresh=True,
+                             budget=BudgetConfig(delta_s=0.6)))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, STOP)), 0.5)  # the guard is [F, STOP]
+    commands = rt.poll(0.5)
+    sense = commands[-1]
+    assert isinstance(sense, Sense) and sense.pending == (FORWARD,)  # deep: after F only
+    rt.handle(RequestSent(sense.round), 0.5)
+    rt.handle(ReplyReceived(sense.round, (LEFT, FORWARD)), 0.6)
+    rt.poll(0.6)
+    assert rt.queue[0] == LEFT and STOP not in rt.queue
+    rt.handle(UnitDone(0), 1.0)
+    assert rt.poll(1.0)[0] == Execute(1, LEFT, sense.round, Role.GUARD)
+    assert rt.record.outcome is None
+
+
+def test_a_replacing_runtime_that_asks_nothing_past_a_kept_stop_keeps_it_committed() -> None:
+    """rtc-freeze keeps its frozen prefix: with a STOP in it no round is asked, and what will
+    run is committed, so a base may carry speed into it."""
+    rt = Runtime(make_config("rtc-freeze", "navida", ONE_S))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD, STOP)), 2.5)  # a slow reply: all frozen
+    assert kinds(rt.poll(2.5)) == ["Execute"] and rt.in_flight is None
+    assert rt.committed == (FORWARD, STOP)
+
+
 @pytest.mark.parametrize(("variant", "where"), [("livevln", "tail"), ("rtc-freeze", "queue")])
 def test_a_stop_a_reply_may_still_revise_is_asked_past(variant: str, where: str) -> None:
     """A STOP in the revisable tail, or in the part of a replacing runtime's queue that its

@@ -228,8 +228,10 @@ class ChatServer:
             prefix = messages[1]["content"]
         else:
             assert not body.get("continue_final_message")
+        priority = body.get("priority", 0)  # vLLM's: an integer, lower first
+        assert type(priority) is int
         return {"model": body["model"], "prefix": prefix, "images": images,
-                "stream": body.get("stream") is True}
+                "stream": body.get("stream") is True, "priority": priority}
 
 
 Serve = Callable[..., ChatServer]
@@ -323,9 +325,29 @@ def test_vllms_per_request_queue_time_is_the_replys_queue_s_whole_or_streamed(
     assert event.itl_s == pytest.approx(0.009)
     plain = serve(continuing)
     assert "queue_s" not in open_chat_navigator(plain.url()).infer(request(1)).timing
-    for bad in (None, -1.0, "12", True, float("nan")):
-        doc = {"choices": [{"message": {"content": "stop"}}], "metrics": {"queue_time_ms": bad}}
+    for bad in (None, -1.0, "12", True, float("nan"), 10**400):
+        doc = {"choices": [{"message": {"content": "stop"}}], "metrics": {"queue_time_ms": bad},
+               "usage": {"completion_tokens": bad}}
         assert chat_answer(json.dumps(doc).encode()) == ("stop", {})
+
+
+def test_with_priority_deadline_each_request_says_when_its_reply_is_needed(
+        serve: Serve) -> None:
+    """vLLM's priority (with --scheduling-policy priority) orders by the lowest value: the
+    adapter sends when the robot needs the reply, in epoch milliseconds, so that requests of
+    different robots compare; a refresh, needed never, goes after all of them. Without the
+    option no priority is sent (vLLM refuses one under its default fcfs policy)."""
+    server = serve(continuing)
+    nav = open_chat_navigator(server.url("priority=deadline"))
+    for need_by_s in (0.0, 1.5, None):
+        before = time.time()
+        nav.infer(dataclasses.replace(request(1), need_by_s=need_by_s))
+        due = before + (3600.0 if need_by_s is None else need_by_s)
+        assert server.seen[-1]["priority"] == pytest.approx(due * 1000, abs=250)
+    open_chat_navigator(server.url()).infer(dataclasses.replace(request(1), need_by_s=0.0))
+    assert server.seen[-1]["priority"] == 0
+    with pytest.raises(ConfigError, match="priority must be deadline"):
+        chat_config(server.url("priority=high"))
 
 
 def test_an_answer_that_restarts_instead_of_continuing_is_unreadable(serve: Serve) -> None:
@@ -507,12 +529,15 @@ def test_a_waiting_robot_moves_on_the_streamed_first_unit_only_with_a_runtime_th
     whole reply has come for the runtime that uses streamed units, after it for the paper's."""
     server = serve(lambda prefix, n: ("forward 25 cm, turn left 15 degree, forward 25 cm"
                                       if prefix is None else " stop"), chunk_delay_s=0.04)
-    nav = open_chat_navigator(server.url())
+    nav = open_chat_navigator(server.url("priority=deadline"))
     profile = load_profile("navida-g1")
     runtime = Runtime(make_config(name, "navida", profile.duration_prior(), step_limit=6))
     scale = 0.1  # units of ~1 s take ~0.1 s; the stream's 13 chunks take ~0.5 s of wall time
     robot = TimedRobot(CameraRobot(), profile.for_episode(0, 1), scale)
+    started = time.time()
     record = RealtimeDriver(runtime, nav, robot, instruction=INSTRUCTION, time_scale=scale).run()
+    # The bootstrap's robot stands still: its reply is needed at once.
+    assert server.seen[0]["priority"] == pytest.approx(started * 1000, abs=300)
     first, boot = record.units[0], record.rounds[0]
     assert boot.t_recv is not None and first.source_round == 0
     if name == "livevln-fleet":

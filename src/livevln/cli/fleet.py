@@ -13,8 +13,7 @@ def fleet(args: argparse.Namespace, command: str) -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.fleet import ROBOTS, FleetConfig, fleet_tables, run_fleet
-    from livevln.experiments.simulate import documents_json
+    from livevln.experiments.fleet import ROBOTS, FleetConfig, fleet_json, fleet_tables, run_fleet
     from livevln.experiments.tables import render_tables
 
     console = make_console(stderr=args.fmt != "table")
@@ -45,7 +44,7 @@ def fleet(args: argparse.Namespace, command: str) -> int:
                   f"{elapsed:.1f} s of wall time")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(documents_json(docs))
+        args.json.write_text(fleet_json(docs))
         console.print(f"results written to {args.json}")
     if args.report is not None:
         from livevln.experiments.fleet import build_fleet_report

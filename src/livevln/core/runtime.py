@@ -491,14 +491,15 @@ class Runtime:
         self._sense_at = start + self._jit_offset(held.guard, t_guard, start, ahead)
 
     def _maybe_refresh(self, now: float) -> None:
-        """While a unit runs and either a reply is held or the next round waits for its
-        just-in-time moment: sense again when a reply to a fresh observation is likely to be
-        used. A deep refresh (the running unit frozen) if a reply at ``deep_level`` lands
-        before the unit ends; else, with a reply held, an ordinary one if a reply at
-        ``refresh_level`` lands before its handoff."""
+        """While a unit runs and either a reply is held, or the next round waits for its
+        just-in-time moment, or a released STOP leaves no next round to ask: sense again when
+        a reply to a fresh observation is likely to be used. A deep refresh (the running unit
+        frozen) if a reply at ``deep_level`` lands before the unit ends; else, with a reply
+        held, an ordinary one if a reply at ``refresh_level`` lands before its handoff."""
         if (not self.config.refresh or self.economy or self._current is None
                 or self._inflight is not None
-                or (self._held is None and (self._sense_at is None or not self._queue))):
+                or (self._held is None and (not self._queue or (
+                    self._sense_at is None and not any(q.unit.is_stop for q in self._queue))))):
             return
         running_left = self._running_left(now)
         left = running_left + self.durations.total([q.unit for q in self._queue])
@@ -844,13 +845,13 @@ class Runtime:
             kept_until = self._next_seq
         if cfg.apply is ApplyMode.REPLACE:
             kept_until = max(kept_until, self._promised_until)
-        # A STOP that runs whatever the reply says ends the episode before any of its units.
+            self._promised_until = kept_until
+        # A STOP that runs whatever the reply says ends the episode before any of its units
+        # (only a deep refresh, which replaces the queue, can still revise it).
         n_kept = (len(queued) if cfg.apply is not ApplyMode.REPLACE and not deep
                   else max(0, kept_until - self._next_seq))
         if any(u.is_stop for u in queued[:n_kept]):
             return
-        if cfg.apply is ApplyMode.REPLACE:
-            self._promised_until = kept_until
         rnd = self._next_round
         self._next_round += 1
         rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending))

@@ -25,7 +25,14 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.units import ActionUnit
 from livevln.drivers.eventlog import EventLog
-from livevln.drivers.replies import RANK_DONE, RANK_REPLY, RANK_SENT, order_key, reply_event
+from livevln.drivers.replies import (
+    RANK_DONE,
+    RANK_REPLY,
+    RANK_SENT,
+    order_key,
+    reply_event,
+    wall_need_by,
+)
 from livevln.drivers.status import CONNECTION_STATES, Status, snapshot
 from livevln.ports.navigator import (
     Navigator,
@@ -38,6 +45,7 @@ from livevln.ports.robot import CommitAware, Robot
 
 
 @dataclass(frozen=True, slots=True)
+
 class _Done:
     seq: int
     t: float
@@ -174,7 +182,7 @@ class RealtimeDriver:
             item = self._sense_q.get()
             if item is _STOP:
                 return
-            command, steps = item
+            command, steps, need_by = item
             try:
                 frame = self.robot.sense()
             except Exception as exc:  # a camera fault ends the episode; it must not hang it
@@ -188,6 +196,7 @@ class RealtimeDriver:
                 pending=command.pending,
                 progress=command.progress,
                 instruction=self.instruction,
+                need_by_s=wall_need_by(need_by, t_obs, self.time_scale),
             )
             self._events.put(_Sent(command.round, self.now()))
             try:
@@ -361,7 +370,7 @@ class RealtimeDriver:
             if isinstance(command, Sense):
                 steps = self._steps_done - self._steps_at_sense
                 self._steps_at_sense = self._steps_done
-                self._sense_q.put((command, steps))
+                self._sense_q.put((command, steps, self.runtime.need_by(command.round)))
             elif isinstance(command, Execute):
                 self._exec_q.put((command.seq, command.unit))
             elif isinstance(command, Halt):

@@ -23,8 +23,8 @@ def reply_event(reply: NavReply, time_scale: float = 1.0) -> ReplyReceived | Rep
     The server's ``queue_s`` and ``itl_s`` are in wall seconds: divided by ``time_scale``,
     profile seconds, the core's."""
     if reply.readable and reply.units:
-        queue_s = _queue_s(reply.timing.get("queue_s"))
-        itl_s = _queue_s(reply.timing.get("itl_s"))
+        queue_s = report_number(reply.timing.get("queue_s"))
+        itl_s = report_number(reply.timing.get("itl_s"))
         return ReplyReceived(reply.round, reply.units,
                              None if queue_s is None else queue_s / time_scale,
                              None if itl_s is None else itl_s / time_scale)
@@ -32,11 +32,24 @@ def reply_event(reply: NavReply, time_scale: float = 1.0) -> ReplyReceived | Rep
     return ReplyFailed(reply.round, f"{why}: {reply.text}" if reply.text else why)
 
 
-def _queue_s(value: object) -> float | None:
-    """A server's timing report, if it is a usable one (a finite number >= 0)."""
+def report_number(value: object) -> float | None:
+    """A server's report of a count or a time, if it is a usable one: a finite number >= 0
+    (not a bool, nor an integer too large for a float)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
-    return float(value) if math.isfinite(value) and value >= 0 else None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) and number >= 0 else None
+
+
+def wall_need_by(need_by: float | None, now: float, time_scale: float = 1.0) -> float | None:
+    """``Runtime.need_by`` (profile seconds of the episode) as the request's ``need_by_s``:
+    wall seconds from ``now``; None for never."""
+    if need_by is None or not math.isfinite(need_by):
+        return None
+    return max(0.0, need_by - now) * time_scale
 
 
 def order_key(t: float, rank: int) -> tuple[float, int]:

@@ -21,7 +21,14 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.units import ActionUnit
 from livevln.drivers.eventlog import EventLog
-from livevln.drivers.replies import RANK_DONE, RANK_REPLY, RANK_SENT, order_key, reply_event
+from livevln.drivers.replies import (
+    RANK_DONE,
+    RANK_REPLY,
+    RANK_SENT,
+    order_key,
+    reply_event,
+    wall_need_by,
+)
 from livevln.motion.chain import ChainMotion
 from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
 from livevln.ports.robot import InProgress, Robot
@@ -330,6 +337,7 @@ class VirtualDriver:
             pending=command.pending,
             progress=progress,
             instruction=self.instruction,
+            need_by_s=wall_need_by(self.runtime.need_by(command.round), now),
         )
         self.trace.requests.append(request)
         self._at(now + self.timing.sense_s(), "sent", request)

@@ -11,7 +11,9 @@ has ended, so that every counted episode ran with the whole fleet beside it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import html
+import math
 import random
 import statistics
 from collections.abc import Callable, Sequence
@@ -36,7 +38,8 @@ from livevln.ports.timing import SharedServer
 
 ROBOTS = (1, 2, 3, 4, 6, 8, 10, 12, 16, 24, 32, 48, 64)
 EPISODE_STRIDE = 10_000  # robot r's k-th episode is episode r * EPISODE_STRIDE + k
-METRICS = ("eta_wait", "t_wait_after_boot", "n_miss", "n_request", "t_episode", "staleness")
+METRICS = ("eta_wait", "t_wait_boot", "t_wait_after_boot", "n_miss", "n_request", "t_episode",
+           "staleness")
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,8 +178,9 @@ def seeds_point(profile: Profile, runtime: str, robots: int, config: FleetConfig
     for key in points[0]:
         if key not in out:
             out[key] = statistics.fmean(p[key] for p in points)
-    out["eta_wait_by_seed"] = [p["eta_wait"] for p in points]
-    out["eta_wait_max"] = max(out["eta_wait_by_seed"])
+    by_seed = [p["eta_wait"] for p in points]
+    out["eta_wait_by_seed"] = by_seed
+    out["eta_wait_max"] = float("nan") if any(map(math.isnan, by_seed)) else max(by_seed)
     return out
 
 
@@ -189,6 +193,37 @@ def capacity(curve: list[dict[str, Any]], limit: float, key: str = "eta_wait") -
             break
         best = point["robots"]
     return best
+
+
+def _refine(curve: list[dict[str, Any]], key: str, limit: float,
+            run: Callable[[int], dict[str, Any]]) -> None:
+    """Run the sizes between the curve's capacity on ``key`` and the next size it has, up
+    to the first one over ``limit``, so that the capacity is exact to one robot."""
+    best = capacity(curve, limit, key)
+    above = min((p["robots"] for p in curve if p["robots"] > best), default=None)
+    if above is None:
+        return
+    for n in range(best + 1, above):
+        curve.append(run(n))
+        if not curve[-1][key] <= limit:
+            break
+    curve.sort(key=lambda p: p["robots"])
+
+
+def fleet_json(docs: Sequence[dict[str, Any]]) -> str:
+    """What ``livevln fleet --json`` writes (``documents_json``), a point without episodes
+    having null where its means are not numbers."""
+    return documents_json([_no_nan(doc) for doc in docs])
+
+
+def _no_nan(value: Any) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_no_nan(v) for v in value]
+    return value
 
 
 def run_fleet(profile: Profile, config: FleetConfig,
@@ -208,14 +243,9 @@ def run_fleet(profile: Profile, config: FleetConfig,
 
     for name in config.runtimes:
         curve = [point(name, n) for n in sizes]
-        best = capacity(curve, config.eta_limit)
-        above = next((n for n in sizes if n > best), None)
-        if config.refine and above is not None and best > 0:
-            for n in range(best + 1, above):
-                curve.append(point(name, n))
-                if not curve[-1]["eta_wait"] <= config.eta_limit:
-                    break
-            curve.sort(key=lambda p: p["robots"])
+        if config.refine:
+            for key in ("eta_wait", "eta_wait_max"):
+                _refine(curve, key, config.eta_limit, functools.partial(point, name))
         runtimes[name] = {"capacity": capacity(curve, config.eta_limit),
                           "capacity_every_seed": capacity(curve, config.eta_limit,
                                                           "eta_wait_max"),
@@ -237,6 +267,7 @@ CURVE_COLUMNS = (
     ("robots", "robots", "{:d}"),
     ("eta_wait", "eta_wait", "{:.1%}"),
     ("eta_wait_max", "worst seed", "{:.1%}"),
+    ("t_wait_boot", "bootstrap wait s", "{:.2f}"),
     ("t_wait_after_boot", "T_wait after boot s", "{:.3f}"),
     ("n_miss", "misses", "{:.2f}"),
     ("n_request", "requests/episode", "{:.1f}"),
@@ -296,7 +327,7 @@ def build_fleet_report(out: Path, docs: Sequence[dict[str, Any]], command: str) 
     img/capacity-<profile>.png and report.html; returns the HTML path."""
     img = out / "img"
     img.mkdir(parents=True, exist_ok=True)
-    (out / FLEET_JSON).write_text(documents_json(docs))
+    (out / FLEET_JSON).write_text(fleet_json(docs))
     parts = ["# livevln fleet tables", ""]
     sections = []
     for doc in docs:

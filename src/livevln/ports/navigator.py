@@ -28,6 +28,10 @@ class NavRequest:
     pending: tuple[ActionUnit, ...] = ()
     progress: float = 0.0
     instruction: str = ""
+    # Seconds from now (wall) until the robot needs the reply: 0 for a robot standing still,
+    # None for never (a refresh a held reply stands in for) or not known. A server that
+    # serves the most urgent first may go by it.
+    need_by_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

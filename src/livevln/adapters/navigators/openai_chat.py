@@ -21,7 +21,6 @@ import base64
 import http.client
 import json
 import logging
-import math
 import re
 import socket
 import ssl
@@ -39,6 +38,7 @@ from livevln.adapters.navigators.remote import ServerError
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit
 from livevln.core.validation import require_finite
+from livevln.drivers.replies import report_number
 from livevln.ports.navigator import NavReply, NavRequest, OnUnits
 
 log = logging.getLogger("livevln.openai_chat")
@@ -46,7 +46,7 @@ log = logging.getLogger("livevln.openai_chat")
 CHAT_SCHEMES = {"navida+openai": "http", "navida+openai+https": "https"}
 """``--server`` schemes of this navigator and the transport each means."""
 
-QUERY_KEYS = ("model", "prefix", "history", "max_tokens")
+QUERY_KEYS = ("model", "prefix", "history", "max_tokens", "priority")
 """What the query of a ``navida+openai://`` URL may set."""
 
 PREFIX_FIELDS = ("continue_final_message", "add_generation_prompt")
@@ -57,6 +57,14 @@ SKIP_HINT = ("run in skip mode: add ?prefix=skip to the --server URL "
 
 MAX_REPLY_BYTES = 1 << 20
 """Largest answer read from the server: a chat reply of a few tokens is a few hundred bytes."""
+
+NEVER_S = 3600.0
+"""A request whose reply is never needed (a refresh) is due this far ahead, after any other."""
+
+USAGE_FIELDS = {"prompt_tokens": ("prompt_tokens", 1.0), "completion_tokens": ("new_tokens", 1.0)}
+METRICS_FIELDS = {"queue_time_ms": ("queue_s", 0.001), "mean_itl_ms": ("itl_s", 0.001)}
+"""What of an answer's ``usage`` (whole numbers) and vLLM's ``metrics`` a reply reports, as
+(its timing key, the factor to it)."""
 
 MAX_HISTORY = 32
 MAX_TOKENS = 1024
@@ -74,6 +82,10 @@ class ChatConfig:
     # Force the committed prefix as a final assistant message the server continues; False:
     # skip mode, for servers without continue_final_message.
     continue_prefix: bool = True
+    # Send vLLM's request priority (lower first): when the robot needs the reply, as epoch
+    # milliseconds. Only for a vLLM run with --scheduling-policy priority (it refuses a
+    # priority otherwise).
+    priority: bool = False
 
     def __post_init__(self) -> None:
         require_finite(self, "chat")
@@ -97,7 +109,8 @@ def is_chat_url(server: str) -> bool:
 
 def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatConfig:
     """The config of a ``navida+openai://host:port/v1?model=NAME`` URL (query keys: model,
-    prefix=force|skip, history, max_tokens); ConfigError names what is wrong."""
+    prefix=force|skip, history, max_tokens, priority=deadline); ConfigError names what is
+    wrong."""
     parts = urllib.parse.urlsplit(server)
     transport = CHAT_SCHEMES.get(parts.scheme)
     if transport is None:
@@ -114,7 +127,8 @@ def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatC
         names = ", ".join(k if re.fullmatch(r"[a-z_]{1,20}", k) else "(one not shown)"
                           for k in unknown)
         raise ConfigError(f"--server: unknown option {names} in the URL's query; "
-                          "known: model=NAME, prefix=force|skip, history=N, max_tokens=N "
+                          "known: model=NAME, prefix=force|skip, history=N, max_tokens=N, "
+                          "priority=deadline "
                           "(an API key goes in --token-file or $LIVEVLN_TOKEN)")
     repeated = sorted(k for k, v in query.items() if len(v) > 1)
     if repeated:
@@ -123,11 +137,15 @@ def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatC
     prefix = one.get("prefix", "force")
     if prefix not in ("force", "skip"):
         raise ConfigError(f"--server: prefix must be force or skip, got {prefix!r}")
+    priority = one.get("priority", "none")
+    if priority not in ("none", "deadline"):
+        raise ConfigError(f"--server: priority must be deadline (vLLM's "
+                          f"--scheduling-policy priority) or none, got {priority!r}")
     base = urllib.parse.urlunsplit((transport, parts.netloc, parts.path.rstrip("/"), "", ""))
     return ChatConfig(base_url=base, model=one.get("model", ""), api_key=api_key,
                       history=_int_option(one, "history", 8),
                       max_tokens=_int_option(one, "max_tokens", 32), timeout_s=timeout_s,
-                      continue_prefix=prefix == "force")
+                      continue_prefix=prefix == "force", priority=priority == "deadline")
 
 
 def _int_option(query: dict[str, str], key: str, default: int) -> int:
@@ -337,6 +355,9 @@ class ChatNavigator:
             messages.append({"role": "assistant", "content": prefix})
             body["continue_final_message"] = True
             body["add_generation_prompt"] = False
+        if self.config.priority:
+            due = NEVER_S if request.need_by_s is None else request.need_by_s
+            body["priority"] = round((time.time() + due) * 1000)
         return body
 
     def infer(self, request: NavRequest) -> NavReply:
@@ -526,18 +547,15 @@ def answer_report(doc: Any) -> dict[str, float]:
     out: dict[str, float] = {}
     if not isinstance(doc, dict):
         return out
-    usage = doc.get("usage")
-    if isinstance(usage, dict):
-        for key, name in (("prompt_tokens", "prompt_tokens"),
-                          ("completion_tokens", "new_tokens")):
-            value = usage.get(key)
-            if isinstance(value, int) and not isinstance(value, bool):
-                out[name] = float(value)
-    metrics = doc.get("metrics")
-    if isinstance(metrics, dict):
-        for key, name in (("queue_time_ms", "queue_s"), ("mean_itl_ms", "itl_s")):
-            value = metrics.get(key)
-            if (isinstance(value, int | float) and not isinstance(value, bool)
-                    and math.isfinite(value) and value >= 0):
-                out[name] = value / 1000.0
+    for part, fields in (("usage", USAGE_FIELDS), ("metrics", METRICS_FIELDS)):
+        found = doc.get(part)
+        if not isinstance(found, dict):
+            continue
+        for key, (name, scale) in fields.items():
+            value = found.get(key)
+            if part == "usage" and type(value) is not int:
+                continue  # token counts are whole numbers
+            number = report_number(value)
+            if number is not None:
+                out[name] = number * scale
     return out

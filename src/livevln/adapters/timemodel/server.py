@@ -41,12 +41,13 @@ last), ties by arrival, as a server with priority scheduling does (vLLM's
 
 
 QUEUE_REPORTS = ("admission", "shared")
-"""What a reply's ``queue_s`` says: ``admission``, its wait before its first pass or step, what
-vLLM reports (``metrics.queue_time_ms``, ``--enable-per-request-metrics``) and ``livevln serve``
-too; ``shared``, what the other requests cost it (on a continuous server, its time beyond its
-time alone), which no server we know reports: the most a load-aware runtime could learn. On a
-static server the two agree. A continuous server also reports each reply's mean time between
-decoded tokens (``itl_s``, vLLM's ``mean_itl_ms``)."""
+"""What a reply's ``queue_s`` says: ``admission``, its wait before its first pass, or before the
+first step that takes its prompt tokens (within the step's token budget, as vLLM schedules):
+what vLLM reports (``metrics.queue_time_ms``, ``--enable-per-request-metrics``) and ``livevln
+serve`` too; ``shared``, what the other requests cost it (on a continuous server, its time
+beyond its time alone), which no server we know reports: the most a load-aware runtime could
+learn. On a static server the two agree. A continuous server also reports each reply's mean
+time between decoded tokens (``itl_s``, vLLM's ``mean_itl_ms``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,8 +234,9 @@ class ContinuousServer(_Server):
     """Iteration-level batching, as vLLM schedules (the SharedServer port): the server runs
     steps back to back while it has work. Each step admits waiting requests up to
     ``max_batch`` running ones, prefills up to ``step_tokens`` of the admitted ones' prompts
-    (a long prompt spans steps; a request's new frames are encoded in its first), and decodes
-    one token of every sequence whose prompt is done. A step costs ``pass_s``, its prefill
+    (a long prompt spans steps; a request's new frames are encoded in its first; a request
+    starts, ``t_start``, at its first step with prompt tokens), and decodes one token of
+    every sequence whose prompt is done. A step costs ``pass_s``, its prefill
     and encoding, and one decode step (``decode_batch_share`` more per extra sequence). Each
     request draws one jitter factor when admitted: it scales its prefill and encoding, and
     its share of the step's fixed and decode cost, so a request alone takes ``alone_s`` times
@@ -266,7 +268,6 @@ class ContinuousServer(_Server):
         m = self.model
         room = m.max_batch - len(self._running)
         for job in self._take(max(0, room)):
-            job.t_start = t
             self._running.append(_Sequence(job, m.prompt_size(job.images),
                                            m.tokens_per_unit * job.units + 1,
                                            m.jitter(self._rng)))
@@ -280,6 +281,8 @@ class ContinuousServer(_Server):
             order = sorted(order, key=lambda q: (q.job.deadline, q.job.t_arrive))
         for seq in order:
             if seq.prefill > 0 and budget > 0:
+                if seq.job.t_start is None:  # scheduled: its first tokens go through a step
+                    seq.job.t_start = t
                 chunk = min(seq.prefill, budget)
                 budget -= chunk
                 self._plan.append((seq, chunk))
@@ -289,6 +292,9 @@ class ContinuousServer(_Server):
                     seq.encoded = True
                 own += cost * seq.jitter
         self._decoding = [q for q in self._running if q.prefill == 0 and q.decode > 0]
+        for seq in self._decoding:
+            if seq.job.t_start is None:  # a request with no prompt tokens to prefill
+                seq.job.t_start = t
         shared = m.pass_s
         if self._decoding:
             shared += m.decode_per_token_s * (1.0 + m.decode_batch_share
@@ -323,7 +329,8 @@ class ContinuousServer(_Server):
             if seq.t_first is not None and tokens > 1:  # vLLM's mean_itl_ms
                 job.itl_s = (t - seq.t_first) / (tokens - 1)
             if self.model.queue_report == "admission":
-                job.queue_s = (t if job.t_start is None else job.t_start) - job.t_arrive
+                assert job.t_start is not None  # it went through steps
+                job.queue_s = job.t_start - job.t_arrive
                 continue
             # Sharing steps with others, not only waiting for admission, is what they cost it.
             alone = self.model.alone_s(job.frames, job.images, job.units) * seq.jitter
