@@ -137,8 +137,9 @@ def test_the_token_is_not_readable_on_the_wire_with_tls(tls_server: ServerThread
             assert port is not None
             relay = _Relay(port)
             scheme = "wss" if server is tls_server else "ws"
+            # A busy 2-core machine may take seconds for a handshake through the relay.
             nav = RemoteNavigator(RemoteConfig(f"{scheme}://127.0.0.1:{relay.port}",
-                                               token=TOKEN,
+                                               token=TOKEN, connect_timeout_s=20.0,
                                                ca_file=pair[0] if scheme == "wss" else None))
             nav.connect()
             nav.close()
