@@ -594,11 +594,12 @@ def test_the_economy_starts_once_the_decode_runs_at_half_the_fastest_speed_seen(
                     break
         return rt
 
-    first = episode([0.010, 0.012, 0.011])
+    first = episode([0.010, 0.0003, 0.010, 0.011])  # one fast outlier is not the floor
     assert first.budget.itl_floor == pytest.approx(0.010) and not first.economy
     slow = episode([0.019, 0.021, 0.022], budget=first.budget)  # a median of 2.1x the fastest
     assert slow.economy and slow.budget.itl_floor == pytest.approx(0.010)
-    assert not episode([0.019, 0.021, 0.022]).economy  # without the floor: 1.1x its own
+    assert not episode([0.019, 0.021, 0.022]).economy  # without the floor: 1.0x its own
+    assert not episode([0.03, 0.03], budget=first.budget).economy  # too few replies to judge
     with pytest.raises(ConfigError, match="economy_itl_ratio"):
         make_config("livevln-fleet", "navida", economy_itl_ratio=1.0)
 

@@ -3,6 +3,8 @@ which rounds count: fed to the core by hand (no driver, no clock)."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from helpers import kinds
 
@@ -21,7 +23,7 @@ from livevln.core import (
     make_config,
 )
 from livevln.core.config import DurationPrior, Estimator
-from livevln.core.events import Role
+from livevln.core.events import Outcome, Role
 from livevln.core.metrics import continuity_metrics
 from livevln.core.units import FORWARD, LEFT, RIGHT, STOP, ActionUnit, Kind
 
@@ -152,6 +154,31 @@ def test_a_released_stop_a_deep_refresh_may_still_replace_is_refreshed_not_asked
     rt.handle(UnitDone(0), 1.0)
     assert rt.poll(1.0)[0] == Execute(1, LEFT, sense.round, Role.GUARD)
     assert rt.record.outcome is None
+
+
+def test_a_failed_deep_refresh_past_a_released_stop_is_not_a_failed_round() -> None:
+    """The released STOP stands in for such a refresh as a held reply does: a server that
+    refuses every one of them leaves the episode to stop, not to end in error."""
+    rt = Runtime(make_config("livevln", "navida", ONE_S, refresh=True,
+                             budget=BudgetConfig(delta_s=3.0)))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD, FORWARD, STOP)), 0.5)  # all in the guard
+    t, refused = 0.5, 0
+    for seq in range(3):
+        for command in rt.poll(t):
+            if isinstance(command, Sense):
+                assert rt.need_by(command.round) == math.inf  # needed never: STOP stands in
+                rt.handle(RequestSent(command.round), t)
+                rt.handle(ReplyFailed(command.round, "connection refused"), t + 0.01)
+                refused += 1
+        assert rt.phase is not Phase.DONE
+        t += 1.0
+        rt.handle(UnitDone(seq), t)
+    rt.poll(t)
+    assert refused >= 3 and rt.record.outcome is Outcome.STOPPED
+    assert all(r.failed is None or r.failed.endswith("(a refresh)") for r in rt.record.rounds)
 
 
 def test_a_replacing_runtime_that_asks_nothing_past_a_kept_stop_keeps_it_committed() -> None:

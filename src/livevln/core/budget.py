@@ -43,7 +43,8 @@ class LatencyBudget:
             self.model.new_episode()
 
     def observe_itl(self, itl_s: float) -> None:
-        """A server's report of a reply's mean time between decoded tokens."""
+        """A server's report of replies' mean time between decoded tokens (the runtime gives
+        a median of a few in a row); the floor is the least seen."""
         if math.isfinite(itl_s) and itl_s > 0:
             self.itl_floor = itl_s if self.itl_floor is None else min(self.itl_floor, itl_s)
 

@@ -116,7 +116,11 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
 
 
 ECONOMY_REPLIES = 5
-"""Replies whose reported queueing the load-aware economy goes by (``economy_queue_s``)."""
+"""Replies whose reported queueing, or time between tokens, the load-aware economy goes by
+(``economy_queue_s``, ``economy_itl_ratio``)."""
+ECONOMY_MIN_REPLIES = 3
+"""Replies with a time between tokens before the economy goes by it; the fastest decode seen is
+the least median of this many in a row (one fast reply is noise, not the server alone)."""
 
 
 def _median(values: deque[float]) -> float:
@@ -302,7 +306,8 @@ class Runtime:
                 and _median(self._queueing) >= cfg.economy_queue_s):
             return True
         floor = self.budget.itl_floor
-        return (cfg.economy_itl_ratio is not None and bool(self._itls) and floor is not None
+        return (cfg.economy_itl_ratio is not None and floor is not None
+                and len(self._itls) >= ECONOMY_MIN_REPLIES
                 and _median(self._itls) >= cfg.economy_itl_ratio * floor)
 
     def handle(self, event: Event, now: float) -> None:
@@ -384,7 +389,8 @@ class Runtime:
             self._queueing.append(event.queue_s)
         if event.itl_s is not None and event.itl_s > 0:
             self._itls.append(event.itl_s)
-            self.budget.observe_itl(event.itl_s)
+            if len(self._itls) >= ECONOMY_MIN_REPLIES:  # one fast reply is not the floor
+                self.budget.observe_itl(_median(deque(list(self._itls)[-ECONOMY_MIN_REPLIES:])))
         latency = now - flight.t_sense
         if flight.covered:
             rec.late = self._late_round == flight.round
@@ -499,7 +505,7 @@ class Runtime:
         if (not self.config.refresh or self.economy or self._current is None
                 or self._inflight is not None
                 or (self._held is None and (not self._queue or (
-                    self._sense_at is None and not any(q.unit.is_stop for q in self._queue))))):
+                    self._sense_at is None and not self._stop_queued())))):
             return
         running_left = self._running_left(now)
         left = running_left + self.durations.total([q.unit for q in self._queue])
@@ -517,10 +523,15 @@ class Runtime:
         if flight is None or flight.round != event.round:
             return
         self._inflight = None
-        if self._held is not None:  # a refresh: the held reply still hands off
+        if self._held is not None or (flight.deep and self._stop_queued()):
+            # A refresh: the held reply still hands off, or the released STOP still runs.
             self._rounds[event.round].failed = f"{event.reason} (a refresh)"
             return
         self._fail_round(self._rounds[event.round], event.reason, now)
+
+    def _stop_queued(self) -> bool:
+        """A STOP is released: the episode ends there unless a deep refresh replaces it."""
+        return any(q.unit.is_stop for q in self._queue)
 
     def _on_unit_done(self, event: UnitDone, now: float) -> None:
         current = self._current
@@ -670,9 +681,11 @@ class Runtime:
         self._issue_from_queue(now)
         if self._inflight is not None:
             # A refresh still in flight is the next round's request: this guard must hide it,
-            # and its reply is needed when the guard runs out.
-            self._inflight.covered = True
-            self._need_by[self._inflight.round] = self._guard_end
+            # and its reply is needed when the guard runs out. Not behind a STOP, which ends
+            # the episode unless the refresh's reply replaces it.
+            if not self._stop_queued():
+                self._inflight.covered = True
+                self._need_by[self._inflight.round] = self._guard_end
             return
         if self._done:
             return
@@ -857,10 +870,11 @@ class Runtime:
         rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending))
         self._rounds[rnd] = rec
         self.record.rounds.append(rec)
-        # Covered: a guard was sized to hide this request (not a refresh, which a held reply
-        # stands in for).
-        covered = current is not None and current.role is Role.GUARD and self._held is None
-        if self._held is not None:
+        # Covered: a guard was sized to hide this request (not a refresh, which a held reply,
+        # or a released STOP, stands in for).
+        refresh = self._held is not None or (deep and self._stop_queued())
+        covered = current is not None and current.role is Role.GUARD and not refresh
+        if refresh:
             self._need_by[rnd] = math.inf
         else:
             self._need_by[rnd] = now + self._running_left(now) + self.durations.total(queued)

@@ -167,8 +167,9 @@ VARIANT_HELP: dict[str, str] = {
                         "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
                         "while a reply is held, backups through the tail",
     "livevln-fleet": "ours, load-aware: livevln-adaptive until the server reports 0.2 s of "
-                     "queueing, then whole replies and no refreshes (fewer requests); a "
-                     "waiting robot starts on a streamed reply's first units",
+                     "queueing or a decode at half the fastest speed seen, then whole replies "
+                     "and no refreshes (fewer requests); a waiting robot starts on a streamed "
+                     "reply's first units",
 }
 
 

@@ -45,7 +45,6 @@ from livevln.ports.robot import CommitAware, Robot
 
 
 @dataclass(frozen=True, slots=True)
-
 class _Done:
     seq: int
     t: float
