@@ -171,8 +171,8 @@ class RuntimeConfig:
     economy_queue_s: float | None = None
     # ... or once the decode's reported mean time between tokens (the median itl_s of the last
     # ECONOMY_REPLIES replies) reaches this many times the fastest the robot has seen: other
-    # requests' prefill shares the server's steps (vLLM reports it; its queue time does not
-    # show that load). None: never.
+    # requests' prefill shares the server's steps (vLLM reports it; a short prompt's queue
+    # time does not show that load). None: never.
     economy_itl_ratio: float | None = None
     # A robot with nothing to run starts on the first units of the reply it waits for as the
     # server streams them (ReplyStreamed), instead of backing up or standing still.

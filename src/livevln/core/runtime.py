@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from livevln.core.budget import DurationEstimate, LatencyBudget, shortest_covering_prefix
@@ -123,7 +123,7 @@ ECONOMY_MIN_REPLIES = 3
 the least median of this many in a row (one fast reply is noise, not the server alone)."""
 
 
-def _median(values: deque[float]) -> float:
+def _median(values: Sequence[float]) -> float:
     """The upper median (of an even count, the larger middle value)."""
     return sorted(values)[len(values) // 2]
 
@@ -390,7 +390,7 @@ class Runtime:
         if event.itl_s is not None and event.itl_s > 0:
             self._itls.append(event.itl_s)
             if len(self._itls) >= ECONOMY_MIN_REPLIES:  # one fast reply is not the floor
-                self.budget.observe_itl(_median(deque(list(self._itls)[-ECONOMY_MIN_REPLIES:])))
+                self.budget.observe_itl(_median(list(self._itls)[-ECONOMY_MIN_REPLIES:]))
         latency = now - flight.t_sense
         if flight.covered:
             rec.late = self._late_round == flight.round
