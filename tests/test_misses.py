@@ -22,7 +22,7 @@ from livevln.core import (
     UnitDone,
     make_config,
 )
-from livevln.core.config import DurationPrior, Estimator
+from livevln.core.config import DurationPrior, Estimator, GuardRule
 from livevln.core.events import Outcome, Role
 from livevln.core.metrics import continuity_metrics
 from livevln.core.units import FORWARD, LEFT, RIGHT, STOP, ActionUnit, Kind
@@ -179,6 +179,30 @@ def test_a_failed_deep_refresh_past_a_released_stop_is_not_a_failed_round() -> N
     rt.poll(t)
     assert refused >= 3 and rt.record.outcome is Outcome.STOPPED
     assert all(r.failed is None or r.failed.endswith("(a refresh)") for r in rt.record.rounds)
+
+
+def test_a_deep_refresh_that_lands_on_a_robot_standing_still_starts_it_at_once() -> None:
+    """The queue ran out while a deep refresh was out; its reply releases units behind what
+    ran. A robot standing still must start on them then, not wait for a later round (with a
+    released STOP there is none: an 800-episode run on spiky waited to its 600 s limit)."""
+    rt = Runtime(make_config("livevln-jit", "navida", ONE_S, refresh=True,
+                             guard=GuardRule.ALL, budget=BudgetConfig(delta_s=0.1)))
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.0)
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD)), 0.5)
+    deep = rt.poll(0.5)[-1]
+    assert isinstance(deep, Sense) and deep.pending == (FORWARD,)  # after the running unit
+    rt.handle(RequestSent(deep.round), 0.5)
+    rt.handle(UnitDone(0), 1.5)
+    rt.poll(1.5)
+    rt.handle(UnitDone(1), 2.5)
+    assert kinds(rt.poll(2.5)) == ["Halt"]  # the queue ran out; the refresh is still out
+    rt.handle(ReplyReceived(deep.round, (FORWARD, LEFT, STOP)), 3.0)  # F agrees with what ran
+    assert rt.poll(3.0)[0] == Execute(2, LEFT, deep.round, Role.GUARD)
+    rt.handle(UnitDone(2), 4.0)
+    rt.poll(4.0)
+    assert rt.record.outcome is Outcome.STOPPED and rt.record.t_end == 4.0
 
 
 def test_a_replacing_runtime_that_asks_nothing_past_a_kept_stop_keeps_it_committed() -> None:

@@ -471,6 +471,10 @@ class Runtime:
         elif self._split(held, rec, now, fallback=True, replace_queue=deep):
             if deep:
                 self._early_handoff(held, now)
+                if self._current is None:  # the robot ran out meanwhile: start it now
+                    self._boundary(now)
+                    if self._done:
+                        return
             else:
                 self._held = held
             self._maybe_refresh(now)
