@@ -12,7 +12,7 @@ from livevln.adapters.navigators.route import RouteNavigator
 from livevln.adapters.robots.route import RouteRobot
 from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import Distribution, Profile, UnitTiming
-from livevln.core import BudgetConfig, Runtime, make_config
+from livevln.core import BudgetConfig, Phase, Runtime, make_config
 from livevln.core.events import Outcome, Role
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
@@ -64,6 +64,17 @@ def check_timeline(record: EpisodeRecord) -> None:
         assert a.t_done is not None and a.t_done <= b.t_issue + EPS  # one unit at a time
 
 
+_CHECK = Runtime._check
+
+
+def _never_idle_with_released_units(rt: Runtime, before: Phase, event_type: type) -> None:
+    """The transition table's check, and: a robot never stands still while released units
+    wait (a reply that released them must start them)."""
+    _CHECK(rt, before, event_type)
+    assert not (rt.phase in (Phase.WAITING, Phase.BOOTSTRAP) and rt.queue), (
+        f"standing still with released units {rt.queue} after {event_type.__name__}")
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(profile=profiles(), variant=st.sampled_from(list(VARIANTS)),
        index=st.integers(0, 10_000), lengths=st.sampled_from(["short", "r2r"]))
@@ -71,7 +82,9 @@ def test_every_runtime_executes_exactly_the_intended_route(
     profile: Profile, variant: str, index: int, lengths: str
 ) -> None:
     episode = generate_route(3, index, PRESETS[profile.navigator], lengths)
-    result = run_episode(variant, profile, episode, seed=index, time_limit_s=None)
+    with pytest.MonkeyPatch.context() as patch:  # after every event and poll: never idle
+        patch.setattr(Runtime, "_check", _never_idle_with_released_units)
+        result = run_episode(variant, profile, episode, seed=index, time_limit_s=None)
     record = result.record
     assert record.outcome is Outcome.STOPPED
     # No unit run twice, none skipped: the robot ran exactly the consistent navigator's plan.
