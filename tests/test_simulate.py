@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
 from livevln.adapters.timemodel import load_profile
+from livevln.adapters.timemodel.profile import Distribution
 from livevln.cli.main import main
 from livevln.core.metrics import CONTINUITY_METRICS
 from livevln.experiments.paper import CALIBRATION_METRICS, PAPER_ROWS
-from livevln.experiments.simulate import SimulateConfig, simulate_profile
+from livevln.experiments.simulate import SimulateConfig, simulate_profile, unfinished
 from livevln.motion.trace import MOTION_METRICS
 
 
@@ -98,3 +100,14 @@ def test_every_option_of_every_command_has_help() -> None:
                for name, sub in commands.choices.items() for action in sub._actions
                if not isinstance(action, argparse._HelpAction) and not action.help]
     assert missing == []
+
+
+def test_episodes_that_do_not_stop_are_named() -> None:
+    """A timing-only episode should reach STOP; one cut by a limit is reported, not buried
+    in a mean (a runtime that stands still for good shows here)."""
+    base = load_profile("navida-g1")
+    slow = dataclasses.replace(base, inference=Distribution("constant", 200.0, 0.0))
+    config = SimulateConfig(runtimes=("blocking",), episodes=2)
+    lines = unfinished([simulate_profile(slow, config)])
+    assert lines == ["navida-g1, blocking: 2 of 2 episodes did not stop (2 time_limit)"]
+    assert unfinished([simulate_profile(base, config)]) == []

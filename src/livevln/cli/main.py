@@ -357,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
             "profiles, in virtual time, and print the paper's Table II layout, the waiting after "
             "the bootstrap round with the reductions against blocking, and the freshness of each "
             "unit's observation (its age, and the commanded motion since it). --report DIR adds "
-            "a Pareto chart per profile (after-boot waiting against staleness) and an HTML page."
+            "a Pareto chart per profile (after-boot waiting against staleness) and an HTML page. "
+            "Episodes that end at a limit instead of STOP are named on stderr."
         ),
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -1031,7 +1032,12 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.motion import blended, parse_mode
-    from livevln.experiments.simulate import SimulateConfig, documents_json, simulate_profile
+    from livevln.experiments.simulate import (
+        SimulateConfig,
+        documents_json,
+        simulate_profile,
+        unfinished,
+    )
     from livevln.experiments.tables import render_tables, tables_for
 
     console = make_console(stderr=fmt != "table")
@@ -1053,6 +1059,8 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     n_eps = len(loaded) * len(runtimes) * episodes
     console.print(f"{n_eps} episodes in {elapsed:.2f} s of wall time "
                   f"({1000 * elapsed / n_eps:.2f} ms per episode)")
+    for line in unfinished(docs):
+        print(f"livevln simulate: warning: {line}", file=sys.stderr)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(documents_json(docs))

@@ -48,6 +48,23 @@ def simulate_profile(
     return summarize(profile, settings, entries)
 
 
+def unfinished(docs: Sequence[dict[str, Any]]) -> list[str]:
+    """A line for every runtime of every profile some of whose episodes did not reach STOP
+    (a limit or an error): in a timing-only run every episode should stop."""
+    lines = []
+    for doc in docs:
+        name = doc["config"]["profile"]["name"]
+        for runtime, entry in doc["runtimes"].items():
+            outcomes: dict[str, int] = entry["outcomes"]
+            others = {k: n for k, n in sorted(outcomes.items()) if k != "stopped"}
+            if others:
+                total = sum(outcomes.values())
+                how = ", ".join(f"{n} {k}" for k, n in others.items())
+                lines.append(f"{name}, {runtime}: {sum(others.values())} of {total} episodes "
+                             f"did not stop ({how})")
+    return lines
+
+
 def documents_json(docs: Sequence[dict[str, Any]]) -> str:
     """What ``livevln simulate --json`` writes: one document, or a list for several profiles."""
     payload: Any = docs[0] if len(docs) == 1 else list(docs)
