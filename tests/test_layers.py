@@ -62,24 +62,24 @@ def test_world_imports_only_the_core_and_itself() -> None:
                 assert name.startswith(("livevln.core", "livevln.world")), f"{path.name}: {name}"
 
 
-def test_robot_client_imports_without_sim_report_or_ml_packages() -> None:
-    code = (
-        "import sys; import livevln.drivers.realtime, livevln.adapters.navigators.remote, "
-        "livevln.adapters.robots.http, livevln.adapters.robots.timed; "
-        "heavy = {'mujoco', 'matplotlib', 'torch', 'transformers', 'skfmm'}; "
-        "print(sorted(heavy & set(sys.modules)))"
-    )
+def _heavy_imported(modules: str, heavy: set[str]) -> list[str]:
+    """The packages of ``heavy`` that importing ``modules`` (comma-separated) loads, in a
+    fresh interpreter."""
+    code = (f"import sys; import {modules}; "
+            f"print(sorted(set({sorted(heavy)!r}) & {{n.split('.')[0] for n in sys.modules}}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    return list(ast.literal_eval(out.stdout.strip()))
+
+
+def test_robot_client_imports_without_sim_report_or_ml_packages() -> None:
+    modules = ("livevln.drivers.realtime, livevln.adapters.navigators.remote, "
+               "livevln.adapters.robots.http, livevln.adapters.robots.timed")
+    heavy = {"mujoco", "matplotlib", "torch", "transformers", "skfmm"}
+    assert _heavy_imported(modules, heavy) == []
 
 
 def test_serve_and_its_scale_out_import_without_ray_or_fastapi() -> None:
     """``serve --ray-serve`` imports ray, fastapi and starlette only when it deploys."""
-    code = (
-        "import sys; import livevln.cli.main, livevln.cli.deploy, "
-        "livevln.adapters.transport.server, livevln.adapters.transport.ray_serve; "
-        "heavy = {'ray', 'fastapi', 'starlette', 'uvicorn'}; "
-        "print(sorted(heavy & {n.split('.')[0] for n in sys.modules}))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    modules = ("livevln.cli.main, livevln.cli.deploy, livevln.adapters.transport.server, "
+               "livevln.adapters.transport.ray_serve")
+    assert _heavy_imported(modules, {"ray", "fastapi", "starlette", "uvicorn"}) == []

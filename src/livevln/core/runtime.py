@@ -471,10 +471,8 @@ class Runtime:
         elif self._split(held, rec, now, fallback=True, replace_queue=deep):
             if deep:
                 self._early_handoff(held, now)
-                if self._current is None:  # the robot ran out meanwhile: start it now
-                    self._boundary(now)
-                    if self._done:
-                        return
+                if self._done:
+                    return
             else:
                 self._held = held
             self._maybe_refresh(now)
@@ -484,7 +482,8 @@ class Runtime:
 
     def _early_handoff(self, held: _Held, now: float) -> None:
         """A refresh's reply is released behind the queued units it froze; the rest of the
-        queue and the held reply are dropped; the next round is sensed just in time."""
+        queue and the held reply are dropped; the next round is sensed just in time. A robot
+        that ran out of units meanwhile starts on them at once, as in ``_replace_queue``."""
         self._held = None
         self._amend = None  # the old guard's round is no longer what this guard hides
         self._rounds[held.round].applied = True
@@ -499,6 +498,8 @@ class Runtime:
         # The running and kept units finish before the guard starts: their steps are frames too.
         ahead = total_steps([*self._running_units(), *(q.unit for q in kept)])
         self._sense_at = start + self._jit_offset(held.guard, t_guard, start, ahead)
+        if self._current is None:
+            self._boundary(now)
 
     def _maybe_refresh(self, now: float) -> None:
         """While a unit runs and either a reply is held, or the next round waits for its

@@ -113,11 +113,15 @@ class ServerModel:
         (compute-bound: a batch adds them up)."""
         return self.encode_s(frames, images) + self.prefill_per_token_s * self.prompt_size(images)
 
+    def answer_tokens(self, units: int) -> int:
+        """The tokens decoded for an answer of ``units`` units: theirs, and one that ends it."""
+        return self.tokens_per_unit * units + 1
+
     def decode_s(self, units: list[int]) -> float:
         """Decode of a batch whose answers have ``units`` units each."""
         if not units:
             return 0.0
-        steps = self.tokens_per_unit * max(units) + 1
+        steps = self.answer_tokens(max(units))
         return steps * self.decode_per_token_s * (1.0 + self.decode_batch_share
                                                   * (len(units) - 1))
 
@@ -135,7 +139,7 @@ class ServerModel:
             return self.pass_time([(frames, images, units)])
         tokens = self.prompt_size(images)
         steps = max(1, math.ceil(tokens / self.step_tokens))
-        decode = self.tokens_per_unit * units + 1
+        decode = self.answer_tokens(units)
         return (steps * self.pass_s + self.prefill_per_token_s * tokens
                 + self.encode_s(frames, images) + decode * (self.pass_s + self.decode_per_token_s))
 
@@ -269,7 +273,7 @@ class ContinuousServer(_Server):
         room = m.max_batch - len(self._running)
         for job in self._take(max(0, room)):
             self._running.append(_Sequence(job, m.prompt_size(job.images),
-                                           m.tokens_per_unit * job.units + 1,
+                                           m.answer_tokens(job.units),
                                            m.jitter(self._rng)))
         for seq in self._running:
             seq.job.batch = max(seq.job.batch, len(self._running))
@@ -314,7 +318,7 @@ class ContinuousServer(_Server):
             if seq.t_first is None:
                 seq.t_first = t
             job = seq.job
-            decoded = per_unit * job.units + 1 - seq.decode
+            decoded = self.model.answer_tokens(job.units) - seq.decode
             units = decoded // per_unit if per_unit > 0 else 0
             if seq.decode > 0 and units > job.streamed:  # the finished reply comes at its end
                 job.streamed = units
@@ -325,7 +329,7 @@ class ContinuousServer(_Server):
         for seq in finished:
             job = seq.job
             job.t_end = t
-            tokens = self.model.tokens_per_unit * job.units + 1
+            tokens = self.model.answer_tokens(job.units)
             if seq.t_first is not None and tokens > 1:  # vLLM's mean_itl_ms
                 job.itl_s = (t - seq.t_first) / (tokens - 1)
             if self.model.queue_report == "admission":
