@@ -297,6 +297,9 @@ def test_the_late_share_follows_the_target() -> None:
 
 
 def _adaptive(budget: LatencyBudget | None = None, **overrides: object) -> Runtime:
+    """livevln-adaptive without hedges unless asked (the hedge tests below ask): these
+    tests follow one request at a time."""
+    overrides.setdefault("hedge", False)
     return Runtime(make_config("livevln-adaptive", "navida", ONE_S, **overrides),
                    budget=budget)
 
@@ -377,11 +380,11 @@ def _trained(config: BudgetConfig) -> LatencyBudget:
     return budget
 
 
-def _covered_round(budget: LatencyBudget) -> Runtime:
+def _covered_round(budget: LatencyBudget, **overrides: object) -> Runtime:
     """A confident model: psi for the next 1-frame request is 0.3 + 0.1 = 0.4 (no delta), the
     guard is one 1 s unit ending at 1.5, so just-in-time sensing senses at 1.5 - 0.4 = 1.1,
     under the guard (a covered round)."""
-    rt = _adaptive(budget)
+    rt = _adaptive(budget, **overrides)
     assert rt.budget is budget
     assert _bootstrap(rt, (FORWARD, LEFT, FORWARD), 0.5) == [Execute(0, FORWARD, 0, Role.GUARD)]
     assert rt.record.rounds[0].psi == pytest.approx(0.4)
@@ -455,6 +458,79 @@ def test_a_guard_that_ends_early_scores_its_round_in_time_longer() -> None:
     assert budget.model is not None
     assert budget.model.budget(2, 1.5) == pytest.approx(twins[0.35])
     assert twins[0.35] != pytest.approx(twins[0.15])
+
+
+def _hedged() -> tuple[Runtime, LatencyBudget]:
+    """Round 1 (sensed at 1.1) is unanswered when the guard runs out at 1.5, which is also
+    its 95% quantile (the trained latencies lie on a line: every quantile is 0.4 s): the
+    backup takes LEFT from the tail, and round 2 hedges round 1 from where the robot is."""
+    budget = _trained(make_config("livevln-adaptive", "navida", ONE_S).budget)
+    rt = _covered_round(budget, hedge=True)
+    assert rt.next_deadline() == pytest.approx(1.5)  # the hedge is armed
+    rt.handle(UnitDone(0), 1.5)
+    assert rt.poll(1.5) == [Execute(1, LEFT, 0, Role.BACKUP), Sense(2, (LEFT,), 0.0)]
+    assert rt.in_flight == 2 and rt.awaited == {1, 2}
+    assert rt.record.rounds[2].hedge_of == 1
+    rt.handle(RequestSent(2), 1.5)
+    return rt, budget
+
+
+def test_a_hedge_that_answers_first_is_used_and_the_round_still_measured() -> None:
+    rt, budget = _hedged()
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 1.9)  # replaces the tail behind the backup
+    assert kinds(rt.poll(1.9)) == ["Sense"]  # a deep refresh, as after any such reply
+    assert not {1, 2} & rt.awaited and rt.record.rounds[1].late is True  # a miss found it
+    rt.handle(UnitDone(1), 2.5)
+    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 2, Role.GUARD)
+    n = budget.n_samples
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 2.6)  # the round's own reply, later
+    assert rt.poll(2.6) == []
+    assert rt.executing == 2 and rt.record.n_stale == 0
+    assert rt.record.rounds[1].t_recv == 2.6 and not rt.record.rounds[1].applied
+    assert budget.n_samples == n + 1  # the latency that made it hedge is in the model
+
+
+def test_a_round_that_answers_before_its_hedge_is_used_and_the_hedge_only_measured() -> None:
+    rt, budget = _hedged()
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT, FORWARD)), 1.8)  # LEFT ran as the backup
+    rt.poll(1.8)
+    held = rt.held
+    assert not {1, 2} & rt.awaited and held is not None and held[0] == RIGHT  # a refresh is out
+    n = budget.n_samples
+    rt.handle(ReplyReceived(2, (FORWARD, FORWARD)), 2.0)
+    assert rt.poll(2.0) == [] and rt.held == held  # replaces nothing
+    assert budget.n_samples == n + 1 and rt.record.n_stale == 0
+    rt.handle(UnitDone(1), 2.5)
+    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 1, Role.GUARD)
+    assert [r.round for r in rt.record.rounds if r.hedge_of is not None] == [2]
+
+
+def test_a_failed_hedge_leaves_its_round_awaited_and_counts_no_failure() -> None:
+    rt, _ = _hedged()
+    rt.handle(ReplyFailed(2, "server error"), 1.7)
+    assert rt.poll(1.7) == [] and rt.in_flight == 1 and rt.awaited == {1}
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 1.8)
+    rt.poll(1.8)
+    assert rt.held == (RIGHT,) and "a hedge" in (rt.record.rounds[2].failed or "")
+
+
+def test_a_hedged_round_that_fails_leaves_the_hedge_to_answer() -> None:
+    rt, _ = _hedged()
+    rt.handle(ReplyFailed(1, "server error"), 1.7)
+    assert rt.poll(1.7) == [] and rt.awaited == {2}
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 1.9)
+    rt.poll(1.9)
+    rt.handle(UnitDone(1), 2.5)
+    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 2, Role.GUARD)
+    assert rt.phase is Phase.RUNNING
+
+
+def test_a_runtime_without_hedges_arms_none() -> None:
+    budget = _trained(make_config("livevln-adaptive", "navida", ONE_S).budget)
+    rt = _covered_round(budget)  # hedge=False
+    assert rt.next_deadline() == rt.config.time_limit_s  # nothing but the episode's limit
+    rt.handle(UnitDone(0), 1.5)
+    assert rt.poll(1.5) == [Execute(1, LEFT, 0, Role.BACKUP)]
 
 
 def test_a_refresh_that_rolls_over_into_the_next_guard_and_misses_it_is_late() -> None:
@@ -549,6 +625,9 @@ def test_continuous_motion_refuses_refresh() -> None:
     continuous = runtime_config("livevln-adaptive", profile, MotionMode.CONTINUOUS)
     assert discrete.refresh is True and discrete.stop_margin_s == 0.0
     assert continuous.refresh is False and continuous.stop_margin_s > 0.0
+    assert discrete.hedge is True and continuous.hedge is False  # a hedge is a deep refresh
+    with pytest.raises(ConfigError, match="hedge needs refresh"):
+        RuntimeConfig(name="x", horizon=3, hedge=True)
 
 
 def test_a_deep_refresh_replaces_the_released_queue_behind_the_running_unit() -> None:
@@ -633,3 +712,26 @@ def test_a_deep_refresh_waits_for_the_deep_level_and_a_gap_refresh_needs_no_held
     assert refresh.pending == (FORWARD,) and eager.held is None  # the running unit alone
     # Needed when the released units run out: the running unit and LEFT, 1 s each.
     assert eager.need_by(refresh.round) == pytest.approx(2.3)
+
+
+def test_hedges_cut_the_wait_on_a_heavy_tail_and_the_fleet_runtime_sends_none() -> None:
+    """The same 40 cloud episodes (a Pareto round trip) with and without hedges: hedging waits
+    less after the bootstrap, at a few extra requests; livevln-fleet never hedges."""
+    profile = load_profile("cloud")
+    episodes = [generate_route(0, i, PRESETS["navida"]) for i in range(40)]
+
+    def run(name: str, **overrides: object) -> tuple[float, float, float]:
+        carried: dict[str, LatencyBudget] = {}
+        wait = requests = hedges = 0.0
+        for episode in episodes:
+            m = run_episode(name, profile, episode, 0, carried=carried, **overrides).metrics
+            wait += m["t_wait_after_boot"]
+            requests += m["n_request"]
+            hedges += m["n_hedge"]
+        return wait, requests, hedges
+
+    hedged, plain, fleet = run("livevln-adaptive"), run("livevln-adaptive", hedge=False), \
+        run("livevln-fleet")
+    assert plain[2] == 0 and fleet[2] == 0
+    assert 0 < hedged[2] < 0.1 * hedged[1]  # a few requests in a hundred
+    assert hedged[0] < plain[0]

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import random
 import threading
 import time
+from typing import Any
 
 import pytest
 from helpers import assert_lines_are_final
@@ -16,6 +18,7 @@ from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import Distribution
 from livevln.core import Runtime, make_config
+from livevln.core.budget import LatencyBudget
 from livevln.core.events import Execute, Outcome, Sense
 from livevln.core.metrics import continuity_metrics
 from livevln.core.variants import PRESETS
@@ -280,3 +283,87 @@ def test_a_reset_that_fails_ends_the_episode_before_it_starts() -> None:
     assert record.outcome is Outcome.ERROR
     assert record.reason == "robot fault: reset failed: OSError: GET /pose: refused"
     assert robot.halts >= 1 and not record.units
+
+
+class StallOnce:
+    """A steady profile's timing whose ``stall``-th inference (from 0) takes ``stall_s``: one
+    request lost in a WAN's tail, which a hedge from a fresh observation escapes."""
+
+    def __init__(self, timing: Any, stall: int, stall_s: float) -> None:
+        self.timing, self.stall, self.stall_s = timing, stall, stall_s
+        self.calls = 0
+        self._lock = threading.Lock()
+
+    def sense_s(self) -> float:
+        return float(self.timing.sense_s())
+
+    def inference_s(self, *, frames: int, units: int, t: float, steps: int = 0) -> float:
+        with self._lock:
+            index, self.calls = self.calls, self.calls + 1
+        if index == self.stall:
+            return self.stall_s
+        return float(self.timing.inference_s(frames=frames, units=units, t=t, steps=steps))
+
+    def unit_s(self, unit: Any) -> float:
+        return float(self.timing.unit_s(unit))
+
+    def duration_prior(self) -> Any:
+        return self.timing.duration_prior()
+
+
+class OneAtATime:
+    """A navigator that answers one request at a time (it does not say ``concurrent``)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def infer(self, request: Any) -> Any:
+        return self.inner.infer(request)
+
+
+def _session_budget() -> LatencyBudget:
+    """livevln-adaptive's budget after a session of 0.2-0.6 s latencies: confident, its 95%
+    quantile well above the steady profile's 0.25 s, so only the stalled request is hedged."""
+    budget = LatencyBudget(make_config("livevln-adaptive", "navida").budget)
+    rng = random.Random(0)
+    for _ in range(60):
+        budget.update(rng.uniform(0.2, 0.6), rng.randint(1, 4), 0.0)
+    assert budget.confident
+    return budget
+
+
+def test_a_hedge_on_a_concurrent_navigator_escapes_a_stalled_request() -> None:
+    """The same episode with one request stalled 6 s, hedged (two inference threads) and on a
+    navigator that answers one request at a time (hedges off): the hedge's reply is used, the
+    robot runs the whole route, and it waits less than without the hedge."""
+    profile = _steady()
+    episode = generate_route(0, 1, PRESETS["navida"])
+    scale = 0.1
+    waits = {}
+    for concurrent in (True, False):
+        timing = StallOnce(profile.for_episode(0, 1), stall=4, stall_s=6.0)
+        inner = RouteNavigator(episode.units, 3)
+        navigator: Any = DelayedNavigator(inner if concurrent else OneAtATime(inner), timing,
+                                          scale)
+        robot = RouteRobot()
+        runtime = Runtime(make_config("livevln-adaptive", "navida", profile.duration_prior()),
+                          budget=_session_budget())
+        driver = RealtimeDriver(runtime, navigator, TimedRobot(robot, timing, scale),
+                                time_scale=scale)
+        assert runtime.config.hedge is concurrent
+        record = _run_bounded(driver)
+        assert record.outcome is Outcome.STOPPED
+        assert robot.executed == [p for p in episode.primitives if not p.is_stop]
+        hedges = [r for r in record.rounds if r.hedge_of is not None]
+        if concurrent:
+            stalled = record.rounds[4]
+            (hedge,) = [r for r in hedges if r.hedge_of == stalled.round]
+            assert hedge.applied and not stalled.applied
+            assert stalled.t_recv is None or stalled.t_recv > (hedge.t_recv or 0.0)
+        else:
+            assert hedges == []
+        waits[concurrent] = continuity_metrics(record)["t_wait_after_boot"]
+    assert waits[True] < waits[False]

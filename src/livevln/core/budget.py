@@ -88,6 +88,13 @@ class LatencyBudget:
             return self.model.budget(frames, t, self.config.refresh_level)
         return self.estimate(frames, t)
 
+    def hedge_budget(self, frames: int, t: float) -> float:
+        """How long a round waits for its reply before it is hedged: the model's quantile at
+        ``hedge_level`` once confident (ADAPTIVE), else psi."""
+        if self.model is not None and self.model.confident:
+            return self.model.budget(frames, t, self.config.hedge_level)
+        return self.psi(frames, t)
+
     def feedback(self, late: bool) -> None:
         """ADAPTIVE: whether a covered round's reply came after its guard's end."""
         if self.model is not None:

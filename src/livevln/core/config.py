@@ -84,6 +84,9 @@ class BudgetConfig:
     # A deep refresh (its reply replaces released units) only if a reply at this quantile
     # lands before the running unit ends: a late one shortens the plan it replaces.
     deep_level: float = 0.75
+    # A hedge (a second request for a round still unanswered) once the round is older than
+    # the model's quantile at this level (runtime.hedge).
+    hedge_level: float = 0.9
 
     def __post_init__(self) -> None:
         require_finite(self, "budget")
@@ -107,6 +110,8 @@ class BudgetConfig:
             raise ConfigError(f"budget.refresh_level must be in (0, 1), got {self.refresh_level}")
         if not 0.0 < self.deep_level < 1.0:
             raise ConfigError(f"budget.deep_level must be in (0, 1), got {self.deep_level}")
+        if not 0.0 < self.hedge_level < 1.0:
+            raise ConfigError(f"budget.hedge_level must be in (0, 1), got {self.hedge_level}")
         if not 0.0 <= self.aci_gain <= 1.0:
             raise ConfigError(f"budget.aci_gain must be in [0, 1], got {self.aci_gain}")
         if not 0.0 < self.forget <= 1.0:
@@ -156,6 +161,9 @@ class RuntimeConfig:
     max_backups: int = 3  # consecutive backups (steps, or units for UNIT) after a miss
     backup_while_due: bool = True  # STEP: stop backing up once the reply is later than plausible
     refresh: bool = False  # HOLD: sense again while a reply is held early; a newer one replaces it
+    # HOLD with refresh: a round unanswered at the budget's hedge_level quantile is asked again
+    # from a fresh observation; whichever reply comes first is the round's (The Tail at Scale).
+    hedge: bool = False
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     durations: DurationPrior = field(default_factory=DurationPrior)
     queue_threshold: float = 0.5  # QUEUE trigger: send when remaining / H <= this
@@ -214,6 +222,8 @@ class RuntimeConfig:
             )
         if self.refresh and self.apply is ApplyMode.REPLACE:
             raise ConfigError("runtime.refresh needs apply=hold: it replaces a held reply")
+        if self.hedge and not self.refresh:
+            raise ConfigError("runtime.hedge needs refresh: a hedge is a deep refresh")
         if self.refresh and self.stop_margin_s > 0:
             raise ConfigError("runtime.refresh cannot be used with continuous motion: the held "
                               "guard is promised to the base (stop_margin_s > 0)")

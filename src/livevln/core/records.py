@@ -35,6 +35,7 @@ class RoundRecord:
     failed: str | None = None  # why the round produced no usable reply
     applied: bool = False  # its continuation took effect (released at handoff, or queued)
     late: bool | None = None  # sensed under a guard: whether the guard ran out before the reply
+    hedge_of: int | None = None  # a hedge: the round it asked again for
 
     @property
     def l_si(self) -> float | None:

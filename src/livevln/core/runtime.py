@@ -216,6 +216,9 @@ class Runtime:
         self._queueing: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # servers' queue_s
         self._itls: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # ... and itl_s
         self._need_by: dict[int, float] = {}
+        self._hedge_at: float | None = None  # when the round in flight is hedged, if unanswered
+        self._hedged: _InFlight | None = None  # the round the hedge in flight asked again for
+        self._retired: dict[int, _InFlight] = {}  # hedged rounds a hedge answered: measured only
 
     # ---- public API ----------------------------------------------------------------------
 
@@ -285,11 +288,17 @@ class Runtime:
         out = {q.source_round for q in (*self._queue, *self._tail)}
         if self._current is not None:
             out.add(self._current.source_round)
-        if self._inflight is not None:
-            out.add(self._inflight.round)
+        out.update(self.awaited)
+        out.update(self._retired)  # a reply still to come is still measured
         if self._held is not None:
             out.add(self._held.round)
         return frozenset(out)
+
+    @property
+    def awaited(self) -> frozenset[int]:
+        """Rounds whose reply is awaited: the one in flight, and the round it hedges (a
+        request asked again from a fresh observation; whichever reply comes first is used)."""
+        return frozenset(f.round for f in (self._inflight, self._hedged) if f is not None)
 
     def need_by(self, round: int) -> float | None:
         """When round ``round``'s reply is needed: when the robot would run out of released
@@ -342,10 +351,14 @@ class Runtime:
             before = self.phase
             if self._deadline_end is not None and now >= self._deadline_end:
                 self._end(Outcome.TIME_LIMIT, "wall-time limit reached", now)
-            elif self._sense_at is not None and now >= self._sense_at:
-                self._sense_at = None
-                if self._inflight is None and self._held is None:
-                    self._request(now)
+            else:
+                if self._sense_at is not None and now >= self._sense_at:
+                    self._sense_at = None
+                    if self._inflight is None and self._held is None:
+                        self._request(now)
+                if self._hedge_at is not None and now >= self._hedge_at:
+                    self._hedge_at = None
+                    self._hedge(now)
             self._check(before, Tick)
         out, self._outbox = self._outbox, []
         return out
@@ -353,7 +366,8 @@ class Runtime:
     def next_deadline(self) -> float | None:
         if self._done or not self._started:
             return None
-        times = [t for t in (self._sense_at, self._deadline_end) if t is not None]
+        times = [t for t in (self._sense_at, self._hedge_at, self._deadline_end)
+                 if t is not None]
         return min(times) if times else None
 
     # ---- event handlers ------------------------------------------------------------------
@@ -368,6 +382,10 @@ class Runtime:
 
     def _on_sent(self, event: RequestSent, now: float) -> None:
         flight = self._inflight
+        if self._hedged is not None and self._hedged.round == event.round:
+            flight = self._hedged  # hedged before it was even sent
+        elif event.round in self._retired:
+            flight = self._retired[event.round]  # the other request answered before it was sent
         if flight is None or flight.round != event.round or flight.sent:
             raise LocalProtocolError(
                 f"RequestSent for round {event.round}, which is not awaiting sending"
@@ -376,13 +394,20 @@ class Runtime:
         self._rounds[event.round].t_send = now
 
     def _on_reply(self, event: ReplyReceived, now: float) -> None:
-        flight = self._inflight
-        if flight is None or flight.round != event.round:
-            self.record.n_stale += 1
+        flight, hedged = self._inflight, self._hedged
+        if flight is not None and hedged is not None and hedged.round == event.round:
+            # The hedged round's own reply came first: it is the round's; the hedge's reply
+            # will only be measured (the next round is sensed just in time, as usual).
+            self._retired[flight.round] = flight
+            self._need_by[flight.round] = math.inf
+            flight, self._hedged = hedged, None
+        elif flight is None or flight.round != event.round:
+            self._on_stale(event, now)
             return
         if not flight.sent:
             raise LocalProtocolError(f"reply for round {event.round} before its RequestSent")
         self._inflight = None
+        self._hedge_at = None
         rec = self._rounds[event.round]
         rec.t_recv = now
         if event.queue_s is not None:
@@ -420,6 +445,59 @@ class Runtime:
                 self._boundary(now)
             else:
                 self._maybe_refresh(now)
+
+    def _on_stale(self, event: ReplyReceived, now: float) -> None:
+        """A reply for a round no longer awaited. A hedged round that its hedge answered
+        first is still measured: the budget must see the latencies that made it hedge."""
+        flight = self._retired.pop(event.round, None)
+        if flight is None:
+            self.record.n_stale += 1
+            return
+        self._rounds[event.round].t_recv = now
+        latency = now - flight.t_sense
+        shift = (flight.shift or 0.0) if self._adaptive else 0.0
+        self.budget.update(latency + shift, flight.frames, flight.t_sense - self.record.t_start)
+        self._freeze_budget.update(latency)
+
+    def _arm_hedge(self, flight: _InFlight) -> None:
+        """Hedge ``flight`` if it is still unanswered at the budget's ``hedge_level`` quantile
+        (only a confident model knows how late that is)."""
+        if self.config.hedge and self.budget.confident:
+            self._hedge_at = flight.t_sense + self.budget.hedge_budget(
+                flight.frames, flight.t_sense - self.record.t_start)
+
+    def _hedge(self, now: float) -> None:
+        """The round in flight is older than the budget's ``hedge_level`` quantile: ask again
+        from a fresh observation, as a deep refresh (its reply replaces the released queue
+        behind the running unit). Whichever reply comes first is used; a hedge's reply that
+        comes second is a refresh, the round's is only measured. Not for a refresh (a held
+        reply stands in for it), nor behind a released STOP, nor to spare a loaded server."""
+        flight = self._inflight
+        if (flight is None or self._hedged is not None or self._held is not None
+                or self.economy or self._stop_queued()):
+            return
+        self._inflight = None
+        self._request(now, frozen=0)
+        hedge = self._inflight
+        if hedge is None:  # pragma: no cover - no STOP is queued, so a request is made
+            self._inflight = flight
+            return
+        self._hedged, self._hedge_at = flight, None
+        hedge.covered = False  # the hedged round's guard hides it; that round is scored
+        self._rounds[hedge.round].hedge_of = flight.round
+        self._need_by[hedge.round] = self._need_by.get(flight.round, now)
+
+    def _retire_hedged(self) -> None:
+        """A hedge's reply was used: the hedged round is scored now (late if a miss found it
+        in flight), and measured if its reply still comes."""
+        flight, self._hedged = self._hedged, None
+        if flight is None:
+            return
+        rec = self._rounds[flight.round]
+        if flight.covered:
+            rec.late = self._late_round == flight.round
+            self.budget.feedback(rec.late)
+        self._retired[flight.round] = flight
 
     def _on_streamed(self, event: ReplyStreamed, now: float) -> None:
         """The first units of the awaited reply (``use_streamed``): kept for the boundary
@@ -470,12 +548,16 @@ class Runtime:
             rec.failed = "empty continuation (a refresh: the held reply stays)"
         elif self._split(held, rec, now, fallback=True, replace_queue=deep):
             if deep:
+                self._retire_hedged()
                 self._early_handoff(held, now)
                 if self._done:
                     return
             else:
                 self._held = held
             self._maybe_refresh(now)
+            return
+        if self._hedged is not None:  # a hedge that cannot be used: the round is awaited again
+            self._inflight, self._hedged = self._hedged, None
             return
         if self._held is None and self._sense_at is None and not self._done:
             self._request(now)  # it stood in for the round due meanwhile
@@ -525,9 +607,18 @@ class Runtime:
 
     def _on_failed(self, event: ReplyFailed, now: float) -> None:
         flight = self._inflight
+        self._retired.pop(event.round, None)
+        if self._hedged is not None and self._hedged.round == event.round:
+            self._rounds[event.round].failed = f"{event.reason} (hedged: the hedge goes on)"
+            self._hedged = None
+            return
         if flight is None or flight.round != event.round:
             return
         self._inflight = None
+        if self._hedged is not None:  # the hedged round is awaited again
+            self._rounds[event.round].failed = f"{event.reason} (a hedge)"
+            self._inflight, self._hedged = self._hedged, None
+            return
         if self._held is not None or (flight.deep and self._stop_queued()):
             # A refresh: the held reply still hands off, or the released STOP still runs.
             self._rounds[event.round].failed = f"{event.reason} (a refresh)"
@@ -571,8 +662,9 @@ class Runtime:
             return
         # The released queue is exhausted and no reply is there: a miss.
         self.record.n_miss += 1
-        if self._inflight is not None:
-            self._late_round = self._inflight.round
+        awaited = self._hedged or self._inflight
+        if awaited is not None:
+            self._late_round = awaited.round
         if streamed is not None:
             self._issue_streamed(streamed, now)  # the awaited reply's first units, streamed
             return
@@ -689,8 +781,10 @@ class Runtime:
             # and its reply is needed when the guard runs out. Not behind a STOP, which ends
             # the episode unless the refresh's reply replaces it.
             if not self._stop_queued():
-                self._inflight.covered = True
-                self._need_by[self._inflight.round] = self._guard_end
+                flight = self._inflight
+                flight.covered = True
+                self._need_by[flight.round] = self._guard_end
+                self._arm_hedge(flight)
             return
         if self._done:
             return
@@ -715,8 +809,10 @@ class Runtime:
         if self._amend is not None:
             self.budget.amend(self._amend, shift)
             self._amend = None
-        elif self._inflight is not None and self._inflight.covered:
-            self._inflight.shift = shift
+        else:
+            awaited = self._hedged or self._inflight
+            if awaited is not None and awaited.covered:
+                awaited.shift = shift
 
     def _frames_now(self) -> int:
         """The frames a request sensed now would carry: steps finished since the last sense,
@@ -829,6 +925,8 @@ class Runtime:
         """Sense now and ask for the continuation after the pending prefix of this mode
         (``frozen``: after the running unit and the first ``frozen`` queued units only, a
         refresh whose reply replaces the rest of the queue)."""
+        if self._inflight is not None:
+            return  # a hedge goes on in the round's place: one request at a time, hedges apart
         cfg = self.config
         deep = frozen is not None  # FROZEN mode below sizes its own frozen prefix
         current = self._current
@@ -885,6 +983,8 @@ class Runtime:
             self._need_by[rnd] = now + self._running_left(now) + self.durations.total(queued)
         self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
                                    deep=deep)
+        if not refresh:
+            self._arm_hedge(self._inflight)
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
@@ -930,8 +1030,10 @@ class Runtime:
         self._close_idle(now)
         self._done = True
         self._inflight = None
+        self._hedged = None
         self._held = None
         self._sense_at = None
+        self._hedge_at = None
         self.record.t_end = now
         self.record.outcome = outcome
         self.record.reason = reason

@@ -90,13 +90,15 @@ def _livevln_adaptive(p: NavigatorPreset) -> dict[str, Any]:
     # Backups may spend the whole tail: the units a native loop would run from that plan.
     return {**_livevln(p), "sense": SenseTrigger.JIT,
             "budget": BudgetConfig(estimator=Estimator.ADAPTIVE, carry=True),
-            "backup_while_due": False, "max_backups": p.horizon * p.max_merge, "refresh": True}
+            "backup_while_due": False, "max_backups": p.horizon * p.max_merge, "refresh": True,
+            "hedge": True}
 
 
 def _livevln_fleet(p: NavigatorPreset) -> dict[str, Any]:
     # 0.2 s: the threshold of 0.05-0.5 s that let the most simulated robots share fleet-7b.
+    # No hedges: a fleet's robots spare their server the requests a hedge would add.
     return {**_livevln_adaptive(p), "economy_queue_s": 0.2, "economy_itl_ratio": 2.0,
-            "use_streamed": True}
+            "use_streamed": True, "hedge": False}
 
 
 def _lerobot_async(p: NavigatorPreset) -> dict[str, Any]:
@@ -165,11 +167,12 @@ VARIANT_HELP: dict[str, str] = {
     "livevln-ours": "ours: SRTT budget and just-in-time sensing together",
     "livevln-adaptive": "ours: a latency model of frames and episode time, kept across episodes, "
                         "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
-                        "while a reply is held, backups through the tail",
+                        "while a reply is held, a hedge for a round unanswered at the 90% "
+                        "quantile, backups through the tail",
     "livevln-fleet": "ours, load-aware: livevln-adaptive until the server reports 0.2 s of "
                      "queueing or a decode at half the fastest speed seen, then whole replies "
-                     "and no refreshes (fewer requests); a waiting robot starts on a streamed "
-                     "reply's first units",
+                     "and no refreshes (fewer requests); no hedges; a waiting robot starts on "
+                     "a streamed reply's first units",
 }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import threading
@@ -39,6 +40,7 @@ from livevln.ports.navigator import (
     NavReply,
     NavRequest,
     Observation,
+    answers_concurrently,
     supports_streaming,
 )
 from livevln.ports.robot import CommitAware, Robot
@@ -93,7 +95,9 @@ class RealtimeDriver:
     """Runs one episode in real time.
 
     The core lives on the calling thread; an execution thread runs ``robot.execute`` (blocking,
-    one unit at a time) and an inference thread senses, sends and waits for the navigator. Every
+    one unit at a time) and an inference thread senses, sends and waits for the navigator (two,
+    for a runtime that hedges on a navigator that answers concurrently; on one that does not,
+    the runtime's hedges are turned off, since a hedge would wait behind its round). Every
     timestamp is taken where it happens and divided by ``time_scale``, so the core and its
     metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
     Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
@@ -121,6 +125,9 @@ class RealtimeDriver:
     ) -> None:
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        if runtime.config.hedge and not answers_concurrently(navigator):
+            # A hedge would wait behind the request it hedges: one request at a time.
+            runtime.config = dataclasses.replace(runtime.config, hedge=False)
         self.runtime = runtime
         self.navigator = navigator
         # A runtime that starts on streamed units, on a navigator that streams them.
@@ -139,6 +146,7 @@ class RealtimeDriver:
         self._events: queue.Queue[Any] = queue.Queue()
         self._exec_q: queue.Queue[Any] = queue.Queue()
         self._sense_q: queue.Queue[Any] = queue.Queue()
+        self._sense_lock = threading.Lock()  # a hedge's thread senses beside the other's
         self._t0 = 0.0
         self._last = 0.0
         self._steps_done = 0
@@ -183,7 +191,8 @@ class RealtimeDriver:
                 return
             command, steps, need_by = item
             try:
-                frame = self.robot.sense()
+                with self._sense_lock:
+                    frame = self.robot.sense()
             except Exception as exc:  # a camera fault ends the episode; it must not hang it
                 self._events.put(_Fault(f"sensing failed: {type(exc).__name__}: {exc}",
                                         self.now()))
@@ -221,8 +230,11 @@ class RealtimeDriver:
             self._t0 = self.clock()
             self._feed(Abort(f"robot fault: reset failed: {type(exc).__name__}: {exc}"), 0.0)
             return self.runtime.record  # the End it caused halted the robot
+        # A runtime that hedges has two requests in flight at times: a thread for each.
+        n_infer = 2 if self.runtime.config.hedge else 1
         threads = [threading.Thread(target=self._execution, name="livevln-exec", daemon=True),
-                   threading.Thread(target=self._inference, name="livevln-infer", daemon=True)]
+                   *(threading.Thread(target=self._inference, name=f"livevln-infer-{i}",
+                                      daemon=True) for i in range(n_infer))]
         for thread in threads:
             thread.start()
         self._t0 = self.clock()
@@ -251,7 +263,8 @@ class RealtimeDriver:
             self._drain_queue(self._exec_q)  # units released but not started never start
             self._halt()
             self._exec_q.put(_STOP)
-            self._sense_q.put(_STOP)
+            for _ in threads[1:]:
+                self._sense_q.put(_STOP)
             threads[0].join(timeout=0.1)
             if threads[0].is_alive():  # it may have started a unit just as the episode ended
                 self._halt()
@@ -348,7 +361,7 @@ class RealtimeDriver:
             self._steps_done += self.runtime.record.units[item.seq].unit.steps
             self._feed(UnitDone(item.seq), item.t)
         elif isinstance(item, _Sent):
-            if self.runtime.in_flight == item.round:
+            if item.round in self.runtime.awaited:
                 self._feed(RequestSent(item.round), item.t)
         elif isinstance(item, _Streamed):
             if self.runtime.in_flight == item.round:

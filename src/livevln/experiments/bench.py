@@ -165,7 +165,7 @@ METRIC_COLUMNS = (
     "ne", "os", "sr", "spl", "ndtw", "sdtw", "path_length", "stop_within_2m", "collisions",
     "n_round", "t_execution", "t_wait", "t_episode", "eta_wait", "n_pause", "t_wait_boot",
     "t_wait_after_boot", "n_pause_after_boot", "n_miss", "n_backup", "n_halt", "n_covered",
-    "n_late", "staleness",
+    "n_late", "n_hedge", "staleness",
     "staleness_m", "staleness_deg", "l_infer", "l_gap", "l_exec", "l_total", "n_steps",
     "n_request", "n_failed", "n_discarded", "n_disagree", "n_stop", "mean_speed", "peak_accel",
     "rms_jerk",

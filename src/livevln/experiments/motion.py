@@ -38,12 +38,13 @@ def blended(profile: Profile, blend_turns: bool) -> Profile:
 def runtime_settings(profile: Profile, mode: MotionMode) -> dict[str, Any]:
     """Overrides of a runtime's config for this mode: a continuous base crosses units at
     cruise speed and must be able to brake inside the guard; it is promised the held guard,
-    which a refreshed reply therefore may not replace (refresh off)."""
+    which a refreshed reply therefore may not replace (refresh off, and with it the hedges,
+    which are deep refreshes)."""
     if mode is MotionMode.DISCRETE:
         return {}
     motion = profile.require_motion()
     return {"durations": profile.duration_prior(mode), "stop_margin_s": motion.braking_s,
-            "refresh": False}
+            "refresh": False, "hedge": False}
 
 
 def runtime_config(name: str, profile: Profile, mode: MotionMode, **overrides: Any

@@ -63,6 +63,14 @@ def supports_streaming(navigator: object) -> bool:
     return callable(getattr(navigator, "infer_streaming", None))
 
 
+def answers_concurrently(navigator: object) -> bool:
+    """Whether a navigator answers two requests at once, from two threads, neither waiting
+    for the other (``concurrent = True``: stateless, one connection per request). A runtime
+    hedges a late round only on such a navigator: a hedge that waits behind the request it
+    hedges only adds load."""
+    return bool(getattr(navigator, "concurrent", False))
+
+
 @runtime_checkable
 class Navigator(Protocol):
     """A continuation generator D(o, pending; tail)."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from livevln.ports.navigator import Navigator, NavReply, NavRequest
+from livevln.ports.navigator import Navigator, NavReply, NavRequest, answers_concurrently
 from livevln.ports.timing import TimingModel
 
 
@@ -16,6 +16,10 @@ class DelayedNavigator:
         self.inner = inner
         self.timing = timing
         self.time_scale = time_scale
+
+    @property
+    def concurrent(self) -> bool:
+        return answers_concurrently(self.inner)
 
     def reset(self) -> None:
         self.inner.reset()

@@ -182,6 +182,7 @@ class ChatNavigator:
     """The Navigator port on an OpenAI-compatible chat-completions server."""
 
     inputs = ("rgb",)
+    concurrent = True  # a connection per request: a hedge need not wait for the one it hedges
 
     def __init__(self, config: ChatConfig) -> None:
         self.config = config

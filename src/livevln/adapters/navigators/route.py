@@ -18,6 +18,8 @@ class RouteNavigator:
     it; without one (skip mode) from the last step boundary it has passed.
     """
 
+    concurrent = True  # stateless: a hedge need not wait for the request it hedges
+
     def __init__(self, route: Sequence[ActionUnit], horizon: int) -> None:
         if not route or not route[-1].is_stop:
             raise ValueError("a route must end with STOP")
