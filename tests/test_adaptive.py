@@ -461,67 +461,72 @@ def test_a_guard_that_ends_early_scores_its_round_in_time_longer() -> None:
 
 
 def _hedged() -> tuple[Runtime, LatencyBudget]:
-    """Round 1 (sensed at 1.1) is unanswered when the guard runs out at 1.5, which is also
-    its 95% quantile (the trained latencies lie on a line: every quantile is 0.4 s): the
-    backup takes LEFT from the tail, and round 2 hedges round 1 from where the robot is."""
+    """Round 1 (sensed at 1.1) is unanswered at its 90% quantile, 1.5, when the guard runs
+    out (the trained latencies lie on a line: every quantile is 0.4 s). The robot still has
+    2 s of backups in the tail (LEFT, FORWARD), more than a fresh reply takes (0.4 s): the
+    hedge waits until 0.4 s of them are left, at 3.1, and then asks from where the robot is."""
     budget = _trained(make_config("livevln-adaptive", "navida", ONE_S).budget)
     rt = _covered_round(budget, hedge=True)
     assert rt.next_deadline() == pytest.approx(1.5)  # the hedge is armed
     rt.handle(UnitDone(0), 1.5)
-    assert rt.poll(1.5) == [Execute(1, LEFT, 0, Role.BACKUP), Sense(2, (LEFT,), 0.0)]
+    assert rt.poll(1.5) == [Execute(1, LEFT, 0, Role.BACKUP)]
+    assert rt.next_deadline() == pytest.approx(3.0)  # 2.0 s of units left, 0.5 s for a reply
+    rt.handle(UnitDone(1), 2.5)
+    assert rt.poll(2.5) == [Execute(2, FORWARD, 0, Role.BACKUP)]
+    (hedge,) = rt.poll(3.0)
+    assert hedge == Sense(2, (FORWARD,), pytest.approx(0.5))
     assert rt.in_flight == 2 and rt.awaited == {1, 2}
     assert rt.record.rounds[2].hedge_of == 1
-    rt.handle(RequestSent(2), 1.5)
+    rt.handle(RequestSent(2), 3.0)
     return rt, budget
 
 
 def test_a_hedge_that_answers_first_is_used_and_the_round_still_measured() -> None:
     rt, budget = _hedged()
-    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 1.9)  # replaces the tail behind the backup
-    assert kinds(rt.poll(1.9)) == ["Sense"]  # a deep refresh, as after any such reply
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 3.3)  # replaces what runs after the backup
+    rt.poll(3.3)
     assert not {1, 2} & rt.awaited and rt.record.rounds[1].late is True  # a miss found it
-    rt.handle(UnitDone(1), 2.5)
-    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 2, Role.GUARD)
+    rt.handle(UnitDone(2), 3.5)
+    assert rt.poll(3.5)[0] == Execute(3, RIGHT, 2, Role.GUARD)
     n = budget.n_samples
-    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 2.6)  # the round's own reply, later
-    assert rt.poll(2.6) == []
-    assert rt.executing == 2 and rt.record.n_stale == 0
-    assert rt.record.rounds[1].t_recv == 2.6 and not rt.record.rounds[1].applied
+    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 3.6)  # the round's own reply, later
+    assert rt.poll(3.6) == []
+    assert rt.executing == 3 and rt.record.n_stale == 0
+    assert rt.record.rounds[1].t_recv == 3.6 and not rt.record.rounds[1].applied
     assert budget.n_samples == n + 1  # the latency that made it hedge is in the model
 
 
 def test_a_round_that_answers_before_its_hedge_is_used_and_the_hedge_only_measured() -> None:
     rt, budget = _hedged()
-    rt.handle(ReplyReceived(1, (LEFT, RIGHT, FORWARD)), 1.8)  # LEFT ran as the backup
-    rt.poll(1.8)
-    held = rt.held
-    assert not {1, 2} & rt.awaited and held is not None and held[0] == RIGHT  # a refresh is out
+    rt.handle(ReplyReceived(1, (LEFT, FORWARD, RIGHT)), 3.2)  # LEFT, FORWARD ran as backups
+    rt.poll(3.2)
+    assert not {1, 2} & rt.awaited and rt.held == (RIGHT,)
     n = budget.n_samples
-    rt.handle(ReplyReceived(2, (FORWARD, FORWARD)), 2.0)
-    assert rt.poll(2.0) == [] and rt.held == held  # replaces nothing
+    rt.handle(ReplyReceived(2, (FORWARD, FORWARD)), 3.4)
+    assert rt.poll(3.4) == [] and rt.held == (RIGHT,)  # replaces nothing
     assert budget.n_samples == n + 1 and rt.record.n_stale == 0
-    rt.handle(UnitDone(1), 2.5)
-    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 1, Role.GUARD)
+    rt.handle(UnitDone(2), 3.5)
+    assert rt.poll(3.5)[0] == Execute(3, RIGHT, 1, Role.GUARD)
     assert [r.round for r in rt.record.rounds if r.hedge_of is not None] == [2]
 
 
 def test_a_failed_hedge_leaves_its_round_awaited_and_counts_no_failure() -> None:
     rt, _ = _hedged()
-    rt.handle(ReplyFailed(2, "server error"), 1.7)
-    assert rt.poll(1.7) == [] and rt.in_flight == 1 and rt.awaited == {1}
-    rt.handle(ReplyReceived(1, (LEFT, RIGHT)), 1.8)
-    rt.poll(1.8)
+    rt.handle(ReplyFailed(2, "server error"), 3.2)
+    assert rt.poll(3.2) == [] and rt.in_flight == 1 and rt.awaited == {1}
+    rt.handle(ReplyReceived(1, (LEFT, FORWARD, RIGHT)), 3.3)
+    rt.poll(3.3)
     assert rt.held == (RIGHT,) and "a hedge" in (rt.record.rounds[2].failed or "")
 
 
 def test_a_hedged_round_that_fails_leaves_the_hedge_to_answer() -> None:
     rt, _ = _hedged()
-    rt.handle(ReplyFailed(1, "server error"), 1.7)
-    assert rt.poll(1.7) == [] and rt.awaited == {2}
-    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 1.9)
-    rt.poll(1.9)
-    rt.handle(UnitDone(1), 2.5)
-    assert rt.poll(2.5)[0] == Execute(2, RIGHT, 2, Role.GUARD)
+    rt.handle(ReplyFailed(1, "server error"), 3.2)
+    assert rt.poll(3.2) == [] and rt.awaited == {2}
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 3.3)
+    rt.poll(3.3)
+    rt.handle(UnitDone(2), 3.5)
+    assert rt.poll(3.5)[0] == Execute(3, RIGHT, 2, Role.GUARD)
     assert rt.phase is Phase.RUNNING
 
 

@@ -86,7 +86,7 @@ class BudgetConfig:
     deep_level: float = 0.75
     # A hedge (a second request for a round still unanswered) once the round is older than
     # the model's quantile at this level (runtime.hedge).
-    hedge_level: float = 0.9
+    hedge_level: float = 0.85
 
     def __post_init__(self) -> None:
         require_finite(self, "budget")

@@ -145,6 +145,7 @@ class _InFlight:
     deep: bool = False  # a refresh that may replace the released queue behind its frozen part
     sent: bool = False
     streamed: tuple[ActionUnit, ...] = ()  # its reply's first units, streamed ahead of it
+    hedge_waited: bool = False  # its hedge waited once for the robot's units to run down
 
 
 @dataclass(slots=True)
@@ -469,12 +470,21 @@ class Runtime:
     def _hedge(self, now: float) -> None:
         """The round in flight is older than the budget's ``hedge_level`` quantile: ask again
         from a fresh observation, as a deep refresh (its reply replaces the released queue
-        behind the running unit). Whichever reply comes first is used; a hedge's reply that
-        comes second is a refresh, the round's is only measured. Not for a refresh (a held
-        reply stands in for it), nor behind a released STOP, nor to spare a loaded server."""
+        behind the running unit). Whichever reply comes first is used, the other is only
+        measured. Not while the robot has more to run (the rest of the running unit, the
+        released queue, the tail its backups may take) than a fresh reply at ``hedge_level``
+        takes: then once, later, when that is all it has left. Not for a refresh (a held reply
+        stands in for it), nor behind a released STOP, nor to spare a loaded server."""
         flight = self._inflight
         if (flight is None or self._hedged is not None or self._held is not None
                 or self.economy or self._stop_queued()):
+            return
+        left = self._running_left(now) + self.durations.total(
+            [q.unit for q in (*self._queue, *self._tail)])
+        lead = self.budget.hedge_budget(self._frames_now(), now - self.record.t_start)
+        if left > lead and not flight.hedge_waited:
+            flight.hedge_waited = True
+            self._hedge_at = now + (left - lead)
             return
         self._inflight = None
         self._request(now, frozen=0)

@@ -167,8 +167,8 @@ VARIANT_HELP: dict[str, str] = {
     "livevln-ours": "ours: SRTT budget and just-in-time sensing together",
     "livevln-adaptive": "ours: a latency model of frames and episode time, kept across episodes, "
                         "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
-                        "while a reply is held, a hedge for a round unanswered at the 90% "
-                        "quantile, backups through the tail",
+                        "while a reply is held, a hedge for a round unanswered at the 85% "
+                        "quantile once the robot is about to run out, backups through the tail",
     "livevln-fleet": "ours, load-aware: livevln-adaptive until the server reports 0.2 s of "
                      "queueing or a decode at half the fastest speed seen, then whole replies "
                      "and no refreshes (fewer requests); no hedges; a waiting robot starts on "
