@@ -461,7 +461,7 @@ def test_a_guard_that_ends_early_scores_its_round_in_time_longer() -> None:
 
 
 def _hedged() -> tuple[Runtime, LatencyBudget]:
-    """Round 1 (sensed at 1.1) is unanswered at its 90% quantile, 1.5, when the guard runs
+    """Round 1 (sensed at 1.1) is unanswered at its 85% quantile, 1.5, when the guard runs
     out (the trained latencies lie on a line: every quantile is 0.4 s). The robot still has
     2 s of backups in the tail (LEFT, FORWARD), more than a fresh reply takes (0.4 s): the
     hedge waits until 0.4 s of them are left, at 3.1, and then asks from where the robot is."""
@@ -528,6 +528,27 @@ def test_a_hedged_round_that_fails_leaves_the_hedge_to_answer() -> None:
     rt.handle(UnitDone(2), 3.5)
     assert rt.poll(3.5)[0] == Execute(3, RIGHT, 2, Role.GUARD)
     assert rt.phase is Phase.RUNNING
+
+
+def test_a_hedge_stands_in_when_its_rounds_own_reply_comes_first_but_cannot_be_used() -> None:
+    rt, _ = _hedged()
+    # LEFT and FORWARD ran as backups in its place: a reply that starts otherwise disagrees.
+    rt.handle(ReplyReceived(1, (RIGHT, RIGHT, RIGHT)), 3.2)
+    assert rt.poll(3.2) == []  # no third request: the hedge, sensed later, is awaited again
+    assert rt.in_flight == 2 and rt.record.n_disagree == 1
+    rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 3.3)
+    rt.poll(3.3)
+    rt.handle(UnitDone(2), 3.5)
+    assert rt.poll(3.5)[0] == Execute(3, RIGHT, 2, Role.GUARD)
+
+
+def test_the_bootstrap_round_is_never_hedged() -> None:
+    rt = _adaptive(_trained(make_config("livevln-adaptive", "navida", ONE_S).budget),
+                   hedge=True)
+    rt.handle(Start(), 0.0)
+    assert rt.poll(0.0) == [Sense(0, (), 0.0)]
+    rt.handle(RequestSent(0), 0.0)
+    assert rt.next_deadline() == rt.config.time_limit_s  # however long it takes
 
 
 def test_a_runtime_without_hedges_arms_none() -> None:
@@ -633,6 +654,8 @@ def test_continuous_motion_refuses_refresh() -> None:
     assert discrete.hedge is True and continuous.hedge is False  # a hedge is a deep refresh
     with pytest.raises(ConfigError, match="hedge needs refresh"):
         RuntimeConfig(name="x", horizon=3, hedge=True)
+    with pytest.raises(ConfigError, match="use_streamed"):
+        RuntimeConfig(name="x", horizon=3, refresh=True, hedge=True, use_streamed=True)
 
 
 def test_a_deep_refresh_replaces_the_released_queue_behind_the_running_unit() -> None:

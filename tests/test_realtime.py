@@ -325,7 +325,7 @@ class OneAtATime:
 
 
 def _session_budget() -> LatencyBudget:
-    """livevln-adaptive's budget after a session of 0.2-0.6 s latencies: confident, its 95%
+    """livevln-adaptive's budget after a session of 0.2-0.6 s latencies: confident, its 85%
     quantile well above the steady profile's 0.25 s, so only the stalled request is hedged."""
     budget = LatencyBudget(make_config("livevln-adaptive", "navida").budget)
     rng = random.Random(0)

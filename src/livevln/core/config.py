@@ -182,6 +182,10 @@ class RuntimeConfig:
     # requests' prefill shares the server's steps (vLLM reports it; a short prompt's queue
     # time does not show that load). None: never.
     economy_itl_ratio: float | None = None
+    # No hedge once the server reports this much queueing (the median queue_s of the last
+    # ECONOMY_REPLIES replies): a loaded server answers a hedge late too, and the hedge loads
+    # the requests of the robots that share it.
+    hedge_queue_s: float = 0.1
     # A robot with nothing to run starts on the first units of the reply it waits for as the
     # server streams them (ReplyStreamed), instead of backing up or standing still.
     use_streamed: bool = False
@@ -213,6 +217,8 @@ class RuntimeConfig:
         if self.economy_queue_s is not None and self.economy_queue_s < 0:
             raise ConfigError(
                 f"runtime.economy_queue_s must be >= 0, got {self.economy_queue_s}")
+        if self.hedge_queue_s < 0:
+            raise ConfigError(f"runtime.hedge_queue_s must be >= 0, got {self.hedge_queue_s}")
         if self.economy_itl_ratio is not None and not self.economy_itl_ratio > 1:
             raise ConfigError(
                 f"runtime.economy_itl_ratio must be > 1, got {self.economy_itl_ratio}")
@@ -224,6 +230,9 @@ class RuntimeConfig:
             raise ConfigError("runtime.refresh needs apply=hold: it replaces a held reply")
         if self.hedge and not self.refresh:
             raise ConfigError("runtime.hedge needs refresh: a hedge is a deep refresh")
+        if self.hedge and self.use_streamed:
+            raise ConfigError("runtime.hedge cannot be used with use_streamed: a hedge's deep "
+                              "refresh would hide its round's streamed units")
         if self.refresh and self.stop_margin_s > 0:
             raise ConfigError("runtime.refresh cannot be used with continuous motion: the held "
                               "guard is promised to the base (stop_margin_s > 0)")

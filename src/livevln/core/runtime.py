@@ -289,8 +289,7 @@ class Runtime:
         out = {q.source_round for q in (*self._queue, *self._tail)}
         if self._current is not None:
             out.add(self._current.source_round)
-        out.update(self.awaited)
-        out.update(self._retired)  # a reply still to come is still measured
+        out.update(self.outstanding)  # a reply still to come is still measured
         if self._held is not None:
             out.add(self._held.round)
         return frozenset(out)
@@ -300,6 +299,12 @@ class Runtime:
         """Rounds whose reply is awaited: the one in flight, and the round it hedges (a
         request asked again from a fresh observation; whichever reply comes first is used)."""
         return frozenset(f.round for f in (self._inflight, self._hedged) if f is not None)
+
+    @property
+    def outstanding(self) -> frozenset[int]:
+        """Every request whose reply may still come: the awaited ones, and one of a hedged pair
+        whose other reply was used (it is only measured)."""
+        return self.awaited | frozenset(self._retired)
 
     def need_by(self, round: int) -> float | None:
         """When round ``round``'s reply is needed: when the robot would run out of released
@@ -319,6 +324,11 @@ class Runtime:
         return (cfg.economy_itl_ratio is not None and floor is not None
                 and len(self._itls) >= ECONOMY_MIN_REPLIES
                 and _median(self._itls) >= cfg.economy_itl_ratio * floor)
+
+    @property
+    def _server_queues(self) -> bool:
+        """The server reports queueing of ``hedge_queue_s`` or more: no hedges."""
+        return bool(self._queueing) and _median(self._queueing) >= self.config.hedge_queue_s
 
     def handle(self, event: Event, now: float) -> None:
         before = self.phase
@@ -399,8 +409,7 @@ class Runtime:
         if flight is not None and hedged is not None and hedged.round == event.round:
             # The hedged round's own reply came first: it is the round's; the hedge's reply
             # will only be measured (the next round is sensed just in time, as usual).
-            self._retired[flight.round] = flight
-            self._need_by[flight.round] = math.inf
+            self._retire(flight)
             flight, self._hedged = hedged, None
         elif flight is None or flight.round != event.round:
             self._on_stale(event, now)
@@ -411,12 +420,7 @@ class Runtime:
         self._hedge_at = None
         rec = self._rounds[event.round]
         rec.t_recv = now
-        if event.queue_s is not None:
-            self._queueing.append(event.queue_s)
-        if event.itl_s is not None and event.itl_s > 0:
-            self._itls.append(event.itl_s)
-            if len(self._itls) >= ECONOMY_MIN_REPLIES:  # one fast reply is not the floor
-                self.budget.observe_itl(_median(list(self._itls)[-ECONOMY_MIN_REPLIES:]))
+        self._observe_load(event)
         latency = now - flight.t_sense
         if flight.covered:
             rec.late = self._late_round == flight.round
@@ -447,23 +451,38 @@ class Runtime:
             else:
                 self._maybe_refresh(now)
 
+    def _observe_load(self, event: ReplyReceived) -> None:
+        """What a reply says of the server's load: its queueing and time between tokens."""
+        if event.queue_s is not None:
+            self._queueing.append(event.queue_s)
+        if event.itl_s is not None and event.itl_s > 0:
+            self._itls.append(event.itl_s)
+            if len(self._itls) >= ECONOMY_MIN_REPLIES:  # one fast reply is not the floor
+                self.budget.observe_itl(_median(list(self._itls)[-ECONOMY_MIN_REPLIES:]))
+
     def _on_stale(self, event: ReplyReceived, now: float) -> None:
-        """A reply for a round no longer awaited. A hedged round that its hedge answered
-        first is still measured: the budget must see the latencies that made it hedge."""
+        """A reply for a round no longer awaited. One of a hedged pair that came second is
+        still measured: the budget must see the latencies that made it hedge."""
         flight = self._retired.pop(event.round, None)
         if flight is None:
             self.record.n_stale += 1
             return
         self._rounds[event.round].t_recv = now
-        latency = now - flight.t_sense
+        self._observe_load(event)
+        self._measure(flight, now - flight.t_sense)
+
+    def _measure(self, flight: _InFlight, latency: float) -> None:
+        """A retired request's latency (or, at the episode's end, how long it has waited so
+        far) into the budgets."""
         shift = (flight.shift or 0.0) if self._adaptive else 0.0
         self.budget.update(latency + shift, flight.frames, flight.t_sense - self.record.t_start)
         self._freeze_budget.update(latency)
 
     def _arm_hedge(self, flight: _InFlight) -> None:
         """Hedge ``flight`` if it is still unanswered at the budget's ``hedge_level`` quantile
-        (only a confident model knows how late that is)."""
-        if self.config.hedge and self.budget.confident:
+        (only a confident model knows how late that is). Not the bootstrap round: the robot
+        stands still for it whatever, and a cold server would get two first passes."""
+        if self.config.hedge and self.budget.confident and flight.round > 0:
             self._hedge_at = flight.t_sense + self.budget.hedge_budget(
                 flight.frames, flight.t_sense - self.record.t_start)
 
@@ -474,10 +493,11 @@ class Runtime:
         measured. Not while the robot has more to run (the rest of the running unit, the
         released queue, the tail its backups may take) than a fresh reply at ``hedge_level``
         takes: then once, later, when that is all it has left. Not for a refresh (a held reply
-        stands in for it), nor behind a released STOP, nor to spare a loaded server."""
+        stands in for it), nor behind a released STOP, nor to spare a loaded server, nor while
+        a request of an earlier pair is still out (a driver runs two at a time)."""
         flight = self._inflight
-        if (flight is None or self._hedged is not None or self._held is not None
-                or self.economy or self._stop_queued()):
+        if (flight is None or self._hedged is not None or self._retired or self._held is not None
+                or self.economy or self._stop_queued() or self._server_queues):
             return
         left = self._running_left(now) + self.durations.total(
             [q.unit for q in (*self._queue, *self._tail)])
@@ -507,7 +527,12 @@ class Runtime:
         if flight.covered:
             rec.late = self._late_round == flight.round
             self.budget.feedback(rec.late)
+        self._retire(flight)
+
+    def _retire(self, flight: _InFlight) -> None:
+        """One of a hedged pair whose other reply was used: only measured from now on."""
         self._retired[flight.round] = flight
+        self._need_by[flight.round] = math.inf
 
     def _on_streamed(self, event: ReplyStreamed, now: float) -> None:
         """The first units of the awaited reply (``use_streamed``): kept for the boundary
@@ -693,6 +718,9 @@ class Runtime:
             self._idle_since = now
             self.record.n_halt += 1
             self._outbox.append(Halt("no unit available: waiting for a reply"))
+            flight = self._inflight
+            if flight is not None and flight.hedge_waited and self._hedge_at is not None:
+                self._hedge_at = now  # the robot ran out sooner than its hedge waited for
 
     def _backup_candidate(self, now: float) -> _Queued | None:
         """The backup after a miss, taken from the front of the previous tail, or None (HALT).
@@ -936,7 +964,7 @@ class Runtime:
         (``frozen``: after the running unit and the first ``frozen`` queued units only, a
         refresh whose reply replaces the rest of the queue)."""
         if self._inflight is not None:
-            return  # a hedge goes on in the round's place: one request at a time, hedges apart
+            return  # one request in flight at a time (``_hedge`` sets the round aside first)
         cfg = self.config
         deep = frozen is not None  # FROZEN mode below sizes its own frozen prefix
         current = self._current
@@ -1016,11 +1044,23 @@ class Runtime:
                 self._request(now)
         else:
             self._sense_at = None
-            self._request(now)
+            self._ask_again(now)
         if self._current is None and not self._queue and self._idle_since is None:
             self._idle_since = now
             self.record.n_halt += 1
             self._outbox.append(Halt(f"round {rec.round} failed: {reason}"))
+
+    def _ask_again(self, now: float) -> None:
+        """After a failed round: its hedge, retired when the round's own reply came first,
+        is a newer request already out; it is awaited again instead of a new one."""
+        for rnd, flight in self._retired.items():
+            if self._rounds[rnd].hedge_of is not None and self._inflight is None:
+                del self._retired[rnd]
+                self._inflight = flight
+                self._need_by[rnd] = now + self._running_left(now) + self.durations.total(
+                    [q.unit for q in self._queue])
+                return
+        self._request(now)
 
     def _close_idle(self, now: float) -> None:
         if self._idle_since is not None:
@@ -1038,6 +1078,14 @@ class Runtime:
         if self._idle_since is not None:
             self.record.t_wait_trailing += now - self._idle_since
         self._close_idle(now)
+        for flight in self._retired.values():
+            # A reply that will never come is at least this slow: the budget must not lose
+            # the tail it belongs to (a short wait says nothing, and would pull it down).
+            waited = now - flight.t_sense
+            t = flight.t_sense - self.record.t_start
+            if waited >= self.budget.hedge_budget(flight.frames, t):
+                self._measure(flight, waited)
+        self._retired.clear()
         self._done = True
         self._inflight = None
         self._hedged = None

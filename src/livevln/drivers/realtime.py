@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import queue
 import threading
@@ -44,6 +45,8 @@ from livevln.ports.navigator import (
     supports_streaming,
 )
 from livevln.ports.robot import CommitAware, Robot
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,6 +130,8 @@ class RealtimeDriver:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         if runtime.config.hedge and not answers_concurrently(navigator):
             # A hedge would wait behind the request it hedges: one request at a time.
+            logger.info("%s: hedges off, %r answers one request at a time",
+                     runtime.config.name, navigator)
             runtime.config = dataclasses.replace(runtime.config, hedge=False)
         self.runtime = runtime
         self.navigator = navigator
@@ -189,6 +194,8 @@ class RealtimeDriver:
             item = self._sense_q.get()
             if item is _STOP:
                 return
+            if self._ended:  # queued before the episode ended: never sensed
+                continue
             command, steps, need_by = item
             try:
                 with self._sense_lock:
@@ -263,6 +270,7 @@ class RealtimeDriver:
             self._drain_queue(self._exec_q)  # units released but not started never start
             self._halt()
             self._exec_q.put(_STOP)
+            self._drain_queue(self._sense_q)  # requests not yet sensed are never sent
             for _ in threads[1:]:
                 self._sense_q.put(_STOP)
             threads[0].join(timeout=0.1)
@@ -270,8 +278,9 @@ class RealtimeDriver:
                 self._halt()
             # A request still in flight finishes (or meets its deadline) before the navigator
             # is used again for the next episode; its reply is dropped.
+            deadline = time.monotonic() + self.join_timeout_s
             for thread in threads:
-                thread.join(timeout=self.join_timeout_s)
+                thread.join(timeout=max(0.0, deadline - time.monotonic()))
             self._sync()
             self._publish(self._last)
         return self.runtime.record
@@ -361,7 +370,7 @@ class RealtimeDriver:
             self._steps_done += self.runtime.record.units[item.seq].unit.steps
             self._feed(UnitDone(item.seq), item.t)
         elif isinstance(item, _Sent):
-            if item.round in self.runtime.awaited:
+            if item.round in self.runtime.outstanding:
                 self._feed(RequestSent(item.round), item.t)
         elif isinstance(item, _Streamed):
             if self.runtime.in_flight == item.round:

@@ -245,7 +245,9 @@ def pareto_chart(points: Sequence[tuple[str, float, float]], on_frontier: Sequen
         avoid.append(ax.annotate("zoom at right", (zx[1], zy[1]), xytext=(3, 2),
                                  textcoords="offset points", ha="left", va="bottom",
                                  fontsize=8, color="0.35", style="italic"))
-        _place_labels(fig, axes[1], near, points, on_frontier)
+        # Every point the zoom shows gets its label there, also one past the cut.
+        shown = [p for p in points if zx[0] <= p[1] <= zx[1] and zy[0] <= p[2] <= zy[1]]
+        _place_labels(fig, axes[1], shown, points, on_frontier)
     _place_labels(fig, ax, labelled, points, on_frontier, avoid)
     return _save(plt, fig, path, layout=False)
 

@@ -24,6 +24,7 @@ import logging
 import re
 import socket
 import ssl
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -189,6 +190,7 @@ class ChatNavigator:
         self.grammar = grammar(config.grammar)
         self.model = config.model
         self.history: list[str] = []  # this episode's frames, as base64 JPEG
+        self._lock = threading.Lock()  # a hedge's call runs beside its round's (concurrent)
         self.calls = 0
         self.failures: list[str] = []
 
@@ -372,17 +374,19 @@ class ChatNavigator:
 
     def _infer(self, request: NavRequest, on_units: OnUnits | None) -> NavReply:
         started = time.perf_counter()
-        if not self.model:
-            try:
-                self.connect()
-            except (ServerError, ConfigError) as exc:
-                return self._failed(request, str(exc))
+        with self._lock:
+            if not self.model:
+                try:
+                    self.connect()
+                except (ServerError, ConfigError) as exc:
+                    return self._failed(request, str(exc))
         try:
             current = _jpeg_base64(request.observation.frame)
         except (ValueError, TypeError, OSError) as exc:
             return self._failed(request, f"bad frame: {exc}")
-        images = [*evenly_spaced(self.history, self.config.history), current]
-        self.history.append(current)
+        with self._lock:
+            images = [*evenly_spaced(self.history, self.config.history), current]
+            self.history.append(current)
         prefix = self.forced_prefix(request)
         body = self.body(request, images, prefix)
         streamed: tuple[str, dict[str, float]] | None = None
