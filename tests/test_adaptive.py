@@ -534,8 +534,12 @@ def test_a_hedge_stands_in_when_its_rounds_own_reply_comes_first_but_cannot_be_u
     rt, _ = _hedged()
     # LEFT and FORWARD ran as backups in its place: a reply that starts otherwise disagrees.
     rt.handle(ReplyReceived(1, (RIGHT, RIGHT, RIGHT)), 3.2)
-    assert rt.poll(3.2) == []  # no third request: the hedge, sensed later, is awaited again
-    assert rt.in_flight == 2 and rt.record.n_disagree == 1
+    # The hedge, sensed later, is awaited again; with 0.3 s of the backup left, less than a
+    # fresh reply takes, it is hedged at once in turn.
+    (sense,) = rt.poll(3.2)
+    assert isinstance(sense, Sense) and rt.record.rounds[sense.round].hedge_of == 2
+    assert rt.awaited == {2, sense.round} and rt.record.n_disagree == 1
+    rt.handle(RequestSent(sense.round), 3.2)
     rt.handle(ReplyReceived(2, (RIGHT, FORWARD)), 3.3)
     rt.poll(3.3)
     rt.handle(UnitDone(2), 3.5)

@@ -118,6 +118,10 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
 ECONOMY_REPLIES = 5
 """Replies whose reported queueing, or time between tokens, the load-aware economy goes by
 (``economy_queue_s``, ``economy_itl_ratio``)."""
+HEDGE_MAX_OUTSTANDING = 4
+"""Requests a hedging runtime may have out at once: the round, its hedge, and replies still due
+of earlier hedged pairs (a Pareto tail keeps one out for seconds). A driver runs as many at a
+time."""
 ECONOMY_MIN_REPLIES = 3
 """Replies with a time between tokens before the economy goes by it; the fastest decode seen is
 the least median of this many in a row (one fast reply is noise, not the server alone)."""
@@ -493,10 +497,11 @@ class Runtime:
         measured. Not while the robot has more to run (the rest of the running unit, the
         released queue, the tail its backups may take) than a fresh reply at ``hedge_level``
         takes: then once, later, when that is all it has left. Not for a refresh (a held reply
-        stands in for it), nor behind a released STOP, nor to spare a loaded server, nor while
-        a request of an earlier pair is still out (a driver runs two at a time)."""
+        stands in for it), nor behind a released STOP, nor to spare a loaded server, nor past
+        ``HEDGE_MAX_OUTSTANDING`` requests out."""
         flight = self._inflight
-        if (flight is None or self._hedged is not None or self._retired or self._held is not None
+        if (flight is None or self._hedged is not None or self._held is not None
+                or len(self._retired) + 2 > HEDGE_MAX_OUTSTANDING
                 or self.economy or self._stop_queued() or self._server_queues):
             return
         left = self._running_left(now) + self.durations.total(
@@ -595,7 +600,7 @@ class Runtime:
             self._inflight, self._hedged = self._hedged, None
             return
         if self._held is None and self._sense_at is None and not self._done:
-            self._request(now)  # it stood in for the round due meanwhile
+            self._ask_again(now)  # it stood in for the round due meanwhile
 
     def _early_handoff(self, held: _Held, now: float) -> None:
         """A refresh's reply is released behind the queued units it froze; the rest of the
@@ -1051,16 +1056,19 @@ class Runtime:
             self._outbox.append(Halt(f"round {rec.round} failed: {reason}"))
 
     def _ask_again(self, now: float) -> None:
-        """After a failed round: its hedge, retired when the round's own reply came first,
-        is a newer request already out; it is awaited again instead of a new one."""
-        for rnd, flight in self._retired.items():
-            if self._rounds[rnd].hedge_of is not None and self._inflight is None:
-                del self._retired[rnd]
-                self._inflight = flight
-                self._need_by[rnd] = now + self._running_left(now) + self.durations.total(
-                    [q.unit for q in self._queue])
-                return
-        self._request(now)
+        """After a round that gave nothing to run: its hedge, retired when the round's own
+        reply came first, is a newer request already out. It is awaited again, and hedged at
+        once by a new request unless the robot has more to run than that takes."""
+        hedges = [f for r, f in self._retired.items() if self._rounds[r].hedge_of is not None]
+        if not hedges or self._inflight is not None:
+            self._request(now)
+            return
+        flight = hedges[-1]
+        del self._retired[flight.round]
+        self._inflight = flight
+        self._need_by[flight.round] = now + self._running_left(now) + self.durations.total(
+            [q.unit for q in self._queue])
+        self._hedge_at = now
 
     def _close_idle(self, now: float) -> None:
         if self._idle_since is not None:

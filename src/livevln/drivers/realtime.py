@@ -24,7 +24,7 @@ from livevln.core.events import (
     UnitDone,
 )
 from livevln.core.records import EpisodeRecord
-from livevln.core.runtime import Runtime
+from livevln.core.runtime import HEDGE_MAX_OUTSTANDING, Runtime
 from livevln.core.units import ActionUnit
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.replies import (
@@ -98,9 +98,10 @@ class RealtimeDriver:
     """Runs one episode in real time.
 
     The core lives on the calling thread; an execution thread runs ``robot.execute`` (blocking,
-    one unit at a time) and an inference thread senses, sends and waits for the navigator (two,
-    for a runtime that hedges on a navigator that answers concurrently; on one that does not,
-    the runtime's hedges are turned off, since a hedge would wait behind its round). Every
+    one unit at a time) and an inference thread senses, sends and waits for the navigator (one
+    per request out, for a runtime that hedges on a navigator that answers concurrently; on one
+    that does not, the runtime's hedges are turned off: a hedge would wait behind its round).
+    Every
     timestamp is taken where it happens and divided by ``time_scale``, so the core and its
     metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
     Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
@@ -237,8 +238,8 @@ class RealtimeDriver:
             self._t0 = self.clock()
             self._feed(Abort(f"robot fault: reset failed: {type(exc).__name__}: {exc}"), 0.0)
             return self.runtime.record  # the End it caused halted the robot
-        # A runtime that hedges has two requests in flight at times: a thread for each.
-        n_infer = 2 if self.runtime.config.hedge else 1
+        # A runtime that hedges has several requests out at times: a thread for each.
+        n_infer = HEDGE_MAX_OUTSTANDING if self.runtime.config.hedge else 1
         threads = [threading.Thread(target=self._execution, name="livevln-exec", daemon=True),
                    *(threading.Thread(target=self._inference, name=f"livevln-infer-{i}",
                                       daemon=True) for i in range(n_infer))]
