@@ -546,6 +546,25 @@ def test_a_hedge_stands_in_when_its_rounds_own_reply_comes_first_but_cannot_be_u
     assert rt.poll(3.5)[0] == Execute(3, RIGHT, 2, Role.GUARD)
 
 
+def test_no_hedge_while_the_server_reports_queueing() -> None:
+    """The same round as in ``_hedged``; the bootstrap's reply reports the server's queueing:
+    0.5 s (loaded: a hedge would wait too, and load the others) or none."""
+    for queue_s, hedged in ((0.5, False), (0.0, True)):
+        budget = _trained(make_config("livevln-adaptive", "navida", ONE_S).budget)
+        rt = _adaptive(budget, hedge=True)
+        rt.handle(Start(), 0.0)
+        rt.poll(0.0)
+        rt.handle(RequestSent(0), 0.0)
+        rt.handle(ReplyReceived(0, (FORWARD, LEFT, FORWARD), queue_s=queue_s), 0.5)
+        rt.poll(0.5)
+        (sense,) = rt.poll(1.1)
+        rt.handle(RequestSent(sense.round), 1.1)
+        for t, seq in ((1.5, 0), (2.5, 1)):
+            rt.handle(UnitDone(seq), t)
+            rt.poll(t)
+        assert (kinds(rt.poll(3.0)) == ["Sense"]) is hedged
+
+
 def test_the_bootstrap_round_is_never_hedged() -> None:
     rt = _adaptive(_trained(make_config("livevln-adaptive", "navida", ONE_S).budget),
                    hedge=True)

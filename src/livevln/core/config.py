@@ -183,9 +183,11 @@ class RuntimeConfig:
     # time does not show that load). None: never.
     economy_itl_ratio: float | None = None
     # No hedge once the server reports this much queueing (the median queue_s of the last
-    # ECONOMY_REPLIES replies): a loaded server answers a hedge late too, and the hedge loads
-    # the requests of the robots that share it.
+    # ECONOMY_REPLIES replies), or a decode this many times slower than the fastest seen (as
+    # economy_itl_ratio): a loaded server answers a hedge late too, and the hedge loads the
+    # requests of the robots that share it.
     hedge_queue_s: float = 0.1
+    hedge_itl_ratio: float = 2.0
     # A robot with nothing to run starts on the first units of the reply it waits for as the
     # server streams them (ReplyStreamed), instead of backing up or standing still.
     use_streamed: bool = False
@@ -219,6 +221,9 @@ class RuntimeConfig:
                 f"runtime.economy_queue_s must be >= 0, got {self.economy_queue_s}")
         if self.hedge_queue_s < 0:
             raise ConfigError(f"runtime.hedge_queue_s must be >= 0, got {self.hedge_queue_s}")
+        if not self.hedge_itl_ratio > 1:
+            raise ConfigError(
+                f"runtime.hedge_itl_ratio must be > 1, got {self.hedge_itl_ratio}")
         if self.economy_itl_ratio is not None and not self.economy_itl_ratio > 1:
             raise ConfigError(
                 f"runtime.economy_itl_ratio must be > 1, got {self.economy_itl_ratio}")

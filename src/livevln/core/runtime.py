@@ -320,19 +320,17 @@ class Runtime:
     def economy(self) -> bool:
         """Load-aware: the server reports enough queueing, or a decode slowed enough by the
         other requests, to spare it requests."""
-        cfg = self.config
-        if (cfg.economy_queue_s is not None and self._queueing
-                and _median(self._queueing) >= cfg.economy_queue_s):
+        return self._loaded(self.config.economy_queue_s, self.config.economy_itl_ratio)
+
+    def _loaded(self, queue_s: float | None, itl_ratio: float | None) -> bool:
+        """The server's reports show load: the median queueing of the last replies reaches
+        ``queue_s``, or their time between tokens ``itl_ratio`` times the fastest seen."""
+        if queue_s is not None and self._queueing and _median(self._queueing) >= queue_s:
             return True
         floor = self.budget.itl_floor
-        return (cfg.economy_itl_ratio is not None and floor is not None
+        return (itl_ratio is not None and floor is not None
                 and len(self._itls) >= ECONOMY_MIN_REPLIES
-                and _median(self._itls) >= cfg.economy_itl_ratio * floor)
-
-    @property
-    def _server_queues(self) -> bool:
-        """The server reports queueing of ``hedge_queue_s`` or more: no hedges."""
-        return bool(self._queueing) and _median(self._queueing) >= self.config.hedge_queue_s
+                and _median(self._itls) >= itl_ratio * floor)
 
     def handle(self, event: Event, now: float) -> None:
         before = self.phase
@@ -502,7 +500,8 @@ class Runtime:
         flight = self._inflight
         if (flight is None or self._hedged is not None or self._held is not None
                 or len(self._retired) + 2 > HEDGE_MAX_OUTSTANDING
-                or self.economy or self._stop_queued() or self._server_queues):
+                or self._loaded(self.config.hedge_queue_s, self.config.hedge_itl_ratio)
+                or self.economy or self._stop_queued()):
             return
         left = self._running_left(now) + self.durations.total(
             [q.unit for q in (*self._queue, *self._tail)])
