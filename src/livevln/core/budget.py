@@ -74,26 +74,29 @@ class LatencyBudget:
         if self.model is not None:
             self.model.amend(sample, shift_s)
 
+    def _at_level(self, frames: int, t: float, level: float) -> float | None:
+        """The confident model's latency quantile at ``level`` (ADAPTIVE), else None."""
+        if self.model is not None and self.model.confident:
+            return self.model.budget(frames, t, level)
+        return None
+
     def deep_budget(self, frames: int, t: float) -> float:
         """The latency a deep refresh must expect to land before the running unit ends: the
         model's quantile at ``deep_level`` (ADAPTIVE), else the estimate."""
-        if self.model is not None and self.model.confident:
-            return self.model.budget(frames, t, self.config.deep_level)
-        return self.estimate(frames, t)
+        at = self._at_level(frames, t, self.config.deep_level)
+        return self.estimate(frames, t) if at is None else at
 
     def refresh_budget(self, frames: int, t: float) -> float:
         """The latency a refresh must expect to land before the handoff: the model's quantile
         at ``refresh_level`` (ADAPTIVE), else the estimate."""
-        if self.model is not None and self.model.confident:
-            return self.model.budget(frames, t, self.config.refresh_level)
-        return self.estimate(frames, t)
+        at = self._at_level(frames, t, self.config.refresh_level)
+        return self.estimate(frames, t) if at is None else at
 
     def hedge_budget(self, frames: int, t: float) -> float:
         """How long a round waits for its reply before it is hedged: the model's quantile at
-        ``hedge_level`` once confident (ADAPTIVE), else psi."""
-        if self.model is not None and self.model.confident:
-            return self.model.budget(frames, t, self.config.hedge_level)
-        return self.psi(frames, t)
+        ``hedge_level`` (ADAPTIVE), else psi."""
+        at = self._at_level(frames, t, self.config.hedge_level)
+        return self.psi(frames, t) if at is None else at
 
     def feedback(self, late: bool) -> None:
         """ADAPTIVE: whether a covered round's reply came after its guard's end."""

@@ -118,13 +118,13 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
 ECONOMY_REPLIES = 5
 """Replies whose reported queueing, or time between tokens, the load-aware economy goes by
 (``economy_queue_s``, ``economy_itl_ratio``)."""
+ECONOMY_MIN_REPLIES = 3
+"""Replies with a time between tokens before the economy goes by it; the fastest decode seen is
+the least median of this many in a row (one fast reply is noise, not the server alone)."""
 HEDGE_MAX_OUTSTANDING = 4
 """Requests a hedging runtime may have out at once: the round, its hedge, and replies still due
 of earlier hedged pairs (a Pareto tail keeps one out for seconds). A driver runs as many at a
 time."""
-ECONOMY_MIN_REPLIES = 3
-"""Replies with a time between tokens before the economy goes by it; the fastest decode seen is
-the least median of this many in a row (one fast reply is noise, not the server alone)."""
 
 
 def _median(values: Sequence[float]) -> float:
@@ -223,7 +223,7 @@ class Runtime:
         self._need_by: dict[int, float] = {}
         self._hedge_at: float | None = None  # when the round in flight is hedged, if unanswered
         self._hedged: _InFlight | None = None  # the round the hedge in flight asked again for
-        self._retired: dict[int, _InFlight] = {}  # hedged rounds a hedge answered: measured only
+        self._retired: dict[int, _InFlight] = {}  # one of a hedged pair, the other used: measured
 
     # ---- public API ----------------------------------------------------------------------
 
@@ -254,7 +254,8 @@ class Runtime:
 
     @property
     def in_flight(self) -> int | None:
-        """The round whose reply is awaited, if any."""
+        """The newest request whose reply is awaited, if any (a hedge's, while it hedges a
+        round: ``awaited`` has both)."""
         return None if self._inflight is None else self._inflight.round
 
     @property
@@ -423,16 +424,12 @@ class Runtime:
         rec = self._rounds[event.round]
         rec.t_recv = now
         self._observe_load(event)
-        latency = now - flight.t_sense
         if flight.covered:
             rec.late = self._late_round == flight.round
             self.budget.feedback(rec.late)
-        shift = (flight.shift or 0.0) if self._adaptive else 0.0
-        sample = self.budget.update(latency + shift, flight.frames,
-                                    flight.t_sense - self.record.t_start)
+        sample = self._measure(flight, now - flight.t_sense)
         if flight.covered and flight.shift is None:
             self._amend = sample  # scored against its guard's actual end once that is known
-        self._freeze_budget.update(latency)
         units = truncate_at_stop(event.units)
         rec.n_units = len(units)
         held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
@@ -473,12 +470,15 @@ class Runtime:
         self._observe_load(event)
         self._measure(flight, now - flight.t_sense)
 
-    def _measure(self, flight: _InFlight, latency: float) -> None:
-        """A retired request's latency (or, at the episode's end, how long it has waited so
-        far) into the budgets."""
+    def _measure(self, flight: _InFlight, latency: float) -> Sample | None:
+        """A request's latency into the budgets (the guard-sizing one scores it against its
+        guard's actual end, when known): its reply's, or at the episode's end how long a
+        request still out has waited so far. The ADAPTIVE model's sample of it."""
         shift = (flight.shift or 0.0) if self._adaptive else 0.0
-        self.budget.update(latency + shift, flight.frames, flight.t_sense - self.record.t_start)
+        sample = self.budget.update(latency + shift, flight.frames,
+                                    flight.t_sense - self.record.t_start)
         self._freeze_budget.update(latency)
+        return sample
 
     def _arm_hedge(self, flight: _InFlight) -> None:
         """Hedge ``flight`` if it is still unanswered at the budget's ``hedge_level`` quantile
@@ -599,7 +599,7 @@ class Runtime:
             self._inflight, self._hedged = self._hedged, None
             return
         if self._held is None and self._sense_at is None and not self._done:
-            self._ask_again(now)  # it stood in for the round due meanwhile
+            self._ask_again(now, held.round)  # it stood in for the round due meanwhile
 
     def _early_handoff(self, held: _Held, now: float) -> None:
         """A refresh's reply is released behind the queued units it froze; the rest of the
@@ -1019,17 +1019,20 @@ class Runtime:
         # or a released STOP, stands in for).
         refresh = self._held is not None or (deep and self._stop_queued())
         covered = current is not None and current.role is Role.GUARD and not refresh
-        if refresh:
-            self._need_by[rnd] = math.inf
-        else:
-            self._need_by[rnd] = now + self._running_left(now) + self.durations.total(queued)
+        self._need_by[rnd] = math.inf if refresh else self._needed_by(now)
         self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
                                    deep=deep)
+        self._hedge_at = None  # whatever was armed was for a request no longer in flight
         if not refresh:
             self._arm_hedge(self._inflight)
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
+
+    def _needed_by(self, now: float) -> float:
+        """When a reply asked for now is needed: when the released units run out."""
+        return now + self._running_left(now) + self.durations.total(
+            [q.unit for q in self._queue])
 
     def _fail_round(self, rec: RoundRecord, reason: str, now: float, counts: bool = True
                     ) -> None:
@@ -1048,25 +1051,24 @@ class Runtime:
                 self._request(now)
         else:
             self._sense_at = None
-            self._ask_again(now)
+            self._ask_again(now, rec.round)
         if self._current is None and not self._queue and self._idle_since is None:
             self._idle_since = now
             self.record.n_halt += 1
             self._outbox.append(Halt(f"round {rec.round} failed: {reason}"))
 
-    def _ask_again(self, now: float) -> None:
-        """After a round that gave nothing to run: its hedge, retired when the round's own
+    def _ask_again(self, now: float, failed: int) -> None:
+        """After round ``failed`` gave nothing to run: its hedge, retired when the round's own
         reply came first, is a newer request already out. It is awaited again, and hedged at
         once by a new request unless the robot has more to run than that takes."""
-        hedges = [f for r, f in self._retired.items() if self._rounds[r].hedge_of is not None]
-        if not hedges or self._inflight is not None:
+        hedge = next((f for r, f in self._retired.items()
+                      if self._rounds[r].hedge_of == failed), None)
+        if hedge is None or self._inflight is not None:
             self._request(now)
             return
-        flight = hedges[-1]
-        del self._retired[flight.round]
-        self._inflight = flight
-        self._need_by[flight.round] = now + self._running_left(now) + self.durations.total(
-            [q.unit for q in self._queue])
+        del self._retired[hedge.round]
+        self._inflight = hedge
+        self._need_by[hedge.round] = self._needed_by(now)
         self._hedge_at = now
 
     def _close_idle(self, now: float) -> None:
@@ -1085,7 +1087,7 @@ class Runtime:
         if self._idle_since is not None:
             self.record.t_wait_trailing += now - self._idle_since
         self._close_idle(now)
-        for flight in self._retired.values():
+        for flight in (*self._retired.values(), *(f for f in (self._hedged,) if f)):
             # A reply that will never come is at least this slow: the budget must not lose
             # the tail it belongs to (a short wait says nothing, and would pull it down).
             waited = now - flight.t_sense

@@ -1,4 +1,4 @@
-"""Real-time driver: the same core on a monotonic clock, an execution and an inference thread."""
+"""Real-time driver: the same core on a monotonic clock, an execution and inference threads."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ from livevln.ports.navigator import (
 )
 from livevln.ports.robot import CommitAware, Robot
 
-logger = logging.getLogger(__name__)
+_log = logging.getLogger("livevln.realtime")
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,8 +101,7 @@ class RealtimeDriver:
     one unit at a time) and an inference thread senses, sends and waits for the navigator (one
     per request out, for a runtime that hedges on a navigator that answers concurrently; on one
     that does not, the runtime's hedges are turned off: a hedge would wait behind its round).
-    Every
-    timestamp is taken where it happens and divided by ``time_scale``, so the core and its
+    Every timestamp is taken where it happens and divided by ``time_scale``, so the core and its
     metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
     Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
 
@@ -131,8 +130,8 @@ class RealtimeDriver:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
         if runtime.config.hedge and not answers_concurrently(navigator):
             # A hedge would wait behind the request it hedges: one request at a time.
-            logger.info("%s: hedges off, %r answers one request at a time",
-                     runtime.config.name, navigator)
+            _log.info("%s: hedges off, %r answers one request at a time",
+                      runtime.config.name, navigator)
             runtime.config = dataclasses.replace(runtime.config, hedge=False)
         self.runtime = runtime
         self.navigator = navigator

@@ -406,7 +406,8 @@ class ChatNavigator:
         timing = {"request_s": time.perf_counter() - started}
         if status != 200:
             return self._failed(request, self._refused(status, raw, prefix), timing)
-        self.calls += 1
+        with self._lock:
+            self.calls += 1
         text, usage = streamed if streamed is not None else chat_answer(raw)
         if text is None:
             return self._failed(request, "bad chat answer: no choices[0].message.content "
