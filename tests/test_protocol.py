@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -68,10 +70,14 @@ def test_jpeg_round_trip_is_close() -> None:
          "object arrays are refused"),
         (pack({"x": {"__ndarray__": True, "dtype": "<f4", "shape": [9], "data": b"x"}}),
          "malformed array"),
+        # NumPy 2 deprecates the alias: refused, with no warning on the way
+        (pack({"x": {"__ndarray__": True, "dtype": "a5", "shape": [1], "data": b"abcde"}}),
+         "is refused on the wire"),
     ],
 )
 def test_garbage_is_a_remote_protocol_error(frame: bytes, message: str) -> None:
-    with pytest.raises(RemoteProtocolError) as err:
+    with warnings.catch_warnings(), pytest.raises(RemoteProtocolError) as err:
+        warnings.simplefilter("error")
         decode(frame)
     assert message in str(err.value)
 

@@ -10,6 +10,7 @@ own per-container limits as a second fence.
 from __future__ import annotations
 
 import io
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -179,7 +180,9 @@ def _default(obj: Any) -> Any:
 def _hook(obj: dict[str, Any]) -> Any:
     if obj.get(_ND) is True:
         try:
-            dtype = np.dtype(obj["dtype"])
+            with warnings.catch_warnings():  # a peer's deprecated alias ('a') is refused below
+                warnings.simplefilter("ignore", DeprecationWarning)
+                dtype = np.dtype(obj["dtype"])
             if dtype.kind == "O":
                 raise RemoteProtocolError("object arrays are refused on the wire")
             if dtype.kind not in "biufc" or dtype.shape or dtype.fields:
