@@ -292,6 +292,46 @@ def test_execute_gives_up_on_a_frozen_odometry_clock_and_stops_the_base(world: W
         sim.close()
 
 
+class GoneBase(FrozenClock):
+    """A base whose link dies: once ``gone``, every call to it raises, stop() included."""
+
+    gone = False
+
+    def stop(self) -> None:
+        if self.gone:
+            raise OSError("POST /stop: connection refused")
+        super().stop()
+
+    def odometry(self) -> Odometry:
+        if self.gone:
+            raise OSError("GET /odom: connection refused")
+        return super().odometry()
+
+
+def test_a_base_gone_under_the_control_loop_is_a_fault_of_execute_not_of_its_thread(
+        world: World) -> None:
+    model = _profile().require_motion()
+    sim = SimVelocityRobot(world, _start(world, (F,) * 4), velocity_limits(model),
+                           cmd_timeout_s=0.5)
+    base = GoneBase(sim)
+    robot = VelocityUnitRobot(base, model, MotionMode.DISCRETE, time_scale=SCALE)
+    escaped: list[BaseException | None] = []
+    hook = threading.excepthook
+    threading.excepthook = lambda args: escaped.append(args.exc_value)
+    try:
+        robot.reset()
+        base.gone = True  # the loop's next odometry read fails, and so does its stop()
+        time.sleep(10 * robot.period_s * SCALE)
+        with pytest.raises(RuntimeError, match="control thread failed: OSError: GET /odom"):
+            robot.execute(F)
+        assert escaped == []  # nothing escaped the control thread unreported
+    finally:
+        threading.excepthook = hook
+        base.gone = False
+        robot.close()
+        sim.close()
+
+
 # ---- wiring ------------------------------------------------------------------------------------
 
 

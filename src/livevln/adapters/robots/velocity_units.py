@@ -363,7 +363,11 @@ class VelocityUnitRobot:
             with self._lock:
                 self._error = exc
                 self._release()
-            self.base.stop()
+            try:
+                self.base.stop()
+            except Exception as stop_exc:  # the base is gone: execute() reports the first error
+                exc.add_note(f"stopping the base failed too: {type(stop_exc).__name__}: "
+                             f"{stop_exc}")
 
     def _tick(self) -> float:
         """One control step; returns the robot seconds until the next."""
