@@ -503,23 +503,18 @@ class Runtime:
                 or self._loaded(self.config.hedge_queue_s, self.config.hedge_itl_ratio)
                 or self.economy or self._stop_queued()):
             return
-        left = self._running_left(now) + self.durations.total(
-            [q.unit for q in (*self._queue, *self._tail)])
+        left = self._released_left(now) + self.durations.total([q.unit for q in self._tail])
         lead = self.budget.hedge_budget(self._frames_now(), now - self.record.t_start)
         if left > lead and not flight.hedge_waited:
             flight.hedge_waited = True
             self._hedge_at = now + (left - lead)
             return
         self._inflight = None
-        self._request(now, frozen=0)
-        hedge = self._inflight
-        if hedge is None:  # pragma: no cover - no STOP is queued, so a request is made
+        self._request(now, frozen=0, hedged=flight)
+        if self._inflight is None:  # pragma: no cover - no STOP is queued, so a request is made
             self._inflight = flight
             return
-        self._hedged, self._hedge_at = flight, None
-        hedge.covered = False  # the hedged round's guard hides it; that round is scored
-        self._rounds[hedge.round].hedge_of = flight.round
-        self._need_by[hedge.round] = self._need_by.get(flight.round, now)
+        self._hedged = flight
 
     def _retire_hedged(self) -> None:
         """A hedge's reply was used: the hedged round is scored now (late if a miss found it
@@ -634,7 +629,7 @@ class Runtime:
                     self._sense_at is None and not self._stop_queued())))):
             return
         running_left = self._running_left(now)
-        left = running_left + self.durations.total([q.unit for q in self._queue])
+        left = self._released_left(now)
         frames, t = self._frames_now(), now - self.record.t_start
         expect = self.budget.refresh_budget(frames, t)
         if self._queue and running_left >= self.budget.deep_budget(frames, t):
@@ -963,12 +958,13 @@ class Runtime:
         elif cfg.sense is SenseTrigger.EVERY and self._issued_since_send >= cfg.resend_every:
             self._request(now)
 
-    def _request(self, now: float, frozen: int | None = None) -> None:
+    def _request(self, now: float, frozen: int | None = None,
+                 hedged: _InFlight | None = None) -> None:
         """Sense now and ask for the continuation after the pending prefix of this mode
         (``frozen``: after the running unit and the first ``frozen`` queued units only, a
-        refresh whose reply replaces the rest of the queue)."""
-        if self._inflight is not None:
-            return  # one request in flight at a time (``_hedge`` sets the round aside first)
+        refresh whose reply replaces the rest of the queue). ``hedged``: the round this
+        request hedges (``_hedge`` has set it aside): that round's guard hides it, that round
+        is scored, and its reply is needed when that round's is."""
         cfg = self.config
         deep = frozen is not None  # FROZEN mode below sizes its own frozen prefix
         current = self._current
@@ -1012,27 +1008,36 @@ class Runtime:
             return
         rnd = self._next_round
         self._next_round += 1
-        rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending))
+        rec = RoundRecord(round=rnd, t_sense=now, pending=len(pending),
+                          hedge_of=None if hedged is None else hedged.round)
         self._rounds[rnd] = rec
         self.record.rounds.append(rec)
         # Covered: a guard was sized to hide this request (not a refresh, which a held reply,
         # or a released STOP, stands in for).
         refresh = self._held is not None or (deep and self._stop_queued())
-        covered = current is not None and current.role is Role.GUARD and not refresh
-        self._need_by[rnd] = math.inf if refresh else self._needed_by(now)
+        covered = (current is not None and current.role is Role.GUARD and not refresh
+                   and hedged is None)
+        if hedged is not None:
+            self._need_by[rnd] = self._need_by.get(hedged.round, now)
+        else:
+            self._need_by[rnd] = math.inf if refresh else self._needed_by(now)
         self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
                                    deep=deep)
         self._hedge_at = None  # whatever was armed was for a request no longer in flight
-        if not refresh:
+        if not refresh and hedged is None:
             self._arm_hedge(self._inflight)
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
 
+    def _released_left(self, now: float) -> float:
+        """The predicted time until the released units run out (the running unit's rest and
+        the released queue)."""
+        return self._running_left(now) + self.durations.total([q.unit for q in self._queue])
+
     def _needed_by(self, now: float) -> float:
         """When a reply asked for now is needed: when the released units run out."""
-        return now + self._running_left(now) + self.durations.total(
-            [q.unit for q in self._queue])
+        return now + self._released_left(now)
 
     def _fail_round(self, rec: RoundRecord, reason: str, now: float, counts: bool = True
                     ) -> None:
@@ -1061,9 +1066,11 @@ class Runtime:
         """After round ``failed`` gave nothing to run: its hedge, retired when the round's own
         reply came first, is a newer request already out. It is awaited again, and hedged at
         once by a new request unless the robot has more to run than that takes."""
+        if self._inflight is not None:
+            return  # a request is already in flight: nothing to ask
         hedge = next((f for r, f in self._retired.items()
                       if self._rounds[r].hedge_of == failed), None)
-        if hedge is None or self._inflight is not None:
+        if hedge is None:
             self._request(now)
             return
         del self._retired[hedge.round]
@@ -1087,7 +1094,7 @@ class Runtime:
         if self._idle_since is not None:
             self.record.t_wait_trailing += now - self._idle_since
         self._close_idle(now)
-        for flight in (*self._retired.values(), *(f for f in (self._hedged,) if f)):
+        for flight in [*self._retired.values(), *([self._hedged] if self._hedged else [])]:
             # A reply that will never come is at least this slow: the budget must not lose
             # the tail it belongs to (a short wait says nothing, and would pull it down).
             waited = now - flight.t_sense
