@@ -587,6 +587,25 @@ def test_the_client_decodes_replies_within_the_servers_horizon() -> None:
     assert isinstance(decode(encode(Hello(token="x"))), Hello)
 
 
+def test_a_frame_without_a_pose_is_served_not_refused_as_malformed() -> None:
+    # A camera-only robot reports "pose": None (benchmarks/deploy_overhead.py did): the client
+    # leaves the key out instead of sending nil, which the server refuses as malformed.
+    import numpy as np
+
+    from livevln.adapters.navigators.remote import frame_to_wire
+
+    assert frame_to_wire({"pose": None, "rgb": None, "bumped": None}) == {}
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    assert set(frame_to_wire({"pose": None, "rgb": rgb})) == {"rgb_jpeg"}
+    with _server() as server:
+        nav = RemoteNavigator(RemoteConfig(server.url, token=TOKEN))
+        nav.connect()
+        nav.start_episode(Reset())
+        reply = nav.infer(NavRequest(0, Observation(0, 0.0, {"pose": None, "rgb": rgb}, 1)))
+        nav.close()
+    assert reply.readable and "server_s" in reply.timing, reply.text
+
+
 @pytest.fixture(autouse=True)
 def _no_leaked_threads() -> Iterator[None]:
     before = {t.name for t in threading.enumerate()}

@@ -351,15 +351,22 @@ class RemoteNavigator:
 
 
 def frame_to_wire(frame: Any) -> dict[str, Any]:
-    """The robot's frame as a wire map: a pose as [x, y, yaw], an RGB array as JPEG."""
+    """The robot's frame as a wire map: a pose as [x, y, yaw], an RGB array as JPEG.
+
+    A key whose value is ``None`` (a robot without odometry, or no image yet) is left out:
+    the protocol has no nil for ``pose``, ``rgb_jpeg`` or ``bumped``, and the server refuses
+    ``pose: nil`` as malformed; an absent key is what a frame without it is on the wire.
+    """
     from livevln.adapters.transport.codec import jpeg_encode
 
     if isinstance(frame, dict):
         out: dict[str, Any] = {}
         for key, value in frame.items():
+            if value is None:
+                continue
             if key == "pose" and hasattr(value, "yaw"):
                 out["pose"] = [value.x, value.y, value.yaw]
-            elif key == "rgb" and value is not None:
+            elif key == "rgb":
                 out["rgb_jpeg"] = jpeg_encode(value)
             elif key == "depth":
                 continue  # depth stays on the robot unless a navigator asks for it
