@@ -277,7 +277,10 @@ def _place_labels(fig: Any, ax: Any, points: Sequence[tuple[str, float, float]],
 
     front = set(on_frontier)
     renderer = fig.canvas.get_renderer()
-    to_display = ax.transData.transform
+    def to_display(point: tuple[float, float]) -> tuple[float, float]:
+        px, py = ax.transData.transform(point)
+        return float(px), float(py)
+
     scale = fig.dpi / 100.0
     groups: list[tuple[float, float, list[str]]] = []
     for name, x, y in points:  # points closer than 3 px share a label (a bold one: all bold)
