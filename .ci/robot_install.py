@@ -1,10 +1,10 @@
 """The light robot install, checked: a venv with only ``livevln[robot]`` drives a real-time episode.
 
-Usage: ``python .ci/robot_install.py ROBOT_VENV`` (``make robot-install`` builds the venv with
-``pip install -e '.[robot]'`` and runs this with the full venv's Python). The navigator server
-(``livevln serve --navigator null``) and the robot's own processes run from the full install;
-the robot client runs from ROBOT_VENV alone, against a robot that is not the simulator
-(examples/motion_api_server.py, a unicycle behind the HTTP motion API) and, when the full
+Usage: ``python .ci/robot_install.py ROBOT_VENV`` (``make robot-install`` builds the venv from
+``locks/robot.txt``, the ``[robot]`` extra's lock, and runs this with the full venv's Python). The
+navigator server (``livevln serve --navigator null``) and the robot's own processes run from the
+full install; the robot client runs from ROBOT_VENV alone, against a robot that is not the
+simulator (examples/motion_api_server.py, a unicycle behind the HTTP motion API) and, when the full
 install has the DDS node, against the simulated base over ROS 2 / DDS. Prints the venv's size,
 the client's import time and every third-party module it imported; exits 1 on any failure.
 """
@@ -87,7 +87,7 @@ def _client(venv: Path, argv: list[str], out: Path, env: dict[str, str] | None =
 def main() -> int:
     venv = Path(sys.argv[1]).resolve()
     size = subprocess.run(["du", "-sm", str(venv)], capture_output=True, text=True).stdout
-    print(f"robot venv {venv.name}: {size.split()[0]} MB (pip install -e '.[robot]')")
+    print(f"robot venv {venv.name}: {size.split()[0]} MB (locks/robot.txt)")
     from livevln.cli.deploy import start_server_process
 
     server, port = start_server_process("navida-g1", SCALE, navigator="null")
