@@ -56,9 +56,11 @@ def handoff_cost(episodes: int) -> tuple[list[float], list[float]]:
     import dataclasses
 
     zero = Distribution("constant", 0.0)
+    # motion=None: the profile's motion model would time each unit from physics (about 1 s, not
+    # 40 ms: an episode took two minutes) instead of from forward and turn.
     profile = dataclasses.replace(base, sense=zero, network=zero, inference=zero, per_frame_s=0.0,
                                   forward=UnitTiming(0.04), turn=UnitTiming(0.04),
-                                  relative_noise=0.0)
+                                  relative_noise=0.0, motion=None)
     gaps: list[float] = []
     physical: list[float] = []
     for i in range(episodes):
