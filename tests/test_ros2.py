@@ -871,7 +871,7 @@ def test_the_docs_example_drives_a_node(capsys: pytest.CaptureFixture[str],
     from livevln.adapters.robots.velocity_units import velocity_limits
 
     docs = Path(__file__).resolve().parents[1] / "docs" / "ros2.md"
-    blocks = re.findall(r"```python\n(.*?)```", docs.read_text(), flags=re.S)
+    blocks = re.findall(r"```python[^\n]*\n(.*?)```", docs.read_text(), flags=re.S)
     assert len(blocks) == 1, "docs/ros2.md lost its example"
     domain = _domain()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))  # the example takes the domain from it

@@ -1,16 +1,26 @@
-"""The VelocityRobot port over ROS 2 topics on DDS, with Cyclone DDS's Python bindings and no ROS
-install: ``cmd_vel`` (Twist) out, ``odom`` (Odometry) and a compressed camera image in.
+"""The VelocityRobot port over ROS 2 topics: ``cmd_vel`` (Twist) out, ``odom`` (Odometry) and a
+compressed camera image in, over one of two transports (``Ros2Config.backend``).
 
-A ROS 2 topic ``/name`` is the DDS topic ``rt/name`` with the type ``pkg::msg::dds_::Name_``
-(``ros2_msgs``), so a base that runs rmw_cyclonedds_cpp, or any DDS with the same type names
-and compatible QoS, is driven directly. ``VelocityUnitRobot`` streams the commands at the
-control rate; this file is only the transport. ``cyclonedds`` (the ``robot`` extra) is imported
-when a robot is built, so that this module imports without it.
+- ``dds``: Cyclone DDS's Python bindings and no ROS install (``DdsVelocityRobot``, here). A ROS 2
+  topic ``/name`` is the DDS topic ``rt/name`` with the type ``pkg::msg::dds_::Name_``
+  (``ros2_msgs``), so a base that runs rmw_cyclonedds_cpp, rmw_fastrtps_cpp, or any DDS with the
+  same type names and compatible QoS, is driven directly.
+- ``rclpy``: a real ROS 2 node (``ros2_rclpy.RclpyVelocityRobot``), on whatever middleware the
+  rclpy install uses (Fast DDS for Jazzy's PyPI wheels, the ``ros2`` extra).
+
+``Ros2VelocityRobot(config)`` builds the one ``config.backend`` names; both share everything but
+the transport (waiting, staleness, stamps, clipping, the error messages), which is this file's
+``Ros2VelocityRobot``. ``VelocityUnitRobot`` streams the commands at the control rate; this is
+only the transport. ``cyclonedds`` (the ``robot`` extra) and ``rclpy`` are imported when a robot
+is built, so that this module imports without either.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import importlib
+import importlib.util
 import math
 import os
 import re
@@ -39,12 +49,34 @@ ROBOT_EXTRA_HINT = "ROS 2 needs the robot extra: pip install 'livevln[robot]'"
 TOPIC_PREFIX = "rt/"  # rmw's prefix of a ROS 2 topic on DDS (services use rq/ and rr/)
 MAX_DOMAIN_ID = 232  # the largest id whose RTPS ports fit in 16 bits (ROS advises 0..101)
 QOS_CHOICES = ("reliable", "best_effort")
+BACKENDS = ("rclpy", "dds")  # a ROS 2 node through rclpy, or Cyclone DDS's bindings alone
+ROS2_EXTRA_HINT = ("pip install 'livevln[ros2]' (ROS 2 Jazzy's rclpy from PyPI) or source a ROS 2 "
+                   "install")
 DEFAULT_DEPTH = 10  # ROS 2's default profile: reliable, volatile, keep-last 10
 SENSOR_DEPTH = 5  # ROS 2's sensor-data profile: best effort, volatile, keep-last 5
 _TAKE = 64  # samples taken per listener call; only the latest counts
 _POLL_S = 0.01  # how often reset() looks for the base's cmd_vel subscriber
 # A ROS 2 topic name, absolute or relative: tokens of [A-Za-z0-9_] not starting with a digit.
 _TOPIC = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+_NODE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # a ROS 2 node name
+
+
+@functools.cache
+def rclpy_import_error() -> str | None:
+    """Why ``rclpy`` cannot be used here ("is not installed", "does not import (...)"), or None
+    when it imports. Tried once per process."""
+    try:
+        if importlib.util.find_spec("rclpy") is None:
+            return "is not installed"
+        importlib.import_module("rclpy")
+    except Exception as exc:  # a broken install: missing shared libraries, a wrong Python
+        return f"does not import ({type(exc).__name__}: {exc})"
+    return None
+
+
+def default_backend() -> str:
+    """``rclpy`` when it imports, else ``dds``."""
+    return "rclpy" if rclpy_import_error() is None else "dds"
 
 
 def domain_id_from_env() -> int:
@@ -100,12 +132,18 @@ def loopback_dds_config(multicast: bool = False) -> str:
 class Ros2Config:
     """Where the base's topics are and what counts as a fault.
 
+    ``backend``: ``rclpy`` (a ROS 2 node; the default when rclpy imports) or ``dds`` (Cyclone
+    DDS's bindings, no ROS install; the default otherwise). ``node_name`` and ``use_sim_time``
+    are the rclpy node's (its clock, which stamps ``TwistStamped``, follows ``/clock`` with
+    ``use_sim_time``); the dds backend has no node and stamps with this computer's clock.
+
     Topics are ROS 2 names (``cmd_vel``, ``/robot1/odom``), relative ones in the root namespace.
     ``image_topic`` "" means no camera: frames then carry the pose only. ``domain_id`` defaults
     to ``ROS_DOMAIN_ID`` (0 when unset); the network interface is Cyclone's configuration
-    (``CYCLONEDDS_URI``, see docs/ros2.md). ``odom_qos`` and ``image_qos`` are the readers'
-    reliability: ``best_effort`` matches both kinds of publisher, ``reliable`` only reliable
-    ones. ``cmd_vel_stamped`` sends ``TwistStamped``, stamped with this computer's clock in
+    (``CYCLONEDDS_URI``) with the dds backend, the middleware's with rclpy (see docs/ros2.md).
+    ``odom_qos`` and ``image_qos`` are the readers' reliability: ``best_effort`` matches both
+    kinds of publisher, ``reliable`` only reliable ones. ``cmd_vel_stamped`` sends
+    ``TwistStamped``, stamped with this computer's clock (the node's, with rclpy) in
     ``cmd_vel_frame_id``: what diff_drive_controller reads on ``~/cmd_vel`` (Humble and Iron by
     default, ``use_stamped_vel: true``; Jazzy always); a plain ``Twist`` only with
     ``use_stamped_vel: false``, on ``~/cmd_vel_unstamped``.
@@ -134,6 +172,9 @@ class Ros2Config:
     odom_timeout_s: float = 0.5
     frame_timeout_s: float = 1.0
     connect_timeout_s: float = 5.0
+    backend: str = field(default_factory=default_backend)
+    node_name: str = "livevln"
+    use_sim_time: bool = False
 
     def __post_init__(self) -> None:
         require_finite(self, "ros2")
@@ -150,6 +191,22 @@ class Ros2Config:
             if getattr(self, name) not in QOS_CHOICES:
                 raise ConfigError(f"ros2.{name} must be one of {', '.join(QOS_CHOICES)}, "
                                   f"got {getattr(self, name)!r}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"ros2.backend must be one of {', '.join(BACKENDS)}, got "
+                              f"{self.backend!r}")
+        if not _NODE_NAME.fullmatch(self.node_name):
+            raise ConfigError(f"ros2.node_name must be a ROS 2 node name (letters, digits and _, "
+                              f"not starting with a digit), got {self.node_name!r}")
+        if self.use_sim_time and self.backend != "rclpy":
+            raise ConfigError("ros2.use_sim_time needs the rclpy backend (a ROS 2 node's clock "
+                              "follows /clock); the dds backend stamps with this computer's "
+                              "clock")
+        if self.backend == "rclpy":
+            error = rclpy_import_error()
+            if error is not None:
+                raise ConfigError(f"ros2.backend rclpy needs rclpy, which {error}: "
+                                  f"{ROS2_EXTRA_HINT}; or use the dds backend (--ros2-backend "
+                                  f"dds, Cyclone DDS from the robot extra)")
 
 
 def _require_cyclonedds() -> None:
@@ -268,6 +325,11 @@ class _Stamps:
 class Ros2VelocityRobot:
     """The VelocityRobot port over ROS 2 ``cmd_vel``, ``odom`` and a ``CompressedImage`` topic.
 
+    ``Ros2VelocityRobot(config)`` is the backend ``config.backend`` names: ``DdsVelocityRobot``
+    (Cyclone DDS) or ``ros2_rclpy.RclpyVelocityRobot`` (a ROS 2 node). This class is what they
+    share; a backend adds the transport (``_write``, ``cmd_vel_subscribers``, ``_leave``) and
+    puts what its subscriptions receive into ``_odom`` and ``_frame``.
+
     ``command`` and ``stop`` publish one Twist each at once (latest wins; the base's own
     ``cmd_vel_timeout`` stops it when they stop coming); ``odometry`` and ``sense`` return the
     newest sample a listener thread received, never waiting except for the first one (up to
@@ -280,17 +342,22 @@ class Ros2VelocityRobot:
     ``close()`` (or ``with``) leaves the DDS domain.
     """
 
+    topics: dict[str, str]
+    """The topics as this backend names them: ``rt/cmd_vel`` on DDS, ``/cmd_vel`` in ROS 2."""
+
+    def __new__(cls, config: Ros2Config | None = None) -> Ros2VelocityRobot:
+        chosen: type[Ros2VelocityRobot] = cls
+        if cls is Ros2VelocityRobot:
+            if (config or Ros2Config()).backend == "rclpy":
+                from livevln.adapters.robots.ros2_rclpy import RclpyVelocityRobot
+
+                chosen = RclpyVelocityRobot
+            else:
+                chosen = DdsVelocityRobot
+        return object.__new__(chosen)
+
     def __init__(self, config: Ros2Config | None = None) -> None:
         self.config = config = config or Ros2Config()
-        _require_cyclonedds()
-        from cyclonedds.core import DDSException
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.pub import DataWriter
-        from cyclonedds.topic import Topic
-
-        from livevln.adapters.robots import ros2_msgs as msgs
-
-        self._msgs = msgs
         self._lock = threading.Lock()  # orders the writes of command() and stop()
         self._closed = False
         self._odom: _Latest[Odometry] = _Latest()
@@ -299,53 +366,39 @@ class Ros2VelocityRobot:
         self._deadline = time.monotonic() + config.connect_timeout_s  # reset() restarts it
         self.commands = 0
         """Commands published so far (zero-velocity ones included)."""
-        self.topics = {"cmd_vel": dds_topic(config.cmd_vel_topic),
-                       "odom": dds_topic(config.odom_topic)}
+        self.topics = {"cmd_vel": self._name(config.cmd_vel_topic),
+                       "odom": self._name(config.odom_topic)}
         if config.image_topic:
-            self.topics["image"] = dds_topic(config.image_topic)
-        self._cmd_type: type[IdlStruct] = msgs.TwistStamped_ if config.cmd_vel_stamped \
-            else msgs.Twist_
-        try:
-            self._participant: DomainParticipant = DomainParticipant(config.domain_id)
-        except DDSException as exc:
-            raise ConfigError(f"ros2: cannot join DDS domain {config.domain_id}: {exc} (is "
-                              f"CYCLONEDDS_URI a valid Cyclone DDS configuration?)") from None
-        p = self._participant
-        try:
-            cmd_topic = Topic(p, self.topics["cmd_vel"], self._cmd_type)
-            self._writer: DataWriter[Any] = DataWriter(
-                p, cmd_topic, qos=qos("reliable", DEFAULT_DEPTH, writer=True))
-            self._readers: list[DataReader[Any]] = []
-            self._subscribe(Topic(p, self.topics["odom"], msgs.Odometry_), config.odom_qos,
-                            DEFAULT_DEPTH, self._odom, self._odometry_of)
-            if config.image_topic:
-                self._subscribe(Topic(p, self.topics["image"], msgs.CompressedImage_),
-                                config.image_qos, SENSOR_DEPTH, self._frame,
-                                lambda sample: (str(sample.format), bytes(sample.data)))
-        except DDSException as exc:
-            self.close()
-            raise RobotError(f"ros2: cannot create the DDS topics: {exc}") from None
+            self.topics["image"] = self._name(config.image_topic)
 
-    def _subscribe(self, topic: Topic[Any], reliability: str, depth: int,
-                   latest: _Latest[Any], convert: Callable[[Any], Any]) -> None:
-        """A reader of ``topic`` whose listener puts the newest valid sample into ``latest``
-        (or the fault, when a sample does not deserialise)."""
-        from cyclonedds.core import Listener
-        from cyclonedds.sub import DataReader
+    # ---- what a backend provides -----------------------------------------------------------
 
-        def on_data_available(reader: DataReader[Any]) -> None:
-            try:
-                samples = reader.take(_TAKE)
-                valid = [s for s in samples if s.sample_info.valid_data]
-                if valid:
-                    latest.put(convert(valid[-1]))
-            except Exception as exc:  # a peer's sample that does not deserialise
-                latest.put(None, f"a sample on {topic.name} could not be read "
-                                 f"({type(exc).__name__}: {exc})")
+    @staticmethod
+    def _name(topic: str) -> str:
+        """A ROS 2 topic name as this backend's messages name it."""
+        raise NotImplementedError
 
-        self._readers.append(DataReader(self._participant, topic, qos=qos(reliability, depth),
-                                        listener=Listener(  # type: ignore[no-untyped-call]
-                                            on_data_available=on_data_available)))
+    def _write(self, v: float, omega: float) -> None:
+        """Publish one Twist (a TwistStamped with ``cmd_vel_stamped``), under ``_lock``;
+        ``RobotError`` when the transport refuses it."""
+        raise NotImplementedError
+
+    def cmd_vel_subscribers(self) -> int:
+        """How many subscribers of ``cmd_vel`` with compatible QoS this writer has found."""
+        raise NotImplementedError
+
+    def _leave(self) -> None:
+        """Delete the transport's endpoints; called once, by ``close``."""
+        raise NotImplementedError
+
+    def _incompatible(self) -> tuple[int, str] | None:
+        """(count, which policy) of the ``cmd_vel`` subscribers that asked for QoS this writer
+        does not offer, or None."""
+        return None
+
+    def _network(self) -> str:
+        """Where the messages say the base should be: a domain, an interface."""
+        return f"DDS domain {self.config.domain_id} (ROS_DOMAIN_ID)"
 
     # ---- the VelocityRobot port ------------------------------------------------------------
 
@@ -426,22 +479,14 @@ class Ros2VelocityRobot:
 
     # ---- the rest --------------------------------------------------------------------------
 
-    def cmd_vel_subscribers(self) -> int:
-        """How many subscribers of ``cmd_vel`` with compatible QoS this writer has found."""
-        with self._lock:
-            self._require_open()
-            status = self._writer.get_publication_matched_status()  # type: ignore[no-untyped-call]
-            return int(status.current_count)
-
     def close(self) -> None:
-        """Leave the DDS domain (deletes this adapter's readers and writer); idempotent."""
+        """Leave the domain (deletes this adapter's readers and writer, or its node);
+        idempotent."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-        participant = getattr(self, "_participant", None)
-        if participant is not None:
-            participant.__del__()  # dds_delete: the readers' listeners stop before it returns
+        self._leave()
 
     def __enter__(self) -> Ros2VelocityRobot:
         return self
@@ -450,32 +495,30 @@ class Ros2VelocityRobot:
         self.close()
 
     def _publish(self, v: float, omega: float) -> None:
-        from cyclonedds.core import DDSException
-
-        msgs = self._msgs
-        twist = msgs.Twist_(msgs.Vector3_(float(v), 0.0, 0.0), msgs.Vector3_(0.0, 0.0,
-                                                                            float(omega)))
-        sample: Any = twist
-        if self.config.cmd_vel_stamped:
-            now = time.time()
-            sec = math.floor(now)
-            sample = msgs.TwistStamped_(msgs.Header_(
-                msgs.Time_(sec, min(int((now - sec) * 1e9), 999_999_999)),
-                self.config.cmd_vel_frame_id), twist)
         with self._lock:
             self._require_open()
-            try:
-                self._writer.write(sample)
-            except DDSException as exc:
-                raise RobotError(f"ros2: publishing on {self.topics['cmd_vel']} failed: "
-                                 f"{exc}") from None
+            self._write(float(v), float(omega))
             self.commands += 1
+
+    def _received(self, latest: _Latest[Any], convert: Callable[[Any], Any], topic: str,
+                  sample: Any) -> None:
+        """A subscription's newest sample into ``latest`` (the fault, when it cannot be
+        read)."""
+        try:
+            latest.put(convert(sample))
+        except Exception as exc:  # a peer's sample that does not deserialise
+            latest.put(None, f"a sample on {topic} could not be read "
+                             f"({type(exc).__name__}: {exc})")
 
     def _odometry_of(self, sample: Any) -> Odometry:
         """The listener's conversion of an odometry sample, watching its stamp."""
         odo = odometry_of(sample)
         self._stamps.see(odo.t)
         return odo
+
+    @staticmethod
+    def _image_of(sample: Any) -> tuple[str, bytes]:
+        return str(sample.format), bytes(sample.data)
 
     def _require_open(self) -> None:
         if self._closed:
@@ -501,20 +544,123 @@ class Ros2VelocityRobot:
     def _never(self, what: str, topic: str) -> str:
         return (f"ros2: no {what} on {topic} within connect_timeout_s "
                 f"{self.config.connect_timeout_s:g} s of starting: is the base publishing on "
-                f"DDS domain {self.config.domain_id} (ROS_DOMAIN_ID), over an interface "
-                f"CYCLONEDDS_URI allows, with compatible QoS?")
+                f"{self._network()}, with compatible QoS?")
 
     def _no_subscriber(self) -> str:
         hint = ""
         with contextlib.suppress(Exception):
-            status = self._writer.get_offered_incompatible_qos_status()  # type: ignore[no-untyped-call]
-            if status.total_count:
-                hint = (f"; {status.total_count} subscriber(s) asked for QoS this writer does "
-                        f"not offer (reliable, volatile, keep-last {DEFAULT_DEPTH}; DDS policy "
-                        f"id {status.last_policy_id})")
+            incompatible = self._incompatible()
+            if incompatible is not None:
+                count, policy = incompatible
+                hint = (f"; {count} subscriber(s) asked for QoS this writer does not offer "
+                        f"(reliable, volatile, keep-last {DEFAULT_DEPTH}; {policy})")
         kind = "TwistStamped" if self.config.cmd_vel_stamped else "Twist"
         return (f"ros2: nothing subscribes to {self.topics['cmd_vel']} ({kind}) on DDS domain "
                 f"{self.config.domain_id} within connect_timeout_s "
                 f"{self.config.connect_timeout_s:g} s{hint}: is the base's controller running "
                 f"(and does it want {'Twist' if self.config.cmd_vel_stamped else 'TwistStamped'}"
                 f" instead: cmd_vel_stamped)?")
+
+
+class DdsVelocityRobot(Ros2VelocityRobot):
+    """``Ros2VelocityRobot`` over Cyclone DDS's Python bindings, with no ROS install: one DDS
+    participant with a ``cmd_vel`` writer and listener-driven readers. The topics are the DDS
+    names (``rt/cmd_vel``); ``TwistStamped`` is stamped with this computer's clock."""
+
+    def __init__(self, config: Ros2Config | None = None) -> None:
+        super().__init__(config)
+        config = self.config
+        _require_cyclonedds()
+        from cyclonedds.core import DDSException
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.topic import Topic
+
+        from livevln.adapters.robots import ros2_msgs as msgs
+
+        self._msgs = msgs
+        self._cmd_type: type[IdlStruct] = msgs.TwistStamped_ if config.cmd_vel_stamped \
+            else msgs.Twist_
+        try:
+            self._participant: DomainParticipant = DomainParticipant(config.domain_id)
+        except DDSException as exc:
+            raise ConfigError(f"ros2: cannot join DDS domain {config.domain_id}: {exc} (is "
+                              f"CYCLONEDDS_URI a valid Cyclone DDS configuration?)") from None
+        p = self._participant
+        try:
+            cmd_topic = Topic(p, self.topics["cmd_vel"], self._cmd_type)
+            self._writer: DataWriter[Any] = DataWriter(
+                p, cmd_topic, qos=qos("reliable", DEFAULT_DEPTH, writer=True))
+            self._readers: list[DataReader[Any]] = []
+            self._subscribe(Topic(p, self.topics["odom"], msgs.Odometry_), config.odom_qos,
+                            DEFAULT_DEPTH, self._odom, self._odometry_of)
+            if config.image_topic:
+                self._subscribe(Topic(p, self.topics["image"], msgs.CompressedImage_),
+                                config.image_qos, SENSOR_DEPTH, self._frame, self._image_of)
+        except DDSException as exc:
+            self.close()
+            raise RobotError(f"ros2: cannot create the DDS topics: {exc}") from None
+
+    @staticmethod
+    def _name(topic: str) -> str:
+        return dds_topic(topic)
+
+    def _network(self) -> str:
+        return f"{super()._network()}, over an interface CYCLONEDDS_URI allows"
+
+    def _subscribe(self, topic: Topic[Any], reliability: str, depth: int,
+                   latest: _Latest[Any], convert: Callable[[Any], Any]) -> None:
+        """A reader of ``topic`` whose listener puts the newest valid sample into ``latest``
+        (or the fault, when a sample does not deserialise)."""
+        from cyclonedds.core import Listener
+        from cyclonedds.sub import DataReader
+
+        def on_data_available(reader: DataReader[Any]) -> None:
+            try:
+                samples = reader.take(_TAKE)
+            except Exception as exc:  # a peer's sample that does not deserialise
+                latest.put(None, f"a sample on {topic.name} could not be read "
+                                 f"({type(exc).__name__}: {exc})")
+                return
+            valid = [s for s in samples if s.sample_info.valid_data]
+            if valid:
+                self._received(latest, convert, topic.name, valid[-1])
+
+        self._readers.append(DataReader(self._participant, topic, qos=qos(reliability, depth),
+                                        listener=Listener(  # type: ignore[no-untyped-call]
+                                            on_data_available=on_data_available)))
+
+    def cmd_vel_subscribers(self) -> int:
+        with self._lock:
+            self._require_open()
+            status = self._writer.get_publication_matched_status()  # type: ignore[no-untyped-call]
+            return int(status.current_count)
+
+    def _leave(self) -> None:
+        participant = getattr(self, "_participant", None)
+        if participant is not None:
+            participant.__del__()  # dds_delete: the readers' listeners stop before it returns
+
+    def _write(self, v: float, omega: float) -> None:
+        from cyclonedds.core import DDSException
+
+        msgs = self._msgs
+        twist = msgs.Twist_(msgs.Vector3_(v, 0.0, 0.0), msgs.Vector3_(0.0, 0.0, omega))
+        sample: Any = twist
+        if self.config.cmd_vel_stamped:
+            now = time.time()
+            sec = math.floor(now)
+            sample = msgs.TwistStamped_(msgs.Header_(
+                msgs.Time_(sec, min(int((now - sec) * 1e9), 999_999_999)),
+                self.config.cmd_vel_frame_id), twist)
+        try:
+            self._writer.write(sample)
+        except DDSException as exc:
+            raise RobotError(f"ros2: publishing on {self.topics['cmd_vel']} failed: "
+                             f"{exc}") from None
+
+    def _incompatible(self) -> tuple[int, str] | None:
+        status = self._writer.get_offered_incompatible_qos_status()  # type: ignore[no-untyped-call]
+        if not status.total_count:
+            return None
+        return int(status.total_count), f"DDS policy id {status.last_policy_id}"
