@@ -392,6 +392,48 @@ def test_bad_samples_raise_robot_error_naming_the_topic() -> None:
         base.close()
 
 
+def test_a_sample_arriving_while_a_reader_is_built_is_no_fault(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sample that arrives while cyclonedds builds a reader given a listener runs the listener
+    on a reader not yet built: take() raised AttributeError ("'DataReader' object has no
+    attribute '_topic'", or no reader at all), a fault at the first reset (one start of
+    benchmarks/ros2_latency.py in eight). Here such an arrival is certain: the constructor calls
+    the listener first. The adapter sets the listener once the reader is built."""
+    pytest.importorskip("cyclonedds")
+    import cyclonedds.sub
+
+    from livevln.adapters.robots import ros2 as module
+
+    class EarlySample(cyclonedds.sub.DataReader):  # type: ignore[type-arg]
+        def __init__(self, *args: Any, listener: Any = None, **kwargs: Any) -> None:
+            if listener is not None:
+                listener.on_data_available(self)  # a sample, before the reader is built
+            super().__init__(*args, listener=listener, **kwargs)
+
+    faults: list[str] = []  # the next sample replaces a fault: each one is recorded
+
+    class Recorded(module._Latest[Any]):
+        def put(self, value: Any, fault: str | None = None) -> None:
+            if fault is not None:
+                faults.append(fault)
+            super().put(value, fault)
+
+    monkeypatch.setattr(cyclonedds.sub, "DataReader", EarlySample)
+    monkeypatch.setattr(module, "_Latest", Recorded)
+    base = FakeBase(_domain(), "r")
+    robot = Ros2VelocityRobot(base.config("r", backend="dds", connect_timeout_s=5.0))
+    try:
+        base.stream_odom()
+        base.send_image(_jpeg())
+        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the base's cmd_vel reader")
+        robot.reset()
+        assert robot.odometry().x == 1.0
+    finally:
+        robot.close()
+        base.close()
+    assert not faults, faults
+
+
 def _try(read: Callable[[], T]) -> Callable[[], T | None]:
     def attempt() -> T | None:
         try:

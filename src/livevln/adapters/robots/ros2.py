@@ -626,9 +626,16 @@ class DdsVelocityRobot(Ros2VelocityRobot):
             if valid:
                 self._received(latest, convert, topic.name, valid[-1])
 
-        self._readers.append(DataReader(self._participant, topic, qos=qos(reliability, depth),
-                                        listener=Listener(  # type: ignore[no-untyped-call]
-                                            on_data_available=on_data_available)))
+        # The listener is set once the reader is built: given to the constructor, it can fire on
+        # a sample of an already matched writer before cyclonedds has finished building the
+        # reader (no reader yet, or none of its topic: take() raises AttributeError), a fault at
+        # the first reset (one start of benchmarks/ros2_latency.py in eight). What came
+        # meanwhile waits in the reader for the next call.
+        reader: DataReader[Any] = DataReader(self._participant, topic,
+                                             qos=qos(reliability, depth))
+        self._readers.append(reader)
+        reader.set_listener(Listener(  # type: ignore[no-untyped-call]
+            on_data_available=on_data_available))
 
     def cmd_vel_subscribers(self) -> int:
         with self._lock:
