@@ -6,6 +6,9 @@
 2. Per-round overhead beyond the model's own time with 640x480 RGB frames over loopback:
    client (JPEG encode, msgpack, send, receive) and server (decode, queue, reply).
 3. The same server with 1 and with 8 concurrent sessions.
+
+    python benchmarks/deploy_overhead.py            # about 30 s on 2 cores
+    python benchmarks/deploy_overhead.py --quick    # the same three parts in seconds
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ class StampedRobot(TimedRobot):
         self.stamps.append((entered, time.perf_counter()))
 
 
-def handoff_cost(episodes: int) -> tuple[list[float], list[float]]:
+def handoff_cost(episodes: int, lengths: str = "r2r") -> tuple[list[float], list[float]]:
     base = load_profile("navida-g1")
     import dataclasses
 
@@ -64,7 +67,7 @@ def handoff_cost(episodes: int) -> tuple[list[float], list[float]]:
     gaps: list[float] = []
     physical: list[float] = []
     for i in range(episodes):
-        route = generate_route(0, i, PRESETS["streamvln"], "r2r")
+        route = generate_route(0, i, PRESETS["streamvln"], lengths)
         prior = DurationPrior(forward_per_step_s=0.04, turn_per_step_s=0.04)
         runtime = Runtime(make_config("livevln", "streamvln", prior))
         robot = StampedRobot(RouteRobot(), profile.for_episode(0, i), 1.0)
@@ -75,6 +78,7 @@ def handoff_cost(episodes: int) -> tuple[list[float], list[float]]:
 
 
 def frame_request(i: int, rgb: np.ndarray) -> NavRequest:
+    # A camera without odometry: the client leaves the None pose out of the wire frame.
     return NavRequest(i, Observation(i, 0.0, {"pose": None, "rgb": rgb}, 1))
 
 
@@ -116,14 +120,29 @@ def concurrent(url: str, sessions: int, n: int, rgb: np.ndarray) -> tuple[list[f
     return latencies, (sessions * n) / (time.perf_counter() - started)
 
 
-def main() -> None:
+QUICK = {"episodes": 1, "lengths": "short", "requests": 10}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--requests", type=int, default=100)
-    args = parser.parse_args()
+    parser.add_argument("--episodes", type=int, default=6,
+                        help="part 1: real-time episodes of 40 ms units (default: 6)")
+    parser.add_argument("--lengths", choices=("short", "r2r"), default="r2r",
+                        help="part 1: route lengths in steps, short (22-36) or r2r (40-140, "
+                             "the default)")
+    parser.add_argument("--requests", type=int, default=100,
+                        help="parts 2 and 3: rounds per session (default: 100)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run in seconds, every part at tiny sizes: "
+                             + ", ".join(f"--{k} {v}" for k, v in QUICK.items())
+                             + " (options given as well win); tests/test_benchmarks.py runs it")
+    args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args(argv)
 
-    gaps, physical = handoff_cost(args.episodes)
+    gaps, physical = handoff_cost(args.episodes, args.lengths)
     print(f"1. handoff with the reply already there: core l_gap p99 {1e3 * pct(gaps, 99):.3f} ms "
           f"over {len(gaps)} rounds; physical gap between units over {len(physical)} "
           f"boundaries: p50 {1e3 * pct(physical, 50):.3f} ms, p99 {1e3 * pct(physical, 99):.3f} "
