@@ -30,7 +30,8 @@ ROBOTS_EPILOG = """real robots:
   velocity-http  POST /cmd_vel {v, omega} streamed at the profile's control rate, GET /odom,
                  GET /frame, POST /stop; the base's watchdog stops it when commands stop
   ros2           geometry_msgs/Twist on cmd_vel, nav_msgs/Odometry on odom,
-                 sensor_msgs/CompressedImage, over Cyclone DDS (docs/ros2.md)
+                 sensor_msgs/CompressedImage, as a ROS 2 node (rclpy) or over Cyclone DDS
+                 (docs/ros2.md)
 
 example (two machines):
   gpu$   livevln serve --host 0.0.0.0 --token SECRET --navigator hf-qwen-vl --model DIR
@@ -646,9 +647,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--robot-url", default="",
                      help="base URL of the robot's HTTP API (--robot http, velocity-http)")
     ros2 = run.add_argument_group("ROS 2 (--robot ros2; docs/ros2.md)")
+    ros2.add_argument("--ros2-backend", choices=("rclpy", "dds"), default=None,
+                      help="rclpy: a ROS 2 node (ROS 2's rclpy, e.g. Jazzy's PyPI wheels: "
+                           "the [ros2] extra), on the middleware it loads (RMW_IMPLEMENTATION); "
+                           "dds: Cyclone DDS's bindings (the [robot] extra), no ROS install "
+                           "(default: rclpy when it imports, else dds)")
     ros2.add_argument("--ros2-domain", type=_domain_id, default=None, metavar="ID",
                       help="DDS domain id (default: $ROS_DOMAIN_ID, else 0); the network "
-                           "interface comes from $CYCLONEDDS_URI")
+                           "interface comes from $CYCLONEDDS_URI (dds) or the middleware's "
+                           "settings (rclpy: ROS_AUTOMATIC_DISCOVERY_RANGE, ...)")
+    ros2.add_argument("--ros2-use-sim-time", action="store_true",
+                      help="rclpy: set the node's use_sim_time parameter (its clock, which "
+                           "stamps --ros2-stamped commands, follows /clock)")
     ros2.add_argument("--ros2-cmd-vel", default="cmd_vel", metavar="TOPIC",
                       help="velocity command topic, geometry_msgs/Twist (default: cmd_vel)")
     ros2.add_argument("--ros2-stamped", action="store_true",
@@ -1099,6 +1109,10 @@ def _run(args: argparse.Namespace, command: str) -> int:
                             "image_topic": args.ros2_image, "cmd_vel_stamped": args.ros2_stamped}
     if args.ros2_domain is not None:
         ros2["domain_id"] = args.ros2_domain
+    if args.ros2_backend is not None:
+        ros2["backend"] = args.ros2_backend
+    if args.ros2_use_sim_time:
+        ros2["use_sim_time"] = True
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             _token(args), args.out, command, args.step_limit, args.motion,

@@ -82,7 +82,12 @@ class FieldConfig:
         if self.robot in ("http", "ros2"):
             require("PIL", f"--robot {self.robot} (its camera frames are JPEG)")
         if self.robot == "ros2":
-            require("cyclonedds", "--robot ros2 (ROS 2 over DDS)")
+            from livevln.adapters.robots.ros2 import check_backend, default_backend
+
+            backend = self.ros2.get("backend") or default_backend()
+            check_backend(backend)  # rclpy asked for and not importable: say so now
+            if backend == "dds":
+                require("cyclonedds", "--robot ros2 (ROS 2 over DDS)")
         if not self.instructions:
             raise ConfigError("a real robot needs an instruction: --instruction TEXT or "
                               "--instructions FILE")

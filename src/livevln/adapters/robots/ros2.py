@@ -79,6 +79,18 @@ def default_backend() -> str:
     return "rclpy" if rclpy_import_error() is None else "dds"
 
 
+def check_backend(backend: object) -> None:
+    """Refuse an unknown backend, and rclpy where it does not import (saying why)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"ros2.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "rclpy":
+        error = rclpy_import_error()
+        if error is not None:
+            raise ConfigError(f"ros2.backend rclpy needs rclpy, which {error}: "
+                              f"{ROS2_EXTRA_HINT}; or use the dds backend (--ros2-backend dds, "
+                              f"Cyclone DDS from the robot extra)")
+
+
 def domain_id_from_env() -> int:
     """``ROS_DOMAIN_ID`` as ROS 2 reads it: unset or empty is domain 0."""
     raw = os.environ.get("ROS_DOMAIN_ID", "").strip()
@@ -191,9 +203,7 @@ class Ros2Config:
             if getattr(self, name) not in QOS_CHOICES:
                 raise ConfigError(f"ros2.{name} must be one of {', '.join(QOS_CHOICES)}, "
                                   f"got {getattr(self, name)!r}")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"ros2.backend must be one of {', '.join(BACKENDS)}, got "
-                              f"{self.backend!r}")
+        check_backend(self.backend)
         if not _NODE_NAME.fullmatch(self.node_name):
             raise ConfigError(f"ros2.node_name must be a ROS 2 node name (letters, digits and _, "
                               f"not starting with a digit), got {self.node_name!r}")
@@ -201,12 +211,6 @@ class Ros2Config:
             raise ConfigError("ros2.use_sim_time needs the rclpy backend (a ROS 2 node's clock "
                               "follows /clock); the dds backend stamps with this computer's "
                               "clock")
-        if self.backend == "rclpy":
-            error = rclpy_import_error()
-            if error is not None:
-                raise ConfigError(f"ros2.backend rclpy needs rclpy, which {error}: "
-                                  f"{ROS2_EXTRA_HINT}; or use the dds backend (--ros2-backend "
-                                  f"dds, Cyclone DDS from the robot extra)")
 
 
 def _require_cyclonedds() -> None:

@@ -138,8 +138,9 @@ class RclpyVelocityRobot(Ros2VelocityRobot):
                 return
 
     def _on_incompatible(self, event: Any) -> None:
-        kind = getattr(event.last_policy_kind, "name", str(event.last_policy_kind))
-        self._incompatible_seen = (int(event.total_count), f"policy {kind}")
+        kind = str(getattr(event.last_policy_kind, "name", event.last_policy_kind))
+        self._incompatible_seen = (int(event.total_count),
+                                   f"policy {kind.removeprefix('RMW_QOS_POLICY_')}")
 
     # ---- the backend's part of Ros2VelocityRobot -------------------------------------------
 
