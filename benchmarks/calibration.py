@@ -6,6 +6,9 @@ what the same profiles predict for them (NaVIDA with the adaptive guard, StreamV
 fixed two-action guard the paper used on the robot), with the error of each figure, in the
 motion mode the paper's robot ran (every unit from rest: discrete), and for reference what
 continuous motion would give. Every figure of ours is simulated.
+
+    python benchmarks/calibration.py            # 200 episodes: about 7 s on 2 cores
+    python benchmarks/calibration.py --quick    # 3 episodes
 """
 
 from __future__ import annotations
@@ -23,12 +26,22 @@ ROWS = {"navida-g1": ("navida", {"native": "blocking", "livevln": "livevln"}),
         "streamvln-g1": ("streamvln", {"native": "blocking", "livevln": "livevln-fixed"})}
 
 
-def main() -> None:
+QUICK = {"episodes": 3}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--episodes", type=int, default=200,
+                        help="simulated episodes per profile, runtime and mode (default: 200)")
+    parser.add_argument("--seed", type=int, default=0, help="run seed (default: 0)")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a smoke run in a second: --episodes {QUICK['episodes']} (an "
+                             f"--episodes given as well wins); tests/test_benchmarks.py runs it")
+    args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args(argv)
     for profile_name, (navigator, rows) in ROWS.items():
         profile = load_profile(profile_name)
         docs = {mode: simulate_profile(profile, SimulateConfig(
