@@ -25,10 +25,21 @@ def steps_per_second(world: World, n: int, render: str) -> float:
     return n / (time.perf_counter() - started)
 
 
-def main() -> None:
+QUICK = {"steps": 10}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=300)
-    args = parser.parse_args()
+    parser.add_argument("--steps", type=int, default=300,
+                        help="steps per rendering mode, ten times as many without rendering "
+                             "(default: 300)")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a smoke run in a second or two: --steps {QUICK['steps']} (a "
+                             f"--steps given as well wins); tests/test_benchmarks.py runs it")
+    args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args(argv)
     seed = load_episodes("val_unseen")[0].scene_seed
     World(generate_scene(seed + 1), width=64, height=48).close()  # import and GL warm-up
     t0 = time.perf_counter()
