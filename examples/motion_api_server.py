@@ -1,7 +1,7 @@
 """A robot that is not the simulator: the unit-level HTTP motion API that ``HttpRobot`` drives.
 
 A pure-Python unicycle behind a small HTTP server (standard library and Pillow only; it imports
-nothing of livevln, so it runs where only ``pip install 'livevln[robot]'`` was done):
+nothing of livevln, so it runs where only ``pip install '.[robot]'`` was done):
 
 - ``GET /frame``: the current camera frame, a small JPEG (a gray gradient with the pose drawn);
 - ``GET /pose``: odometry ``{"x": m, "y": m, "yaw": rad}`` (yaw positive = left), part-way

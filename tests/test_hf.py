@@ -32,7 +32,7 @@ def test_a_clear_error_without_the_extra(monkeypatch: pytest.MonkeyPatch) -> Non
     from livevln.adapters.navigators import hf_qwen
 
     monkeypatch.setitem(sys.modules, "torch", None)
-    with pytest.raises(ConfigError, match=r"pip install 'livevln\[hf\]'"):
+    with pytest.raises(ConfigError, match=r"pip install '\.\[hf\]' in a livevln checkout"):
         hf_qwen.QwenVLNavigator(hf_qwen.QwenVLConfig(model="/nowhere"))
 
 

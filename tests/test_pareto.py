@@ -122,7 +122,7 @@ def test_simulate_report_without_matplotlib_names_the_extra(
     assert main([*ARGS, "--report", str(out)]) == 2
     err = capsys.readouterr().err
     assert "simulate --report needs the matplotlib package" in err
-    assert "pip install 'livevln[report]'" in err
+    assert "pip install '.[report]' in a livevln checkout" in err
     assert not out.exists()
 
 

@@ -90,5 +90,5 @@ def test_without_ray_installed_the_extra_is_named(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setitem(sys.modules, "ray", None)
     config = BenchConfig(runtimes=("blocking",), profiles=("navida-g1",), episodes=1,
                          ray="local")
-    with pytest.raises(ConfigError, match=r"needs the ray package.*pip install 'livevln\[ray\]'"):
+    with pytest.raises(ConfigError, match=r"needs the ray package.*pip install '\.\[ray\]'"):
         run_bench(config)

@@ -15,7 +15,9 @@ def _pyplot() -> Any:
     try:
         import matplotlib
     except ImportError as exc:  # pragma: no cover - the [report] extra is missing
-        raise RuntimeError("plots need matplotlib: pip install 'livevln[report]'") from exc
+        from livevln.adapters.extras import install_hint
+
+        raise RuntimeError(f"plots need matplotlib: {install_hint('report')}") from exc
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from livevln.adapters.extras import install_hint
 from livevln.adapters.grammars import grammar
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit, expand
@@ -47,7 +48,7 @@ def _require() -> tuple[Any, Any]:
     except ImportError as exc:
         raise ConfigError(
             "the Hugging Face navigator needs torch and transformers: "
-            "pip install 'livevln[hf]' (torch==2.13.0 CPU builds work)") from exc
+            f"{install_hint('hf')} (torch==2.13.0 CPU builds work)") from exc
     return torch, transformers
 
 
