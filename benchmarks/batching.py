@@ -14,8 +14,8 @@ threads on two loaded cores a descheduled OpenMP thread made single passes 30x s
 
 Verdicts (exit 1 when one fails): the batched server's answers are the unbatched one's,
 request for request (greedy decoding); with 8 sessions it serves at least 1.5x the requests
-per second; the server's only session does not wait out the window (its queue p50 under half
-the window).
+per second (not judged with ``--quick``: too few requests); the server's only session does not
+wait out the window (its queue p50 under half the window).
 
 The tiny model on a CPU is no GPU: its forward pass is mostly Python and launch overhead, so
 batching pays here for other reasons than on a GPU (where a pass reads the weights once for
@@ -23,6 +23,7 @@ every row); read the table as what the server's batching costs and saves, not as
 
     python benchmarks/batching.py                 # about a minute and a half on 2 cores
     python benchmarks/batching.py --requests 48 --window-ms 5
+    python benchmarks/batching.py --quick         # 2 requests per session, 1 repeat
 """
 
 from __future__ import annotations
@@ -73,21 +74,29 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(model: Path, log: Path, batching: list[str], threads: int
-                 ) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
-    cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator", "hf-qwen-vl",
-           "--model", str(model), "--port", str(port), *batching]
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=out,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1",
-                                     "OMP_NUM_THREADS": str(threads)})
+def start_servers(model: Path, folder: Path, modes: dict[str, list[str]], threads: int
+                  ) -> dict[str, tuple[subprocess.Popen[bytes], str]]:
+    """One ``serve`` process per mode, all started before the first is waited for (each
+    loads torch and the model), once every one is healthy: {mode: (process, URL)}."""
+    servers: dict[str, tuple[subprocess.Popen[bytes], str]] = {}
+    ports = {}
     try:
-        wait_healthy(port, timeout_s=60)
+        for name, batching in modes.items():
+            ports[name] = port = free_port()
+            cmd = [sys.executable, "-m", "livevln.cli.main", "serve", "--navigator",
+                   "hf-qwen-vl", "--model", str(model), "--port", str(port), *batching]
+            with open(folder / f"{name}.log", "wb") as out:
+                proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=out,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1",
+                                             "OMP_NUM_THREADS": str(threads)})
+            servers[name] = (proc, f"ws://127.0.0.1:{port}")
+        for port in ports.values():
+            wait_healthy(port, timeout_s=60)
     except Exception:
-        proc.kill()
+        for proc, _ in servers.values():
+            proc.kill()
         raise
-    return proc, f"ws://127.0.0.1:{port}"
+    return servers
 
 
 def nav_request(session: int, i: int) -> NavRequest:
@@ -134,6 +143,9 @@ def run(url: str, sessions: int, requests: int, out: Run, repeat: int = 0) -> No
         nav.close()
 
 
+QUICK = {"requests": 2, "repeats": 1}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -147,15 +159,22 @@ def main() -> int:
                         help="the batched server's --batch-window-ms (default: 10)")
     parser.add_argument("--max-batch", type=int, default=8,
                         help="the batched server's --max-batch (default: 8)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run (about 20 s, mostly the two servers' start): "
+                             + ", ".join(f"--{k} {v}" for k, v in QUICK.items())
+                             + " (options given as well win): the same servers and session "
+                             "counts, every verdict judged but the 8-session throughput ratio, "
+                             "which is printed only; tests/test_benchmarks.py runs it")
     args = parser.parse_args()
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="livevln-batching-") as tmp:
         model = save_tiny_model(Path(tmp) / "tiny")
         modes = {"unbatched": [], "batched": ["--max-batch", str(args.max_batch),
                                               "--batch-window-ms", str(args.window_ms)]}
-        servers = {name: start_server(model, Path(tmp) / f"{name}.log", flags,
-                                      args.torch_threads)
-                   for name, flags in modes.items()}
+        servers = start_servers(model, Path(tmp), modes, args.torch_threads)
         results = {(name, n): Run() for name in modes for n in SESSIONS}
         try:
             for _, url in servers.values():
@@ -167,6 +186,7 @@ def main() -> int:
         finally:
             for proc, _ in servers.values():
                 proc.terminate()
+            for proc, _ in servers.values():
                 proc.wait(10)
 
     print(f"tiny random Qwen2.5-VL on this machine's CPU ({os.cpu_count()} cores), "
@@ -182,22 +202,26 @@ def main() -> int:
                   f"{1e3 * pct(r.latency_s, 99):.1f} | {np.mean(r.batch):.2f} | "
                   f"{1e3 * pct(r.queue_s, 50):.1f} |")
 
-    verdicts = []
+    verdicts: list[tuple[str, bool | None]] = []  # None: printed, not judged
     same = all(results[("batched", n)].answers == results[("unbatched", n)].answers
                for n in SESSIONS)
     verdicts.append(("the batched answers are the unbatched ones, request for request", same))
     errors = sum(len(r.errors) for r in results.values())
     verdicts.append((f"no request failed ({errors} did)", errors == 0))
     gain = results[("batched", 8)].rate / max(results[("unbatched", 8)].rate, 1e-9)
-    verdicts.append((f"8 sessions: batched serves >= 1.5x the requests/s ({gain:.2f}x)",
-                     gain >= 1.5))
+    text = f"8 sessions: batched serves >= 1.5x the requests/s ({gain:.2f}x)"
+    if args.quick:  # a few requests per session: a throughput ratio, not a verdict
+        verdicts.append((f"{text}: not judged with --quick ({args.requests} requests per "
+                         f"session)", None))
+    else:
+        verdicts.append((text, gain >= 1.5))
     lone = results[("batched", 1)].queue_s
     verdicts.append((f"1 session: the server's only session never waits for company (its "
                      f"queue p50 {1e3 * pct(lone, 50):.1f} ms, max {1e3 * max(lone):.1f} ms; "
                      f"window {args.window_ms:g} ms)", 1e3 * pct(lone, 50) < args.window_ms / 2))
     for text, ok in verdicts:
-        print(f"{'PASS' if ok else 'FAIL'}  {text}")
-    return 0 if all(ok for _, ok in verdicts) else 1
+        print(f"{'----' if ok is None else 'PASS' if ok else 'FAIL'}  {text}")
+    return 0 if all(ok is not False for _, ok in verdicts) else 1
 
 
 if __name__ == "__main__":
