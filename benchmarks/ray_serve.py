@@ -14,6 +14,7 @@ extra hop).
 
     python benchmarks/ray_serve.py              # about a minute on 2 cores
     python benchmarks/ray_serve.py --requests 400
+    python benchmarks/ray_serve.py --quick      # 5 requests per session, 1 repeat
 """
 
 from __future__ import annotations
@@ -110,6 +111,9 @@ def run(url: str, sessions: int, frame: str, requests: int, rgb: bytes,
         nav.close()
 
 
+QUICK = {"requests": 5, "repeats": 1}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -117,7 +121,14 @@ def main() -> int:
                         help="requests per session and repeat (default: 200)")
     parser.add_argument("--repeats", type=int, default=2,
                         help="sweeps over both servers (default: 2)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run (about 15 s, mostly Ray Serve's start): "
+                             + ", ".join(f"--{k} {v}" for k, v in QUICK.items())
+                             + " (options given as well win); tests/test_benchmarks.py runs it")
     args = parser.parse_args()
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args()
     rgb = camera_jpeg()
 
     with tempfile.TemporaryDirectory(prefix="livevln-ray-serve-") as tmp:
@@ -140,6 +151,7 @@ def main() -> int:
         finally:
             for proc, _, _ in (direct, served):
                 proc.terminate()
+            for proc, _, _ in (direct, served):
                 proc.wait(30)
         ready = re.search(r"ready in ([0-9.]+) s", (Path(tmp) / "serve.log").read_text())
 
