@@ -18,6 +18,7 @@ ERROR. A failure stops the run with the frame (hex) and exit status 1.
 
     .venv/bin/python benchmarks/fuzz_wire.py --minutes 5
     .venv/bin/python benchmarks/fuzz_wire.py --minutes 30 --socket --engine hypothesis
+    .venv/bin/python benchmarks/fuzz_wire.py --quick     # 3 s, through the server too
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ class Args:
     socket: bool = False  # also send frames to a live server on loopback
     socket_every: int = 4  # with --socket: every n-th frame goes to the server too
     seed_corpus: str = ""  # atheris: a folder of frames to start from (default: valid messages)
+    examples: int = 2_000  # hypothesis: frames per run (the deadline is checked between runs)
+    quick: bool = False  # a smoke run: QUICK's values where no option is given
+
+
+QUICK = {"minutes": 0.05, "socket": True, "examples": 200}
 
 
 class _Errors(logging.Handler):
@@ -140,7 +146,7 @@ def run_hypothesis(args: Args, fuzz: Fuzz) -> int:
     import test_wire_fuzz as wire
     from hypothesis import HealthCheck, given, settings
 
-    @settings(max_examples=2_000, deadline=None, database=None,
+    @settings(max_examples=args.examples, deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
     @given(wire.frames)
     def batch(data: bytes) -> None:
@@ -160,13 +166,22 @@ def run_hypothesis(args: Args, fuzz: Fuzz) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--minutes", type=float, default=Args.minutes, help="how long to fuzz")
+    parser.add_argument("--minutes", type=float, default=Args.minutes,
+                        help=f"how long to fuzz (default: {Args.minutes:g})")
     parser.add_argument("--engine", choices=["auto", "atheris", "hypothesis"],
                         default=Args.engine, help="atheris when installed (auto), or not")
     parser.add_argument("--socket", action="store_true", help="also send frames to a live server")
     parser.add_argument("--socket-every", type=int, default=Args.socket_every,
                         help="with --socket: every n-th frame goes to the server too")
     parser.add_argument("--seed-corpus", default="", help="atheris: a folder of frames")
+    parser.add_argument("--examples", type=int, default=Args.examples,
+                        help="hypothesis: frames per run; the time is checked between runs")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run in seconds: --minutes 0.05 (3 s), --socket, "
+                             "--examples 200 (options given as well win); "
+                             "tests/test_benchmarks.py runs it")
+    if parser.parse_args(argv).quick:
+        parser.set_defaults(**QUICK)
     args = Args(**vars(parser.parse_args(argv)))
     engine = args.engine
     if engine == "auto":
