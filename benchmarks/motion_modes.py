@@ -2,6 +2,9 @@
 seeds and runtimes in both modes, with paired 95% bootstrap intervals (continuous - discrete).
 
 All numbers are simulated (MuJoCo world, oracle navigator, virtual time).
+
+    python benchmarks/motion_modes.py --episodes 100 --base velocity --blend-turns
+    python benchmarks/motion_modes.py --quick       # 2 episodes, in seconds
 """
 
 from __future__ import annotations
@@ -21,19 +24,32 @@ SHOWN = ("t_execution", "n_stop", "t_episode", "mean_speed", "peak_accel", "rms_
 POINTS = ("sr", "spl", "ndtw")  # printed in points (x 100)
 
 
-def main() -> None:
+QUICK = {"episodes": 2}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--profiles", default="navida-g1,streamvln-g1")
+    parser.add_argument("--episodes", type=int, default=100,
+                        help="episodes per profile, runtime and mode (default: 100)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="worker processes (default: 2)")
+    parser.add_argument("--profiles", default="navida-g1,streamvln-g1",
+                        help="timing profiles, comma-separated (default: navida-g1,"
+                             "streamvln-g1)")
     parser.add_argument("--json", type=Path, default=None, help="write both documents here")
     parser.add_argument("--base", choices=("units", "velocity"), default="units",
                         help="units: analytic timing, units applied to the world at once; "
                              "velocity: the integrated velocity base (collisions from physics)")
     parser.add_argument("--blend-turns", action="store_true",
                         help="continuous runs start a committed turn while braking into it")
-    args = parser.parse_args()
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a smoke run in seconds: --episodes {QUICK['episodes']} (an "
+                             f"--episodes given as well wins); tests/test_benchmarks.py runs it")
+    args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args(argv)
     started = time.perf_counter()
     docs = {mode: run_bench(BenchConfig(runtimes=RUNTIMES,
                                         profiles=tuple(args.profiles.split(",")),
