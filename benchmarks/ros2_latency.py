@@ -13,8 +13,10 @@ that every unit starts from rest and zero velocity is streamed between units.
    then the next control tick) and the transport's (published -> received by the subscriber).
 3. Odometry samples per second reaching the adapter.
 
-Run: ``.venv/bin/python benchmarks/ros2_latency.py --units 50 --time-scale 0.25``. DDS stays on
-127.0.0.1 (unicast discovery, ``loopback_dds_config``) in a domain derived from the pid.
+Run: ``.venv/bin/python benchmarks/ros2_latency.py --units 50 --time-scale 0.25`` (``--quick``:
+one square, 7 units, at 0.1). DDS stays on 127.0.0.1 (unicast discovery,
+``loopback_dds_config``) in a domain derived from the pid. The adapter is the ``dds`` backend
+(Cyclone DDS), whatever ``Ros2Config``'s default.
 """
 
 from __future__ import annotations
@@ -112,13 +114,17 @@ def spy(domain: int) -> None:
                 seen.append((now, s.linear.x, s.angular.z))
 
     dp = DomainParticipant(domain)
-    reader = DataReader(dp, Topic(dp, "rt/cmd_vel", ros2_msgs.Twist_), qos=qos("reliable", 10),
-                        listener=Listener(on_data_available=on_data))  # type: ignore[no-untyped-call]
+    reader = DataReader(dp, Topic(dp, "rt/cmd_vel", ros2_msgs.Twist_), qos=qos("reliable", 10))
+    # Set once the reader is built: given to the constructor, a listener can fire first.
+    reader.set_listener(Listener(on_data_available=on_data))  # type: ignore[no-untyped-call]
     print("ready", flush=True)
     sys.stdin.read()
     del reader
     for row in list(seen):
         print(json.dumps(row))
+
+
+QUICK = {"units": len(PATTERN), "time_scale": 0.1}
 
 
 def main() -> None:
@@ -131,7 +137,15 @@ def main() -> None:
     parser.add_argument("--domain-id", type=int, default=None,
                         help="DDS domain (default: 150 + pid %% 50)")
     parser.add_argument("--spy", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run in a few seconds: "
+                             + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
+                             + " (options given as well win); tests/test_benchmarks.py runs it "
+                               "with a --domain-id of its own")
     args = parser.parse_args()
+    if args.quick:
+        parser.set_defaults(**QUICK)
+        args = parser.parse_args()
     os.environ.setdefault("CYCLONEDDS_URI", loopback_dds_config())
     if args.spy is not None:
         spy(args.spy)
@@ -149,7 +163,7 @@ def main() -> None:
         assert spy_proc.stdin is not None and spy_proc.stdout is not None
         if spy_proc.stdout.readline().strip() != "ready":
             raise SystemExit("the subscriber did not start")
-        base = Ros2VelocityRobot(Ros2Config(domain_id=domain, image_topic="",
+        base = Ros2VelocityRobot(Ros2Config(backend="dds", domain_id=domain, image_topic="",
                                             max_v=limits.max_v, max_omega=limits.max_omega))
         stamped = StampedBase(base)
         robot = VelocityUnitRobot(stamped, model, MotionMode.DISCRETE, time_scale=scale)
