@@ -21,6 +21,7 @@ compared with stored figures: each run measures itself, its start against its en
 
     python benchmarks/soak.py                       # 8 sessions, 10 profile minutes at x0.1
     python benchmarks/soak.py --minutes 60 --jitter 0.03 --out runs/soak
+    python benchmarks/soak.py --quick                 # 2 sessions for 3 s
 """
 
 from __future__ import annotations
@@ -92,16 +93,29 @@ class Args:
     out: str = field(default="", metadata={"metavar": "DIR", "help": (
         "write the event logs and soak.json (every window) there; default: a temporary "
         "folder, deleted at the end")})
+    quick: bool = field(default=False, metadata={"help": (
+        "a smoke run in seconds, the same server, sessions and episodes at tiny sizes: "
+        "--sessions 2 --minutes 0.5 (3 s of wall time) --every 1 --episodes 2 (options given "
+        "as well win); the RSS and latency drift are printed, not judged (windows of a second "
+        "hold a few requests); tests/test_benchmarks.py runs it")})
+
+
+QUICK = {"sessions": 2, "minutes": 0.5, "every": 1.0, "episodes": 2}
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
+        if isinstance(f.default, bool):
+            parser.add_argument("--" + f.name, action="store_true", help=f.metadata["help"])
+            continue
         shown = "" if f.name == "out" else f" (default: {f.default})"
         parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default),
                             default=f.default, help=f.metadata["help"] + shown,
                             **{k: v for k, v in f.metadata.items() if k != "help"})
+    if parser.parse_args(argv).quick:
+        parser.set_defaults(**QUICK)
     args = Args(**vars(parser.parse_args(argv)))
     if min(args.sessions, args.episodes) < 1 or min(args.minutes, args.time_scale,
                                                     args.every) <= 0:
@@ -317,17 +331,20 @@ def summarize(args: Args, idle: dict[str, int], rows: list[dict[str, Any]], ledg
     latency = drift(first["rtt_p50"], last["rtt_p50"])
     errors = sum(e[1] == "error" for e in episodes) + len(session_errors) + drain.tracebacks
     fd_first, fd_last = first["server"]["fds"], last["server"]["fds"]
+    drift_judged = not args.quick  # windows of a second: a few requests, no drift to judge
     checks = [
         (growth <= args.max_rss_growth, f"server RSS {growth:+.1%} "
-                                        f"(limit {args.max_rss_growth:+.0%})"),
-        (fd_last <= fd_first, f"server fds {fd_first} -> {fd_last}"),
+                                        f"(limit {args.max_rss_growth:+.0%})", drift_judged),
+        (fd_last <= fd_first, f"server fds {fd_first} -> {fd_last}", True),
         (latency <= args.max_latency_drift, f"round trip p50 {latency:+.1%} "
-                                            f"(limit {args.max_latency_drift:+.0%})"),
-        (errors == 0, f"{errors} episodes in error or tracebacks"),
+                                            f"(limit {args.max_latency_drift:+.0%})",
+         drift_judged),
+        (errors == 0, f"{errors} episodes in error or tracebacks", True),
     ]
-    ok = all(passed for passed, _ in checks)
+    ok = all(passed for passed, _, judged in checks if judged)
     print(f"verdict: {'PASS' if ok else 'FAIL'}: " + "; ".join(
-        text + ("" if passed else " <- FAIL") for passed, text in checks))
+        text + ("" if passed else " <- FAIL") if judged else f"{text}: not judged with --quick"
+        for passed, text, judged in checks))
     return ok
 
 
