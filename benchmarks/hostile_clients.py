@@ -41,6 +41,7 @@ latencies are printed, not judged. The whole run takes about 35 s on 2 cores.
     .venv/bin/python benchmarks/hostile_clients.py --only hostile --repeat 1
     .venv/bin/python benchmarks/hostile_clients.py --only hostile --flood --attack-s 10
     .venv/bin/python benchmarks/hostile_clients.py --only fds,sigterm --logs runs/hostile
+    .venv/bin/python benchmarks/hostile_clients.py --quick           # every scenario, smaller
 """
 
 from __future__ import annotations
@@ -97,6 +98,13 @@ SCENARIOS = ("hostile", "guess", "seed", "token-type", "delay", "sessions", "fds
 ALIASES = {"first-frames": "hostile", "pending": "hostile", "idle": "sessions"}
 
 
+# --quick: one hostile process of each kind attacking once, the waits and timeouts shortened,
+# fewer sockets against a lower descriptor limit (still beyond it).
+QUICK = {"repeat": 1, "frames": 1, "pending": 1, "idle_s": 0.5, "guess_s": 1.0,
+         "max_delay": 0.5, "idle_timeout": 0.5, "max_sessions": 2, "sockets": 200,
+         "nofile": 128}
+
+
 @dataclass(frozen=True, slots=True)
 class Args:
     """The options; each field's ``help`` is its ``--help`` line."""
@@ -149,6 +157,10 @@ class Args:
         "verdict: the most a server's peak RSS may exceed its RSS before the attack")})
     logs: str = field(default="", metadata={"metavar": "DIR", "help": (
         "write every server's log there (LABEL.log); default: kept in memory only")})
+    quick: bool = field(default=False, metadata={"help": (
+        "a smoke run of every scenario (about 17 s on 2 cores): "
+        + " ".join(f"--{k.replace('_', '-')} {v:g}" for k, v in QUICK.items())
+        + " (options given as well win); the same verdicts; tests/test_benchmarks.py runs it")})
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -158,12 +170,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
         flag = "--" + f.name.replace("_", "-")
         shown = "" if f.name in ("only", "logs") else f" (default: {f.default})"
         helptext = f.metadata["help"] + shown
-        if isinstance(f.default, bool):
+        if f.name == "quick":
+            parser.add_argument(flag, action="store_true", help=f.metadata["help"])
+        elif isinstance(f.default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
                                 help=helptext)
         else:
             parser.add_argument(flag, type=type(f.default), default=f.default, help=helptext,
                                 metavar=f.metadata["metavar"])
+    if parser.parse_args(argv).quick:
+        parser.set_defaults(**QUICK)
     args = Args(**vars(parser.parse_args(argv)))
     unknown = [n for n in selected(args) if n not in SCENARIOS]
     if unknown:
