@@ -9,6 +9,7 @@ import itertools
 import math
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -917,7 +918,10 @@ def test_the_docs_example_drives_a_node(capsys: pytest.CaptureFixture[str],
     assert len(blocks) == 1, "docs/ros2.md lost its example"
     domain = _domain()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))  # the example takes the domain from it
-    with NodeProcess(["--time-scale", "1.0", *_limit_args(velocity_limits(_model()))]) as node:
+    documented = _documented(["python", "-m", NODE])  # the docs' test robot, in this domain
+    documented[documented.index("--domain-id") + 1] = str(domain)
+    with NodeProcess([*documented, "--time-scale", "1.0",
+                      *_limit_args(velocity_limits(_model()))]) as node:
         assert node.ready_line.startswith(f"ready: DDS domain {domain},")
         namespace: dict[str, Any] = {"__name__": "__doc_example__"}
         exec(compile(blocks[0], str(docs), "exec"), namespace)
@@ -930,3 +934,38 @@ def test_the_docs_example_drives_a_node(capsys: pytest.CaptureFixture[str],
     x, y, yaw = (float(printed.group(i)) for i in (2, 3, 4))
     assert math.hypot(x - start_x, y - start_y) == pytest.approx(0.5, abs=0.05)
     assert math.degrees(math.remainder(yaw - start_yaw, math.tau)) == pytest.approx(15, abs=3)
+
+
+def _documented(prefix: list[str]) -> list[str]:
+    """The arguments of the first command of docs/ros2.md's shell blocks that starts with
+    ``prefix`` (continuation lines joined, comments dropped)."""
+    docs = Path(__file__).resolve().parents[1] / "docs" / "ros2.md"
+    for body in re.findall(r"```sh[^\n]*\n(.*?)```", docs.read_text(), flags=re.S):
+        for line in body.replace("\\\n", " ").splitlines():
+            words = shlex.split(line, comments=True)
+            if words[:len(prefix)] == prefix:
+                return words[len(prefix):]
+    raise AssertionError(f"docs/ros2.md has no {' '.join(prefix)} command")
+
+
+def test_the_docs_run_example_and_test_robot_agree() -> None:
+    """docs/ros2.md's `livevln run` example, its Python example and its test robot use one
+    domain and the same topics and message type, so that each drives the other as written."""
+    run = _documented(["livevln", "run"])
+    node = _documented(["python", "-m", NODE])
+
+    def option(args: list[str], name: str, default: str | None = None) -> str | None:
+        return args[args.index(name) + 1] if name in args else default
+
+    assert option(run, "--ros2-domain") == option(node, "--domain-id") is not None
+    for ours, theirs, default in (("--ros2-cmd-vel", "--cmd-vel-topic", "cmd_vel"),
+                                  ("--ros2-odom", "--odom-topic", "odom"),
+                                  ("--ros2-image", "--image-topic",
+                                   "camera/image_raw/compressed")):
+        assert option(run, ours, default) == option(node, theirs, default), ours
+    assert ("--ros2-stamped" in run) == ("--cmd-vel-stamped" in node)
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "ros2.md").read_text()
+    example = re.findall(r"```python[^\n]*\n(.*?)```", docs, flags=re.S)[0]
+    assert f'cmd_vel_topic="{option(run, "--ros2-cmd-vel")}"' in example
+    assert ("cmd_vel_stamped=True" in example) == ("--ros2-stamped" in run)
+    assert f"ROS_DOMAIN_ID={option(run, '--ros2-domain')}" in docs
