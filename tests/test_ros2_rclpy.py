@@ -64,9 +64,10 @@ def ros_env(tmp: Path, **extra: str) -> dict[str, str]:
     Python; its done-flag is dropped so that it runs for this venv, whatever ran before."""
     env = {k: v for k, v in os.environ.items()
            if k not in ("ROS_DOMAIN_ID", "_ROS_WHEELS_BOOTSTRAP_COMPLETE", "ROS_LOCALHOST_ONLY")}
-    env.update(CYCLONEDDS_URI=loopback_dds_config(), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               RMW_IMPLEMENTATION="rmw_fastrtps_cpp", ROS_LOG_DIR=str(tmp / "ros-log"),
-               PYTHONUNBUFFERED="1", **extra)
+    env.update({"CYCLONEDDS_URI": loopback_dds_config(),
+                "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp", "ROS_LOG_DIR": str(tmp / "ros-log"),
+                "PYTHONUNBUFFERED": "1", **extra})
     return env
 
 
@@ -163,6 +164,27 @@ def test_the_rclpy_backend_imports_rclpy_only_when_built(tmp_path: Path) -> None
     assert lines[0] == "dds None", out.stderr
     assert lines[1].startswith("ros2: the rclpy backend needs rclpy, which is not installed: "
                                "pip install 'livevln[ros2]'"), lines
+
+
+def test_a_middleware_that_is_not_installed_is_refused_not_fatal(tmp_path: Path) -> None:
+    """rcl ends the process (exit 102) when RMW_IMPLEMENTATION names a middleware it cannot
+    load, on ``import rclpy``: the adapter checks first, falls back to dds by default, and
+    says why when rclpy is asked for."""
+    code = textwrap.dedent("""
+        from livevln.adapters.robots.ros2 import ConfigError, Ros2Config
+        print(Ros2Config().backend)
+        try:
+            Ros2Config(backend="rclpy")
+        except ConfigError as exc:
+            print(exc)
+    """)
+    out = subprocess.run([str(ROS2_PYTHON), "-c", code], capture_output=True, text=True,
+                         timeout=60, env=ros_env(tmp_path, RMW_IMPLEMENTATION="rmw_nonesuch"))
+    assert out.returncode == 0, (out.returncode, out.stderr)
+    lines = out.stdout.splitlines()
+    assert lines[0] == "dds"
+    assert lines[1].startswith("ros2.backend rclpy needs rclpy, which cannot load "
+                               "RMW_IMPLEMENTATION=rmw_nonesuch (no librmw_nonesuch.so"), lines
 
 
 # ---- the adapter in the ROS 2 venv, driven from here --------------------------------------------

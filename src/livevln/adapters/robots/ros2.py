@@ -24,6 +24,7 @@ import importlib.util
 import math
 import os
 import re
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -61,13 +62,34 @@ _TOPIC = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 _NODE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # a ROS 2 node name
 
 
+def _missing_rmw() -> str | None:
+    """What is wrong with ``RMW_IMPLEMENTATION`` when it names a middleware whose library is
+    not where the loader looks (``LD_LIBRARY_PATH``, the environment's ``lib/``), or None.
+    Loading rcl then ends the process (exit 102, "Expected RMW implementation identifier"),
+    so this is checked before rclpy is imported."""
+    name = os.environ.get("RMW_IMPLEMENTATION", "").strip()
+    if not name or not sys.platform.startswith("linux"):
+        return None
+    dirs = [d for d in os.environ.get("LD_LIBRARY_PATH", "").split(os.pathsep) if d]
+    dirs.append(os.path.join(sys.prefix, "lib"))
+    if any(os.path.exists(os.path.join(d, f"lib{name}.so")) for d in dirs):
+        return None
+    return (f"cannot load RMW_IMPLEMENTATION={name} (no lib{name}.so on LD_LIBRARY_PATH or in "
+            f"{os.path.join(sys.prefix, 'lib')}; rcl would end this process): install that "
+            f"middleware or unset RMW_IMPLEMENTATION")
+
+
 @functools.cache
 def rclpy_import_error() -> str | None:
-    """Why ``rclpy`` cannot be used here ("is not installed", "does not import (...)"), or None
-    when it imports. Tried once per process."""
+    """Why ``rclpy`` cannot be used here ("is not installed", "cannot load
+    RMW_IMPLEMENTATION=...", "does not import (...)"), or None when it imports. Tried once per
+    process."""
     try:
         if importlib.util.find_spec("rclpy") is None:
             return "is not installed"
+        missing = _missing_rmw()
+        if missing is not None:
+            return missing
         importlib.import_module("rclpy")
     except Exception as exc:  # a broken install: missing shared libraries, a wrong Python
         return f"does not import ({type(exc).__name__}: {exc})"

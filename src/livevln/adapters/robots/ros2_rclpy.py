@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from livevln.adapters.robots.ros2 import (
@@ -77,13 +78,13 @@ class RclpyVelocityRobot(Ros2VelocityRobot):
                               f"{exc} (is RMW_IMPLEMENTATION an installed middleware?)") from None
         try:
             self._rmw = rmw_implementation()
-            self._build(rclpy)
+            self._build()
         except Exception as exc:
             self.close()
             raise RobotError(f"ros2: cannot create the ROS 2 node {config.node_name!r}: "
                              f"{type(exc).__name__}: {exc}") from None
 
-    def _build(self, rclpy: Any) -> None:
+    def _build(self) -> None:
         config = self.config
         node_mod = _module("rclpy.node")
         parameter = _module("rclpy.parameter").Parameter
@@ -122,7 +123,7 @@ class RclpyVelocityRobot(Ros2VelocityRobot):
             durability=qos.DurabilityPolicy.VOLATILE)
 
     def _subscribe(self, msg_type: Any, key: str, reliability: str, depth: int,
-                   latest: _Latest[Any], convert: Any) -> None:
+                   latest: _Latest[Any], convert: Callable[[Any], Any]) -> None:
         topic = self.topics[key]
         self._node.create_subscription(
             msg_type, topic, lambda msg: self._received(latest, convert, topic, msg),
