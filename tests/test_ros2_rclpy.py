@@ -669,3 +669,42 @@ def test_the_client_exits_1_when_the_robot_is_killed(server: str, tmp_path: Path
     print(f"\n{backend}: rclpy robot SIGKILLed after {moving['commands']} commands, "
           f"{moving['path_length']:.2f} m -> client exit {client.returncode} after "
           f"{exited:.2f} s: {err.strip().splitlines()[-2] if err.strip() else ''}")
+
+
+# `livevln ...` with Python's Ctrl-C handler, which a child started from a background job
+# would not get (SIGINT ignored there, and Python then keeps it ignored).
+CTRL_C_CLIENT = textwrap.dedent("""
+    import runpy, signal, sys
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.argv[0] = "livevln"
+    runpy.run_module("livevln.cli.main", run_name="__main__")
+""")
+
+
+def test_ctrl_c_halts_the_robot_and_exits_130(server: str, tmp_path: Path) -> None:
+    """rclpy's own signal handlers are left out: SIGINT is livevln run's, which halts the base
+    (a zero Twist, not the robot's watchdog) and exits 130."""
+    domain, prefix = _place()
+    robot = RclpyRobot(tmp_path, domain, prefix, stamped=False)
+    args, _ = _run_args(server, domain, prefix, "rclpy", False, 400, tmp_path / "run")
+    assert args[1:3] == ["-m", "livevln.cli.main"]
+    args[1:3] = ["-c", CTRL_C_CLIENT]
+    client = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=ros_env(tmp_path))
+    try:
+        _poll(robot.report, lambda r: r.get("commands", 0) > 20 and r["velocity"][0] > 0, 60,
+              "the robot to move")
+        client.send_signal(signal.SIGINT)
+        interrupted = time.monotonic()
+        _, err = client.communicate(timeout=60)
+        exited = time.monotonic() - interrupted
+        rest = _poll(robot.report, lambda r: r["velocity"] == [0.0, 0.0], 10, "rest")
+    finally:
+        if client.poll() is None:
+            client.kill()
+            client.wait()
+        report = robot.stop()
+    assert client.returncode == 130 and "livevln: interrupted" in err, err[-3000:]
+    assert report["watchdog_stops"] == 0  # the client's zero Twist stopped it
+    print(f"\nrclpy: SIGINT -> exit {client.returncode} after {exited:.2f} s; the robot at rest "
+          f"after {rest['commands']} commands, {rest['path_length']:.2f} m, by the client's stop")
