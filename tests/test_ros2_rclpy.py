@@ -46,7 +46,7 @@ BACKENDS = ("dds", "rclpy")
 # carry a prefix unique to the test and the process, so two runs that share a domain never meet.
 _SERIAL = itertools.count()
 
-pytestmark = pytest.mark.skipif(
+needs_ros2 = pytest.mark.skipif(
     not ROS2_PYTHON.exists(), reason=f"no ROS 2 venv at {ROS2_VENV} (make ros2-install, or set "
                                      f"LIVEVLN_ROS2_VENV)")
 
@@ -124,6 +124,7 @@ def _lines(stream: IO[str]) -> queue.Queue[str]:
 
 def test_backend_options_are_checked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("PIL")  # livevln run --robot ros2 asks for it first
     from livevln.adapters.robots import ros2
     from livevln.cli.main import main
 
@@ -147,6 +148,7 @@ def test_backend_options_are_checked(monkeypatch: pytest.MonkeyPatch, tmp_path: 
     assert "rclpy needs rclpy, which is not installed" in err and "--ros2-backend dds" in err
 
 
+@needs_ros2
 def test_the_rclpy_backend_imports_rclpy_only_when_built(tmp_path: Path) -> None:
     code = textwrap.dedent("""
         import sys
@@ -166,6 +168,7 @@ def test_the_rclpy_backend_imports_rclpy_only_when_built(tmp_path: Path) -> None
                                "pip install 'livevln[ros2]'"), lines
 
 
+@needs_ros2
 def test_a_middleware_that_is_not_installed_is_refused_not_fatal(tmp_path: Path) -> None:
     """rcl ends the process (exit 102) when RMW_IMPLEMENTATION names a middleware it cannot
     load, on ``import rclpy``: the adapter checks first, falls back to dds by default, and
@@ -306,6 +309,7 @@ def _fields(backend: str, domain: int, prefix: str, **fields: Any) -> dict[str, 
             "node_name": f"livevln_{prefix}", **fields}
 
 
+@needs_ros2
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_commands_on_the_wire_and_a_refused_one(driver: Driver, backend: str) -> None:
     domain, prefix = _place()
@@ -331,6 +335,7 @@ def test_commands_on_the_wire_and_a_refused_one(driver: Driver, backend: str) ->
         base.close()
 
 
+@needs_ros2
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_odometry_stamps_that_stop_or_go_back(driver: Driver, backend: str) -> None:
     domain, prefix = _place()
@@ -366,6 +371,7 @@ def test_odometry_stamps_that_stop_or_go_back(driver: Driver, backend: str) -> N
         base.close()
 
 
+@needs_ros2
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_no_image_then_a_dead_base(driver: Driver, backend: str) -> None:
     domain, prefix = _place()
@@ -397,6 +403,7 @@ def test_no_image_then_a_dead_base(driver: Driver, backend: str) -> None:
         base.close()
 
 
+@needs_ros2
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_no_cmd_vel_subscriber_at_reset(driver: Driver, backend: str) -> None:
     from cyclonedds.core import Policy, Qos
@@ -429,6 +436,7 @@ def test_no_cmd_vel_subscriber_at_reset(driver: Driver, backend: str) -> None:
         base.close()
 
 
+@needs_ros2
 def test_the_rclpy_backend_is_a_node_with_parameters_and_sim_time(driver: Driver) -> None:
     from cyclonedds.pub import DataWriter
     from cyclonedds.sub import DataReader
@@ -580,6 +588,7 @@ def _mine(report: dict[str, Any], topic: str, kind: str, node: str) -> dict[str,
     return found[0]
 
 
+@needs_ros2
 @pytest.mark.parametrize("stamped", [False, True], ids=["Twist", "TwistStamped"])
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_run_drives_the_rclpy_robot(server: str, tmp_path: Path, backend: str,
@@ -639,6 +648,7 @@ def test_run_drives_the_rclpy_robot(server: str, tmp_path: Path, backend: str,
              if stamped else "") + f"; graph: {json.dumps(seen)}; nodes {report['nodes']}")
 
 
+@needs_ros2
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_the_client_exits_1_when_the_robot_is_killed(server: str, tmp_path: Path,
                                                       backend: str) -> None:
@@ -681,6 +691,7 @@ CTRL_C_CLIENT = textwrap.dedent("""
 """)
 
 
+@needs_ros2
 def test_ctrl_c_halts_the_robot_and_exits_130(server: str, tmp_path: Path) -> None:
     """rclpy's own signal handlers are left out: SIGINT is livevln run's, which halts the base
     (a zero Twist, not the robot's watchdog) and exits 130."""
