@@ -663,7 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="velocity command topic, geometry_msgs/Twist (default: cmd_vel)")
     ros2.add_argument("--ros2-stamped", action="store_true",
                       help="publish geometry_msgs/TwistStamped instead, stamped with this "
-                           "computer's clock: what diff_drive_controller reads on ~/cmd_vel "
+                           "computer's clock (rclpy: the node's, /clock with "
+                           "--ros2-use-sim-time): what diff_drive_controller reads on ~/cmd_vel "
                            "(Humble and Iron by default, use_stamped_vel: true; Jazzy always); "
                            "plain Twist only with use_stamped_vel: false, on "
                            "~/cmd_vel_unstamped")
