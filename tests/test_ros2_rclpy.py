@@ -38,7 +38,8 @@ T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[1]
 ROS2_VENV = Path(os.environ.get("LIVEVLN_ROS2_VENV", ROOT / ".venv-ros2"))
 ROS2_PYTHON = ROS2_VENV / "bin" / "python"
-ROBOT_VENV = ROOT / ".venv-robot"  # `make robot-install`: the [robot] extra alone, no rclpy
+# `make robot-install`: the [robot] extra alone, no rclpy
+ROBOT_VENV = Path(os.environ.get("LIVEVLN_ROBOT_VENV", ROOT / ".venv-robot"))
 SCALE = 0.4  # wall seconds per robot second
 STEPS = 6  # forward units per episode (the null navigator only goes forward)
 BACKENDS = ("dds", "rclpy")
@@ -46,9 +47,10 @@ BACKENDS = ("dds", "rclpy")
 # carry a prefix unique to the test and the process, so two runs that share a domain never meet.
 _SERIAL = itertools.count()
 
+# Skipped only where nobody asked for the venv: `make test` names it, and then it must be there.
 needs_ros2 = pytest.mark.skipif(
-    not ROS2_PYTHON.exists(), reason=f"no ROS 2 venv at {ROS2_VENV} (make ros2-install, or set "
-                                     f"LIVEVLN_ROS2_VENV)")
+    not ROS2_PYTHON.exists() and "LIVEVLN_ROS2_VENV" not in os.environ,
+    reason=f"no ROS 2 venv at {ROS2_VENV} (make ros2-install, or set LIVEVLN_ROS2_VENV)")
 
 
 def _place() -> tuple[int, str]:
