@@ -1,12 +1,21 @@
-"""HTTP requests under one deadline for the whole call (connect, send, every read of the answer)."""
+"""HTTP requests under one deadline for the whole call (connect, send, every read of the answer).
+
+Shared by the HTTP robots and the HTTP navigators (the OpenAI-compatible chat adapter, the
+StreamVLN and LiveVLN demo proxies): ``deadline_request`` reads a bounded answer whole,
+``deadline_response`` hands over the answer to read as it comes (a stream of events), every
+read still bounded by what is left of the one deadline. No redirect is followed and no proxy
+of the environment is used.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import io
 import socket
+import ssl
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -23,16 +32,29 @@ def deadline_request(host: str, port: int, method: str, path: str, body: bytes |
     out). Raises ``TimeoutError`` past the deadline, ``OSError`` or ``http.client.HTTPException``
     when the request fails.
     """
-    conn = _DeadlineConnection(host, port, deadline)
-    try:
-        conn.request(method, path, body=body, headers=dict(headers))
-        reply = conn.getresponse()
+    with deadline_response(host, port, method, path, body, headers, deadline) as reply:
         raw = reply.read(max_bytes)
         status = reply.status
-    finally:
-        conn.release()
     _remaining(deadline)
     return status, raw
+
+
+@contextlib.contextmanager
+def deadline_response(host: str, port: int, method: str, path: str, body: bytes | None,
+                      headers: Mapping[str, str], deadline: float,
+                      tls: ssl.SSLContext | None = None
+                      ) -> Iterator[http.client.HTTPResponse]:
+    """The answer of one request (status and headers read), to read within the block: every
+    read of it (``read``, ``readline``, a chunked body's sizes) ends at ``deadline`` too, and
+    the connection is closed when the block ends, whatever is left unread. ``tls``: speak
+    HTTPS with this context (the server's name checked against its certificate). Raises as
+    ``deadline_request`` does."""
+    conn = _DeadlineConnection(host, port, deadline, tls)
+    try:
+        conn.request(method, path, body=body, headers=dict(headers))
+        yield conn.getresponse()
+    finally:
+        conn.release()
 
 
 def _remaining(deadline: float) -> float:
@@ -79,18 +101,25 @@ class _DeadlineSocket:
 
 
 class _DeadlineConnection(http.client.HTTPConnection):
-    """One request under one deadline; ``release()`` closes the socket once done."""
+    """One request under one deadline, over TLS when given a context; ``release()`` closes
+    the socket once done."""
 
-    def __init__(self, host: str, port: int, deadline: float) -> None:
+    def __init__(self, host: str, port: int, deadline: float,
+                 tls: ssl.SSLContext | None = None) -> None:
         super().__init__(host, port, timeout=_remaining(deadline))
         self._deadline = deadline
+        self._tls = tls
         self._raw: socket.socket | None = None
 
     def connect(self) -> None:
         self.timeout = _remaining(self._deadline)
         super().connect()
-        self._raw = self.sock
-        self.sock = _DeadlineSocket(self.sock, self._deadline)
+        raw: socket.socket = self.sock
+        if self._tls is not None:  # the handshake in what is left (a total, as sendall)
+            raw.settimeout(_remaining(self._deadline))
+            raw = self._tls.wrap_socket(raw, server_hostname=self.host)
+        self._raw = raw
+        self.sock = _DeadlineSocket(raw, self._deadline)
 
     def release(self) -> None:
         self.close()
