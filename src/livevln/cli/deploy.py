@@ -7,6 +7,7 @@ import errno
 import json
 import logging
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -233,14 +234,32 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
     render_tables(tables_for(doc), fmt, make_console())
     bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
     for e in bad:
-        reason = e["reason"] or ""
-        why = "; ".join([reason, *(f for f in e.get("robot_faults", []) if f not in reason)])
         print(f"livevln run: episode {e['episode'] + 1} ({e['instruction'][:40]!r}) ended "
-              f"in error: {why}", file=sys.stderr)
+              f"in error: {episode_error(e)}", file=sys.stderr)
     for fault in doc.get("faults", []):
         print(f"livevln run: {fault}", file=sys.stderr)
     console.print(f"results and JSONL event logs in {out}/")
     return 1 if bad or doc.get("faults") else 0
+
+
+_FAULT = re.compile(r"(.+?): [A-Z]\w*: (.+)", re.S)  # "halt failed: RobotError: <cause>"
+
+
+def episode_error(entry: dict[str, Any]) -> str:
+    """Why an episode failed, each cause said once: the robot faults after its reason that
+    fail the same way (a base with no odometry fails the reset, the halt and the last
+    odometry reading with one message) are named, not repeated."""
+    said = [entry["reason"] or ""]
+    same: list[str] = []
+    for fault in entry.get("robot_faults", []):
+        match = _FAULT.fullmatch(fault)
+        head, cause = (match.group(1), match.group(2)) if match else (fault, fault)
+        if any(cause in text for text in said):
+            same.append(head)
+        else:
+            said.append(fault)
+    why = "; ".join(text for text in said if text)
+    return f"{why} ({', '.join(same)}: the same)" if same else why
 
 
 def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:
