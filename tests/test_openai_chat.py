@@ -403,7 +403,9 @@ def test_a_slow_server_is_a_timeout_miss(serve: Serve) -> None:
     server = serve(delay_s=1.0)
     nav = open_chat_navigator(server.url(), timeout_s=0.2)
     reply = nav.infer(request(1))
-    assert not reply.readable and reply.text == "chat server unreachable: no answer within 0.2 s"
+    assert not reply.readable and reply.text == (
+        "chat server unreachable: no whole answer within 0.2 s (the deadline of one call: "
+        "connect, send, every byte)")
 
 
 def test_a_refused_connection_is_a_clear_error_then_a_miss(serve: Serve) -> None:

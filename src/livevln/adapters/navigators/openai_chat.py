@@ -13,6 +13,10 @@ The model is ``?model=NAME`` or, without it, the one model ``GET {base}/models``
 key (``livevln run``'s token) is sent as ``Authorization: Bearer``; it is never logged, never in
 an error and never in the config's repr. ``infer`` never raises: HTTP errors, timeouts, refused
 connections and garbage text are unreadable replies whose text says what happened.
+
+One deadline, ``timeout_s``, bounds each whole call (connect, send, every byte of the answer,
+its decoding), however slowly the server keeps sending; an answer is read up to
+``MAX_REPLY_BYTES``.
 """
 
 from __future__ import annotations
@@ -26,9 +30,7 @@ import socket
 import ssl
 import threading
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +38,7 @@ from typing import Any
 from livevln.adapters.grammars import grammar
 from livevln.adapters.navigators.hf_qwen import PROMPT, after_prefix, evenly_spaced
 from livevln.adapters.navigators.remote import ServerError
+from livevln.adapters.robots.deadline_http import deadline_response
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit
 from livevln.core.validation import require_finite
@@ -79,7 +82,7 @@ class ChatConfig:
     grammar: str = "navida"
     history: int = 8  # earlier frames sent besides the current one (evenly spaced)
     max_tokens: int = 32
-    timeout_s: float = 5.0  # one HTTP call's socket timeout
+    timeout_s: float = 5.0  # one whole HTTP call's deadline: connect, send, every byte, decode
     # Force the committed prefix as a final assistant message the server continues; False:
     # skip mode, for servers without continue_final_message.
     continue_prefix: bool = True
@@ -167,18 +170,6 @@ def open_chat_navigator(server: str, api_key: str = "", timeout_s: float = 5.0
     return navigator
 
 
-class _NoRedirect(urllib.request.HTTPRedirectHandler):
-    """Redirects are answered as the HTTP error they are: following one would send the API
-    key to wherever it points."""
-
-    def redirect_request(self, req: Any, fp: Any, code: int, msg: str, headers: Any,
-                         newurl: str) -> None:
-        return None
-
-
-_OPENER = urllib.request.build_opener(_NoRedirect)
-
-
 class ChatNavigator:
     """The Navigator port on an OpenAI-compatible chat-completions server."""
 
@@ -193,6 +184,14 @@ class ChatNavigator:
         self._lock = threading.Lock()  # a hedge's call runs beside its round's (concurrent)
         self.calls = 0
         self.failures: list[str] = []
+        parts = urllib.parse.urlsplit(config.base_url)
+        self._host = parts.hostname or ""
+        https = parts.scheme == "https"
+        self._port = parts.port or (443 if https else 80)
+        self._path = parts.path
+        # Redirects are never followed (they would carry the key elsewhere), nor are proxies
+        # of the environment used: deadline_response speaks to the server alone.
+        self._tls = ssl.create_default_context() if https else None
 
     def __repr__(self) -> str:
         return f"ChatNavigator({self.config!r})"
@@ -204,43 +203,46 @@ class ChatNavigator:
 
     # ---- HTTP ----------------------------------------------------------------------------
 
-    def _request(self, method: str, path: str, body: dict[str, Any] | None, accept: str
-                 ) -> urllib.request.Request:
-        """The HTTP request: JSON ``body`` if any, the key as a Bearer token."""
-        headers = {"Accept": accept}
-        data = None
+    def _headers(self, body: bytes | None, accept: str) -> dict[str, str]:
+        """The request's headers: JSON ``body`` if any, the key as a Bearer token."""
+        headers = {"Accept": accept, "Connection": "close", "User-Agent": "livevln"}
         if body is not None:
-            data = json.dumps(body).encode()
             headers["Content-Type"] = "application/json"
         if self.config.api_key:
             headers["Authorization"] = f"Bearer {self.config.api_key}"
-        return urllib.request.Request(self.config.base_url + path, data=data, method=method,
-                                      headers=headers)
+        return headers
 
-    def _call(self, method: str, path: str, body: dict[str, Any] | None) -> tuple[int, bytes]:
-        """One HTTP call: (status, body). Raises OSError when nothing answered (URLError is
-        one), http.client.HTTPException when the answer was not HTTP or too large."""
-        request = self._request(method, path, body, "application/json")
-        try:
-            with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
-                return int(reply.status), _read(reply)
-        except urllib.error.HTTPError as exc:
-            return int(exc.code), _read(exc) if exc.fp is not None else b""
+    def _deadline(self) -> float:
+        """The deadline of a call that starts now (a ``time.monotonic()`` instant)."""
+        return time.monotonic() + self.config.timeout_s
 
-    def _call_stream(self, body: dict[str, Any], on_text: Callable[[str], None]
+    def _call(self, method: str, path: str, body: dict[str, Any] | None, deadline: float
+              ) -> tuple[int, bytes]:
+        """One HTTP call, whole by ``deadline``: (status, body). Raises TimeoutError past the
+        deadline, OSError when nothing answered, http.client.HTTPException when the answer
+        was not HTTP or too large."""
+        data = None if body is None else json.dumps(body).encode()
+        with deadline_response(self._host, self._port, method, self._path + path, data,
+                               self._headers(data, "application/json"), deadline,
+                               self._tls) as reply:
+            return reply.status, _read(reply)
+
+    def _call_stream(self, body: dict[str, Any], on_text: Callable[[str], None],
+                     deadline: float
                      ) -> tuple[int, bytes, tuple[str, dict[str, float]] | None]:
-        """POST a streaming chat request: (status, the body of an answer that is not a
-        stream, the streamed text and report or None). Each server-sent chunk's text, the
-        whole text so far, goes to ``on_text``. Raises as ``_call`` does."""
-        request = self._request("POST", "/chat/completions", body, "text/event-stream")
-        try:
-            with _OPENER.open(request, timeout=self.config.timeout_s) as reply:
-                status = int(reply.status)
-                if not reply.headers.get("Content-Type", "").startswith("text/event-stream"):
-                    return status, _read(reply), None
-                return status, b"", _event_stream(reply, on_text)
-        except urllib.error.HTTPError as exc:
-            return int(exc.code), _read(exc) if exc.fp is not None else b"", None
+        """POST a streaming chat request, the whole stream by ``deadline``: (status, the
+        body of an answer that is not a stream, the streamed text and report or None). Each
+        server-sent chunk's text, the whole text so far, goes to ``on_text``. Raises as
+        ``_call`` does."""
+        data = json.dumps(body).encode()
+        with deadline_response(self._host, self._port, "POST",
+                               self._path + "/chat/completions", data,
+                               self._headers(data, "text/event-stream"), deadline,
+                               self._tls) as reply:
+            stream = (reply.getheader("Content-Type") or "").startswith("text/event-stream")
+            if reply.status != 200 or not stream:
+                return reply.status, _read(reply), None
+            return reply.status, b"", _event_stream(reply, on_text)
 
     def _settler(self, request: NavRequest, prefix: str, on_units: OnUnits
                  ) -> Callable[[str], None]:
@@ -285,13 +287,14 @@ class ChatNavigator:
         return f"chat server {said}"
 
     def _unreachable(self, exc: BaseException) -> str:
-        reason: Any = exc.reason if isinstance(exc, urllib.error.URLError) else exc
+        reason: Any = exc
         if isinstance(reason, ConnectionRefusedError):
             return "connection refused (is the server running there, on that port?)"
         if isinstance(reason, socket.gaierror):
             return "unknown host"
         if isinstance(reason, TimeoutError):
-            return f"no answer within {self.config.timeout_s:g} s"
+            return (f"no whole answer within {self.config.timeout_s:g} s (the deadline of "
+                    "one call: connect, send, every byte)")
         if isinstance(reason, ssl.SSLError):
             return (f"TLS failed ({reason.reason or type(reason).__name__}): does the server "
                     "speak https, with a certificate this machine trusts?")
@@ -306,7 +309,7 @@ class ChatNavigator:
         ConfigError, in one line that says what to fix."""
         base = self.config.base_url
         try:
-            status, raw = self._call("GET", "/models", None)
+            status, raw = self._call("GET", "/models", None, self._deadline())
         except OSError as exc:
             raise ServerError(f"cannot reach {base}: {self._unreachable(exc)}") from None
         except http.client.HTTPException as exc:
@@ -374,6 +377,7 @@ class ChatNavigator:
 
     def _infer(self, request: NavRequest, on_units: OnUnits | None) -> NavReply:
         started = time.perf_counter()
+        deadline = self._deadline()
         with self._lock:
             if not self.model:
                 try:
@@ -392,12 +396,12 @@ class ChatNavigator:
         streamed: tuple[str, dict[str, float]] | None = None
         try:
             if on_units is None:
-                status, raw = self._call("POST", "/chat/completions", body)
+                status, raw = self._call("POST", "/chat/completions", body, deadline)
             else:
                 # include_usage: the last chunk carries usage (and vLLM's metrics with it).
                 body["stream"], body["stream_options"] = True, {"include_usage": True}
                 status, raw, streamed = self._call_stream(
-                    body, self._settler(request, prefix, on_units))
+                    body, self._settler(request, prefix, on_units), deadline)
         except OSError as exc:
             return self._failed(request, f"chat server unreachable: {self._unreachable(exc)}")
         except http.client.HTTPException as exc:
@@ -409,6 +413,9 @@ class ChatNavigator:
         with self._lock:
             self.calls += 1
         text, usage = streamed if streamed is not None else chat_answer(raw)
+        if time.monotonic() > deadline:  # the deadline covers decoding the answer too
+            return self._failed(request, f"chat server unreachable: "
+                                         f"{self._unreachable(TimeoutError())}", timing)
         if text is None:
             return self._failed(request, "bad chat answer: no choices[0].message.content "
                                          "text", timing)
@@ -507,7 +514,7 @@ def server_message(raw: bytes) -> str:
     {"message"}}``, older vLLM's ``{"message"}``, FastAPI's ``{"detail"}``, or the text."""
     try:
         doc = json.loads(raw)
-    except ValueError:
+    except (ValueError):
         return " ".join(raw[:300].decode("utf-8", "replace").split())
     found: Any = doc
     if isinstance(doc, dict):

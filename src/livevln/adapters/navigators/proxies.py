@@ -2,16 +2,22 @@
 
 Neither server knows about committed prefixes, so both run in skip mode (``supports_prefix`` is
 False): the runtime aligns each reply with what ran since its frame was captured.
+
+Each call has one deadline (``ProxyConfig.timeout_s``) for the whole of it: connect, send,
+every byte of the answer and its decoding, however slowly the server keeps sending; an answer
+is read up to ``MAX_REPLY_BYTES`` and no further.
 """
 
 from __future__ import annotations
 
 import contextlib
+import http.client
 import io
 import json
 import secrets
-import urllib.error
-import urllib.request
+import ssl
+import time
+import urllib.parse
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -19,12 +25,18 @@ from typing import Any
 import numpy as np
 
 from livevln.adapters.grammars import grammar
+from livevln.adapters.robots.deadline_http import deadline_request
+from livevln.core.errors import ConfigError
 from livevln.core.units import STOP, ActionUnit, Kind
 from livevln.core.validation import require_finite
 from livevln.ports.navigator import NavReply, NavRequest
 
 STREAMVLN_IDS = {0: STOP, 1: ActionUnit(Kind.FORWARD), 2: ActionUnit(Kind.TURN_LEFT),
                  3: ActionUnit(Kind.TURN_RIGHT)}
+
+MAX_REPLY_BYTES = 1 << 20
+"""Largest answer read from either server: StreamVLN's is a few dozen bytes (four action ids),
+the demo's a few hundred (its actions and the model's text)."""
 
 
 def multipart(fields: Sequence[tuple[str, str]], files: Sequence[tuple[str, str, bytes, str]]
@@ -52,14 +64,43 @@ def _encode(rgb: Any, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def _post(url: str, body: bytes | None, ctype: str, timeout: float) -> tuple[int, bytes]:
-    request = urllib.request.Request(url, data=body, method="POST",
-                                     headers={"Content-Type": ctype})
+def _address(url: str) -> tuple[str, int, str, bool]:
+    """(host, port, base path, https) of a server's base URL; ConfigError when it is not an
+    http:// or https:// URL with a host and no credentials."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ConfigError(f"proxy.url must be an http:// or https:// URL with a host, "
+                          f"got {url!r}")
+    if parts.username is not None or parts.password is not None:
+        raise ConfigError("proxy.url: no credentials in the URL (it is written to manifests "
+                          "and logs)")
+    https = parts.scheme == "https"
     try:
-        with urllib.request.urlopen(request, timeout=timeout) as reply:
-            return int(reply.status), bytes(reply.read())
-    except urllib.error.HTTPError as exc:
-        return int(exc.code), exc.read() if exc.fp else b""
+        port = parts.port or (443 if https else 80)
+    except ValueError as exc:
+        raise ConfigError(f"proxy.url {url!r}: {exc}") from None
+    return parts.hostname, port, parts.path.rstrip("/"), https
+
+
+class ReplyTooLarge(http.client.HTTPException):
+    """An answer over ``MAX_REPLY_BYTES``: refused unread past the limit."""
+
+
+def _post(config: ProxyConfig, path: str, body: bytes, ctype: str) -> tuple[int, bytes]:
+    """POST ``body`` to the server's ``path``, the whole call (connect, send, every byte of
+    the answer) by one deadline ``config.timeout_s`` away: (status, body). Raises
+    TimeoutError past it, ReplyTooLarge over ``MAX_REPLY_BYTES``, OSError or
+    http.client.HTTPException when the call fails."""
+    host, port, base, https = _address(config.url)
+    tls = ssl.create_default_context() if https else None
+    headers = {"Content-Type": ctype, "Connection": "close", "User-Agent": "livevln"}
+    status, raw = deadline_request(host, port, "POST", base + path, body, headers,
+                                   time.monotonic() + config.timeout_s, MAX_REPLY_BYTES + 1,
+                                   tls)
+    if len(raw) > MAX_REPLY_BYTES:
+        raise ReplyTooLarge(f"answer larger than {MAX_REPLY_BYTES >> 20} MiB "
+                            "(proxies.MAX_REPLY_BYTES), refused unread past it")
+    return status, raw
 
 
 def _frame_rgb(request: NavRequest) -> Any:
@@ -67,13 +108,19 @@ def _frame_rgb(request: NavRequest) -> Any:
     return frame.get("rgb") if isinstance(frame, dict) else None
 
 
-def _ask(url: str, body: bytes, ctype: str, timeout: float, who: str
+def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str
          ) -> tuple[bytes | None, str]:
     """POST to an upstream server: (body, "") on 200, else (None, why) for a miss."""
     try:
-        status, raw = _post(url, body, ctype, timeout)
-    except (urllib.error.URLError, TimeoutError, OSError) as exc:
-        return None, f"{who} server unreachable: {exc}"
+        status, raw = _post(config, path, body, ctype)
+    except TimeoutError:
+        return None, (f"{who} server unreachable: no whole answer within "
+                      f"{config.timeout_s:g} s (the deadline of one call: connect, send, "
+                      "every byte)")
+    except ReplyTooLarge as exc:
+        return None, f"bad {who} answer: {exc}"
+    except (OSError, http.client.HTTPException) as exc:
+        return None, f"{who} server unreachable: {type(exc).__name__}: {exc}"
     if status != 200:
         return None, f"{who} server HTTP {status}"
     return raw, ""
@@ -82,10 +129,13 @@ def _ask(url: str, body: bytes, ctype: str, timeout: float, who: str
 @dataclass(frozen=True, slots=True)
 class ProxyConfig:
     url: str  # the server's base URL, e.g. http://gpu:5801
-    timeout_s: float = 5.0
+    timeout_s: float = 5.0  # one whole call's deadline: connect, send, every byte, decode
 
     def __post_init__(self) -> None:
         require_finite(self, "proxy")
+        _address(self.url)
+        if self.timeout_s <= 0:
+            raise ConfigError(f"proxy.timeout_s must be > 0, got {self.timeout_s}")
 
 
 class StreamVLNProxy:
@@ -110,8 +160,7 @@ class StreamVLNProxy:
             return NavReply(request.round, (), False, "no RGB frame to send")
         body, ctype = multipart([("json", json.dumps({"reset": self._first}))],
                                 [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
-        raw, why = _ask(self.config.url.rstrip("/") + "/eval_vln", body, ctype,
-                        self.config.timeout_s, "streamvln")
+        raw, why = _ask(self.config, "/eval_vln", body, ctype, "streamvln")
         if raw is None:
             return NavReply(request.round, (), False, why)
         self.calls += 1
@@ -119,8 +168,9 @@ class StreamVLNProxy:
         try:
             actions = json.loads(raw)["action"]
             units = tuple(STREAMVLN_IDS[int(a)] for a in actions)
-        except (ValueError, KeyError, TypeError) as exc:
-            return NavReply(request.round, (), False, f"bad streamvln answer: {exc}")
+        except (ValueError, KeyError, TypeError, OverflowError) as exc:
+            return NavReply(request.round, (), False,
+                          f"bad streamvln answer: {type(exc).__name__}: {str(exc)[:200]}")
         if not units:
             return NavReply(request.round, (), False, "streamvln answered no action")
         stop = next((i for i, u in enumerate(units) if u.is_stop), None)
@@ -151,9 +201,8 @@ class LiveVLNDemoProxy:
     def reset(self) -> None:
         self._history = []
         # If the server is down, the next get_action reports it as unreachable.
-        with contextlib.suppress(urllib.error.URLError, TimeoutError, OSError):
-            _post(self.config.url.rstrip("/") + "/reset", b"{}", "application/json",
-                  self.config.timeout_s)
+        with contextlib.suppress(OSError, http.client.HTTPException):
+            _post(self.config, "/reset", b"{}", "application/json")
 
     def infer(self, request: NavRequest) -> NavReply:
         rgb = _frame_rgb(request)
@@ -164,8 +213,7 @@ class LiveVLNDemoProxy:
                  for i, data in enumerate(self._history[-self.history_limit:])]
         files.append(("image", "image.png", png, "image/png"))
         body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
-        raw, why = _ask(self.config.url.rstrip("/") + "/get_action", body, ctype,
-                        self.config.timeout_s, "livevln")
+        raw, why = _ask(self.config, "/get_action", body, ctype, "livevln")
         if raw is None:
             return NavReply(request.round, (), False, why)
         self.calls += 1
@@ -177,7 +225,7 @@ class LiveVLNDemoProxy:
         units = self._units(answer)
         if not units:
             return NavReply(request.round, (), False, "livevln server answered no action")
-        return NavReply(request.round, units, text=str(answer.get("llm_output", "")))
+        return NavReply(request.round, units, True, str(answer.get("llm_output", "")))
 
     @staticmethod
     def _units(answer: Any) -> tuple[ActionUnit, ...]:

@@ -23,16 +23,17 @@ if TYPE_CHECKING:
 
 
 def deadline_request(host: str, port: int, method: str, path: str, body: bytes | None,
-                     headers: Mapping[str, str], deadline: float, max_bytes: int
-                     ) -> tuple[int, bytes]:
-    """``(status, body)`` of one request, reading at most ``max_bytes`` of the body.
+                     headers: Mapping[str, str], deadline: float, max_bytes: int,
+                     tls: ssl.SSLContext | None = None) -> tuple[int, bytes]:
+    """``(status, body)`` of one request, reading at most ``max_bytes`` of the body (over
+    HTTPS with ``tls``, as ``deadline_response``).
 
     ``deadline`` is a ``time.monotonic()`` instant: an answer trickled a byte at a time still
     ends there (urllib's timeout is per read, so a server sending a byte a second never times
     out). Raises ``TimeoutError`` past the deadline, ``OSError`` or ``http.client.HTTPException``
     when the request fails.
     """
-    with deadline_response(host, port, method, path, body, headers, deadline) as reply:
+    with deadline_response(host, port, method, path, body, headers, deadline, tls) as reply:
         raw = reply.read(max_bytes)
         status = reply.status
     _remaining(deadline)

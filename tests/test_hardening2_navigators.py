@@ -1,0 +1,228 @@
+"""Hardening of the navigator adapters and the episode readers against hostile peers and files:
+one deadline for a whole navigator call, bounded reads, no secret or escape sequence shown."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+import time
+from collections.abc import Callable, Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+import pytest
+
+pytest.importorskip("PIL")
+
+from livevln.adapters.navigators.openai_chat import ChatNavigator, chat_config
+from livevln.adapters.navigators.proxies import LiveVLNDemoProxy, ProxyConfig, StreamVLNProxy
+from livevln.adapters.robots.route import RouteRobot
+from livevln.core import Runtime, make_config
+from livevln.core.events import Outcome
+from livevln.drivers.realtime import RealtimeDriver
+from livevln.ports.navigator import NavReply, NavRequest, Observation
+
+KEY = "sk-hardening-0123456789"
+RGB = [[[10, 20, 30]] * 8] * 8
+GAP_S = 0.1  # between two trickled pieces: well under the client's per-read timeouts
+DEADLINE_S = 0.5  # the call's deadline in these tests
+ANSWER = {"id": "chatcmpl-1", "object": "chat.completion", "created": 0, "model": "m",
+          "choices": [{"index": 0, "finish_reason": "stop",
+                       "message": {"role": "assistant", "content": "forward 25 cm"}}]}
+
+
+class Hostile:
+    """An HTTP server that answers ``GET /v1/models`` as vLLM does (one model, ``m``) and every
+    POST (``/v1/chat/completions``, StreamVLN's ``/eval_vln``, the demo's ``/get_action``) in
+    the way ``mode`` says, until the client goes or the test ends:
+
+    - ``trickle``: a valid answer (``answer``), one byte every ``GAP_S``, status line included;
+    - ``chunked``: ``Transfer-Encoding: chunked``, a one-byte chunk every ``GAP_S``, never the
+      last one;
+    - ``keepalive``: an event stream (``text/event-stream``) of SSE comments only;
+    - ``huge``: a ``Content-Length`` of ``size`` bytes (the start of an answer, then
+      spaces), sent as fast as the client reads;
+    - ``text``: a whole chat answer whose content is ``answer`` (a string).
+    """
+
+    def __init__(self, mode: str, answer: Any = None, size: int = 0) -> None:
+        self.mode, self.answer, self.size = mode, answer, size
+        self.stop = threading.Event()
+        self.first_byte: float | None = None  # when the first POST answer byte went out
+        self.sent = 0  # body bytes of the POST answers sent
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args: object) -> None:
+                pass
+
+            def do_GET(self) -> None:
+                body = json.dumps({"object": "list", "data": [{"id": "m"}]}).encode()
+                self._whole(body)
+
+            def do_POST(self) -> None:
+                self.rfile.read(int(self.headers.get("Content-Length", "0")))
+                with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                    server.attack(self)  # until the client gives up: what the tests want
+
+            def _whole(self, body: bytes, ctype: str = "application/json") -> None:
+                self.send_response(200)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        self.handler = Handler
+        self.http = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.http.daemon_threads = True
+        self.port = self.http.server_address[1]
+        threading.Thread(target=self.http.serve_forever, args=(0.05,), daemon=True).start()
+
+    def url(self, scheme: str = "http") -> str:
+        return f"{scheme}://127.0.0.1:{self.port}"
+
+    def _write(self, handler: BaseHTTPRequestHandler, data: bytes) -> None:
+        if self.first_byte is None:
+            self.first_byte = time.monotonic()
+        handler.wfile.write(data)
+        handler.wfile.flush()
+
+    def attack(self, handler: BaseHTTPRequestHandler) -> None:
+        if self.mode == "trickle":
+            body = json.dumps(self.answer).encode()
+            whole = (f"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                     f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+            for i in range(len(whole)):
+                if self.stop.wait(GAP_S if i else 0):
+                    return
+                self._write(handler, whole[i:i + 1])
+            return
+        if self.mode == "text":
+            doc = json.loads(json.dumps(ANSWER))
+            doc["choices"][0]["message"]["content"] = self.answer
+            self._write(handler, b"")
+            handler._whole(json.dumps(doc).encode())  # type: ignore[attr-defined]
+            return
+        if self.mode == "huge":
+            handler.send_response(200)
+            handler.send_header("Content-Type", "application/json")
+            handler.send_header("Content-Length", str(self.size))
+            handler.end_headers()
+            block = b" " * (1 << 16)
+            while self.sent < self.size and not self.stop.is_set():
+                piece = (b'{"action": [' if not self.sent else block)[: self.size - self.sent]
+                self._write(handler, piece)
+                self.sent += len(piece)
+            return
+        handler.send_response(200)
+        if self.mode == "chunked":
+            handler.send_header("Content-Type", "application/json")
+            handler.send_header("Transfer-Encoding", "chunked")
+            piece = b"1\r\n \r\n"
+        else:  # keepalive
+            handler.send_header("Content-Type", "text/event-stream")
+            piece = b": keep-alive\n\n"
+        handler.end_headers()
+        while not self.stop.wait(GAP_S):
+            self._write(handler, piece)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.http.shutdown()
+        self.http.server_close()
+
+
+@pytest.fixture()
+def hostile() -> Iterator[Callable[..., Hostile]]:
+    servers: list[Hostile] = []
+
+    def start(mode: str, answer: Any = None, size: int = 0) -> Hostile:
+        servers.append(Hostile(mode, answer, size))
+        return servers[-1]
+
+    yield start
+    for server in servers:
+        server.close()
+
+
+def request(round_: int = 0) -> NavRequest:
+    return NavRequest(round_, Observation(round_, 0.0, {"rgb": RGB}),
+                      instruction="go to the kitchen")
+
+
+def bounded(call: Callable[[], NavReply], within_s: float) -> tuple[NavReply, float]:
+    """``call()`` on a thread: its reply and how long it took; fails if it is still running
+    after ``within_s`` (the old clients never returned against these servers)."""
+    out: list[NavReply | BaseException] = []
+
+    def run() -> None:
+        try:
+            out.append(call())
+        except BaseException as exc:  # the port must not raise: reported below
+            out.append(exc)
+
+    started = time.monotonic()
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(within_s)
+    assert not thread.is_alive(), f"the call was still running after {within_s} s"
+    reply = out[0]
+    assert isinstance(reply, NavReply), f"the call raised {reply!r:.200}"
+    return reply, time.monotonic() - started
+
+
+def chat(server: Hostile, timeout_s: float = DEADLINE_S) -> ChatNavigator:
+    return ChatNavigator(chat_config(f"navida+openai://127.0.0.1:{server.port}/v1?model=m",
+                                     KEY, timeout_s))
+
+
+# ---- 2. one deadline for the whole call -------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["trickle", "chunked", "keepalive"])
+def test_a_chat_call_ends_at_its_deadline_however_the_server_keeps_sending(
+        hostile: Callable[..., Hostile], mode: str) -> None:
+    """A server answering a byte at a time, an endless chunked body, or an event stream of
+    keep-alives only: each read comes well within the per-read timeout, so only a deadline
+    on the whole call ends the round."""
+    server = hostile(mode, ANSWER)
+    nav = chat(server)
+    call = (lambda: nav.infer_streaming(request(), lambda units: None)) if mode == "keepalive" \
+        else (lambda: nav.infer(request()))
+    reply, took = bounded(call, within_s=10 * DEADLINE_S)
+    assert server.first_byte is not None  # the server was sending
+    assert not reply.readable and f"no whole answer within {DEADLINE_S:g} s" in reply.text
+    assert took >= DEADLINE_S  # the deadline, not something sooner, ended it
+
+
+@pytest.mark.parametrize("mode", ["trickle", "chunked"])
+@pytest.mark.parametrize("proxy", ["streamvln", "livevln-demo"])
+def test_a_proxy_call_ends_at_its_deadline(hostile: Callable[..., Hostile], mode: str,
+                                           proxy: str) -> None:
+    server = hostile(mode, {"action": [1, 1, 2, 0]})
+    config = ProxyConfig(server.url(), DEADLINE_S)
+    nav = StreamVLNProxy(config) if proxy == "streamvln" else LiveVLNDemoProxy(config)
+    reply, took = bounded(lambda: nav.infer(request()), within_s=10 * DEADLINE_S)
+    assert not reply.readable and f"no whole answer within {DEADLINE_S:g} s" in reply.text
+    assert took >= DEADLINE_S
+
+
+class CameraRobot(RouteRobot):
+    def sense(self, in_progress: Any = None) -> dict[str, Any]:
+        return {"rgb": RGB, "position": super().sense(in_progress)}
+
+
+@pytest.mark.parametrize("adapter", ["chat", "streamvln"])
+def test_an_episode_whose_navigator_stops_answering_ends_in_error_not_at_the_time_limit(
+        hostile: Callable[..., Hostile], adapter: str) -> None:
+    server = hostile("trickle", ANSWER if adapter == "chat" else {"action": [1, 1, 1, 1]})
+    nav = chat(server, 0.3) if adapter == "chat" else StreamVLNProxy(
+        ProxyConfig(server.url(), 0.3))
+    runtime = Runtime(make_config("livevln", "navida", time_limit_s=15.0))
+    driver = RealtimeDriver(runtime, nav, CameraRobot(), join_timeout_s=1.0)
+    record = driver.run()
+    assert record.outcome is Outcome.ERROR, (record.outcome, record.reason)
+    assert "rounds in a row failed" in record.reason and "no whole answer" in record.reason
+    assert record.units == []  # the robot never moved
