@@ -3,6 +3,7 @@ never follow links, and bad input is one line (real processes, real files, loopb
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -41,3 +42,122 @@ def test_a_ros2_base_without_odometry_is_said_once(server: str, tmp_path: Path) 
     assert "Traceback" not in done.stderr, done.stderr
     final = [line for line in done.stderr.splitlines() if line.startswith("livevln run: ep")]
     assert len(final) == 1 and final[0].count("no odometry on") == 1, done.stderr
+
+
+# ---- item 4: writers replace files atomically and never write through a link ----------------
+
+MOTION_API = ROOT / "examples" / "motion_api_server.py"
+
+
+def _motion_api(*options: str) -> tuple[subprocess.Popen[str], str]:
+    """examples/motion_api_server.py on a free port (its request log on stderr)."""
+    proc = subprocess.Popen([PY, str(MOTION_API), "--port", "0", "--time-scale", str(SCALE),
+                             "--verbose", *options], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if not line.startswith("listening on http://127.0.0.1:"):
+        proc.kill()
+        raise AssertionError(f"motion API did not start: {line!r}")
+    return proc, line.split()[-1]
+
+
+def _linked(folder: Path, names: tuple[str, ...], victims: Path) -> dict[Path, str]:
+    """Each of ``names`` in ``folder`` a symbolic link to a file of ``victims`` (outside the
+    run folder); returns those files and what they hold."""
+    victims.mkdir(exist_ok=True)
+    held = {}
+    for name in names:
+        target = victims / name.replace("/", "_")
+        own = f"the victim's own {name}"  # JSON where a check reads it as a JSON file's
+        target.write_text(json.dumps({"own": own}) if name.endswith(".json") else own)
+        link = folder / name
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.unlink(missing_ok=True)
+        link.symlink_to(target)
+        held[target] = target.read_text()
+    return held
+
+
+def _bench(out: Path) -> subprocess.CompletedProcess[str]:
+    return _cli("bench", "--episodes", "1", "--runtimes", "livevln", "--profile", "navida-g1",
+                "--out", str(out))
+
+
+WRITERS = ("bench", "report", "simulate", "fleet", "run")
+
+
+@pytest.mark.parametrize("writer", WRITERS)
+def test_a_writer_replaces_links_in_its_folder_and_leaves_their_targets_alone(
+        writer: str, server: str, tmp_path: Path) -> None:
+    out, victims = tmp_path / "out", tmp_path / "victims"
+    if writer == "bench":
+        out.mkdir()
+        held = _linked(out, ("report.html", "tables.md", "manifest.json", "episodes.csv",
+                             "navida-g1.json", "img/waiting_ratio.png"), victims)
+        done = _bench(out)
+    elif writer == "report":
+        assert _bench(out).returncode == 0
+        held = _linked(out, ("report.html", "tables.md", "img/waiting_ratio.png"), victims)
+        done = _cli("report", str(out))
+    elif writer in ("simulate", "fleet"):
+        argv = (("simulate", "--episodes", "2", "--runtimes", "blocking,livevln")
+                if writer == "simulate" else
+                ("fleet", "--robots", "1", "--duration", "20", "--runtimes", "livevln"))
+        assert _cli(*argv, "--report", str(out)).returncode == 0
+        json_name = f"{writer}.json"
+        figure = "img/pareto-navida-g1.png" if writer == "simulate" else \
+            "img/capacity-fleet-7b.png"
+        # the mark file stays real: it is what lets the command write into the folder again
+        held = _linked(out, ("report.html", "tables.md", figure), victims)
+        held.update(_linked(tmp_path, (json_name,), victims))
+        done = _cli(*argv, "--report", str(out), "--json", str(tmp_path / json_name))
+    else:
+        out.mkdir()
+        held = _linked(out, ("manifest.json", "tables.md", "navida-g1.json",
+                             "logs/navida-g1_livevln_ep0.jsonl",
+                             "logs/navida-g1_livevln_ep0.summary.json"), victims)
+        api, url = _motion_api()
+        try:
+            done = _cli("run", "--server", server, "--robot", "http", "--robot-url", url,
+                        "--instruction", "walk to the door", "--step-limit", "4",
+                        "--time-scale", str(SCALE), "--out", str(out))
+        finally:
+            api.terminate()
+            api.wait(timeout=10)
+    assert done.returncode == 0, done.stderr
+    for target, text in held.items():
+        assert target.read_text() == text, f"{target} was written through a link"
+    links = [p for p in out.rglob("*") if p.is_symlink()]
+    assert links == [], f"links left in the run folder: {links}"
+    assert not [p for p in out.rglob(".*.tmp")], "a temporary file was left behind"
+
+
+@pytest.mark.parametrize("where", ["img", "out"])
+def test_a_folder_linked_out_of_the_tree_is_refused_in_one_line(where: str, tmp_path: Path
+                                                                ) -> None:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "keep.txt").write_text("keep")
+    tree = tmp_path / "runs"
+    tree.mkdir()
+    if where == "img":  # a report folder whose img/ leads elsewhere
+        out = tree / "sim"
+        out.mkdir()
+        (out / "img").symlink_to(elsewhere)
+        done = _cli("simulate", "--episodes", "1", "--runtimes", "livevln", "--report", str(out))
+    else:  # the run folder itself
+        out = tree / "bench"
+        out.symlink_to(elsewhere)
+        done = _bench(out)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "symbolic link" in lines[0] and "refusing" in lines[0], lines
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["keep.txt"]
+    # a link within the tree is followed: runs/latest -> runs/b1
+    (tree / "b1").mkdir()
+    (tree / "latest").symlink_to(tree / "b1")
+    done = _cli("simulate", "--episodes", "1", "--runtimes", "livevln", "--report",
+                str(tree / "latest"))
+    assert done.returncode == 0, done.stderr
+    assert (tree / "b1" / "report.html").is_file()

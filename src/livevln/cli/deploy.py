@@ -263,8 +263,9 @@ def episode_error(entry: dict[str, Any]) -> str:
 
 
 def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "manifest.json").write_text(json.dumps({
+    from livevln.experiments.files import run_folder, write_text
+
+    write_text(run_folder(out, "--out") / "manifest.json", json.dumps({
         "command": command, "livevln_version": __version__, "profiles": list(docs),
         "config": {"split": split, "seed": seed}}, indent=1))
 
@@ -338,7 +339,9 @@ def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: 
                   f"{logs['stale_round_lines']} differ from the client's records; metrics "
                   f"rebuilt from the logs equal the client's in {logs['metrics_equal']} of "
                   f"{logs['episodes']} episodes")
-    (out / "comparison.json").write_text(json.dumps({"realtime": realtime["runtimes"] and {
+    from livevln.experiments.files import write_text
+
+    write_text(out / "comparison.json", json.dumps({"realtime": realtime["runtimes"] and {
         n: realtime["runtimes"][n]["episode_mean"] for n in runtimes},
         "virtual": {n: virtual["runtimes"][n]["episode_mean"] for n in runtimes},
         "worst_relative": worst, "wall_s": wall, "logs": logs}, indent=1))

@@ -43,8 +43,10 @@ def fleet(args: argparse.Namespace, command: str) -> int:
                   f"{len(set(config.robots))} fleet size(s) x {config.seeds} seed(s) in "
                   f"{elapsed:.1f} s of wall time")
     if args.json is not None:
+        from livevln.experiments.files import write_text
+
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(fleet_json(docs))
+        write_text(args.json, fleet_json(docs))
         console.print(f"results written to {args.json}")
     if args.report is not None:
         from livevln.experiments.fleet import build_fleet_report

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import ipaddress
 import math
 import os
@@ -873,9 +874,20 @@ def check_report_folder(path: Path, option: str, mark_name: str = SIMULATE_REPOR
 OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
 
 
+def check_links(path: Path, option: str) -> None:
+    """Neither ``path`` nor its ``img/`` and ``logs/`` is a symbolic link leading out of the
+    folder that holds it: nothing is ever written through one (``experiments.files``)."""
+    from livevln.experiments.files import check_link
+
+    check_link(path, option)
+    for sub in ("img", "logs"):
+        check_link(path / sub)
+
+
 def check_outputs(args: argparse.Namespace) -> None:
     """Every path a command writes, checked at once: a bad one fails before any work."""
     if args.command in OUT_FOLDERS:
+        check_links(args.out, "--out")
         check_folder(args.out, "--out")
     elif args.command == "simulate":
         if args.json is not None:
@@ -884,6 +896,7 @@ def check_outputs(args: argparse.Namespace) -> None:
             from livevln.adapters.extras import require
 
             require("matplotlib", "simulate --report")
+            check_links(args.report, "--report")
             check_report_folder(args.report, "--report")
     elif args.command == "fleet":
         if args.json is not None:
@@ -892,6 +905,7 @@ def check_outputs(args: argparse.Namespace) -> None:
             from livevln.adapters.extras import require
 
             require("matplotlib", "fleet --report")
+            check_links(args.report, "--report")
             check_report_folder(args.report, "--report", FLEET_REPORT_MARK, "fleet")
     elif args.command == "episodes":
         check_file(args.out, "--out", "a gzip episode file", _is_gzip)
@@ -900,6 +914,7 @@ def check_outputs(args: argparse.Namespace) -> None:
             what = "is a file" if args.run_dir.exists() else "does not exist"
             raise ConfigError(f"RUN_DIR {args.run_dir} {what}: expected a run folder written "
                               "by bench, demo, run or loopback")
+        check_links(args.run_dir, "RUN_DIR")
         check_folder(args.run_dir, "RUN_DIR")
 
 
@@ -933,12 +948,19 @@ def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
                           f"here ({exc})") from None
     finally:
         world.close()
-    out.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(rgb).save(out / "rgb.png")
+    from livevln.experiments.files import run_folder, write_bytes
+
+    run_folder(out, "--out")
     assert depth is not None
     scaled = np.clip(depth / 5.0, 0.0, 1.0)
-    Image.fromarray((255 * (1.0 - scaled)).astype(np.uint8)).save(out / "depth.png")
-    np.save(out / "depth_m.npy", depth)
+    near_bright = (255 * (1.0 - scaled)).astype(np.uint8)
+    for name, pixels in (("rgb.png", rgb), ("depth.png", near_bright)):
+        png = io.BytesIO()
+        Image.fromarray(pixels).save(png, format="PNG")
+        write_bytes(out / name, png.getvalue())
+    raw = io.BytesIO()
+    np.save(raw, depth)
+    write_bytes(out / "depth_m.npy", raw.getvalue())
     print(f"{episode.episode_id}: {episode.instruction}")
     print(f"wrote {out}/rgb.png, {out}/depth.png (near = bright, 5 m = black), depth_m.npy")
     return 0
@@ -1073,8 +1095,10 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     for line in unfinished(docs):
         print(f"livevln simulate: warning: {line}", file=sys.stderr)
     if json_path is not None:
+        from livevln.experiments.files import write_text
+
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(documents_json(docs))
+        write_text(json_path, documents_json(docs))
         console.print(f"results written to {json_path}")
     if report is not None:
         from livevln.experiments.report import build_simulate_report

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import multiprocessing
 import time
@@ -17,6 +18,7 @@ from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import unit_rows
+from livevln.experiments.files import run_folder, write_text
 from livevln.experiments.motion import Carried, blended, runtime_config
 from livevln.experiments.ray_tasks import LOCAL, ray_map
 from livevln.experiments.world_runner import (
@@ -184,15 +186,10 @@ def metric_columns(docs: dict[str, dict[str, Any]]) -> tuple[str, ...]:
 def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, float],
               manifest: dict[str, Any]) -> list[Path]:
     """Results as files: one JSON per profile, a per-episode CSV, and the run manifest."""
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, doc in docs.items():
-        path = out / f"{name}.json"
-        path.write_text(json.dumps(doc))
-        written.append(path)
-    csv_path = out / "episodes.csv"
+    run_folder(out, "--out")
+    written = [write_text(out / f"{name}.json", json.dumps(doc)) for name, doc in docs.items()]
     columns = metric_columns(docs)
-    with csv_path.open("w", newline="") as fh:
+    with io.StringIO(newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["profile", "runtime", "episode", "episode_id", "outcome", *columns])
         for name, doc in docs.items():
@@ -202,11 +199,9 @@ def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, floa
                     writer.writerow([name, runtime, ep["episode"], ep.get("episode_id", ""),
                                      ep.get("outcome"), *(f"{m.get(k, 0.0):.6g}"
                                                           for k in columns)])
-    written.append(csv_path)
-    manifest_path = out / "manifest.json"
-    manifest_path.write_text(json.dumps({**manifest, "timing": timing,
-                                         "profiles": list(docs)}, indent=1))
-    written.append(manifest_path)
+        written.append(write_text(out / "episodes.csv", fh.getvalue()))
+    written.append(write_text(out / "manifest.json", json.dumps(
+        {**manifest, "timing": timing, "profiles": list(docs)}, indent=1)))
     return written
 
 

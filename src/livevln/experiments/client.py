@@ -27,6 +27,7 @@ from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog, summary_of
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.status import StatusSource
+from livevln.experiments.files import run_folder, subfolder, write_text
 from livevln.experiments.motion import Carried, carried_budget, runtime_config
 from livevln.motion.chain import MotionMode
 
@@ -119,6 +120,17 @@ def episode_log(out: Path, profile: str, runtime: str, index: int) -> Path:
     return out / "logs" / f"{profile}_{runtime}_ep{index}.jsonl"
 
 
+def new_episode_log(out: Path, profile: str, runtime: str, index: int) -> Path:
+    """``episode_log``'s path, to write: ``logs/`` checked (a link out of the run folder is
+    refused) and created, and a link in the log's place removed (the log never writes
+    through it)."""
+    path = subfolder(run_folder(out, "--out"), "logs") / episode_log(out, profile, runtime,
+                                                                    index).name
+    if path.is_symlink():
+        path.unlink()
+    return path
+
+
 def unit_rows(record: EpisodeRecord) -> list[list[Any]]:
     """Issued units as compact rows [t_issue, t_done, role, kind, steps] for timelines."""
     return [[round(u.t_issue, 4), round(u.t_done if u.t_done is not None else u.t_issue, 4),
@@ -162,5 +174,5 @@ def close_log(log: EventLog, log_path: Path, record: EpisodeRecord, extra: dict[
               ids: dict[str, Any]) -> None:
     """End the episode's event log with ``extra`` and write its summary beside it."""
     log.close(record, extra)
-    log_path.with_suffix(".summary.json").write_text(json.dumps(
+    write_text(log_path.with_suffix(".summary.json"), json.dumps(
         {**summary_of(record), **extra, **ids}, indent=1))

@@ -29,8 +29,10 @@ from livevln.experiments.client import (
     episode_log,
     episode_runtime,
     needs_images,
+    new_episode_log,
     open_navigator,
 )
+from livevln.experiments.files import run_folder, write_text
 from livevln.experiments.motion import TRACE_HZ, Carried
 from livevln.experiments.world_runner import (
     WorldCache,
@@ -110,7 +112,7 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
     forcing = supports_prefix(navigator)
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
                               forcing, carried)
-    log_path = episode_log(config.out, config.profile.name, runtime_name, index)
+    log_path = new_episode_log(config.out, config.profile.name, runtime_name, index)
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
                               "episode": index, "episode_id": episode.episode_id,
                               "time_scale": config.time_scale, "server": config.server,
@@ -198,6 +200,5 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
                 "time_scale": config.time_scale, "server": config.server,
                 "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
     doc = summarize(config.profile, settings, entries)
-    config.out.mkdir(parents=True, exist_ok=True)
-    (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))
+    write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gzip
 import itertools
 import json
 import math
@@ -29,16 +28,18 @@ from livevln.experiments.client import (
     close_log,
     drive,
     episode_label,
-    episode_log,
     episode_runtime,
     needs_images,
+    new_episode_log,
     open_navigator,
     unit_rows,
 )
+from livevln.experiments.files import run_folder, write_text
 from livevln.experiments.motion import TRACE_HZ, Carried
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import supports_prefix
+from livevln.world.files import read_bounded
 
 ROBOTS = ("http", "velocity-http", "ros2")
 """Real robots: a unit-level HTTP motion API, the HTTP velocity API, ROS 2 over DDS."""
@@ -99,21 +100,22 @@ class FieldConfig:
 
 def load_instructions(path: Path) -> tuple[str, ...]:
     """Instructions from a file: one per line (text), or a VLN-CE episode file (.json or
-    .json.gz) whose episodes' ``instruction.instruction_text`` are used (its scenes are not)."""
+    .json.gz) whose episodes' ``instruction.instruction_text`` are used (its scenes are not).
+    Read up to ``livevln.world.files.max_file_bytes()`` once decompressed (ConfigError over
+    it, naming the limit)."""
     name = path.name
     try:
+        data = read_bounded(path, ConfigError)  # decompressed when gzip, at most the limit
         if name.endswith((".json", ".json.gz")):
-            opener = gzip.open if name.endswith(".gz") else open
-            with opener(path, "rt", encoding="utf-8") as handle:
-                doc = json.load(handle)
+            doc = json.loads(data.decode("utf-8"))
             texts = [e["instruction"]["instruction_text"] for e in doc["episodes"]]
             if not all(isinstance(t, str) for t in texts):
                 raise TypeError("an instruction_text is not a string")
         else:
-            texts = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
+            texts = [line.strip() for line in data.decode("utf-8").splitlines()]
     except OSError as exc:
         raise ConfigError(f"cannot read the instructions {path}: {exc.strerror or exc}") from None
-    except (ValueError, KeyError, TypeError, EOFError) as exc:
+    except (ValueError, KeyError, TypeError, EOFError, RecursionError) as exc:
         raise ConfigError(f"{path} is not a VLN-CE episode file (episodes[].instruction."
                           f"instruction_text): {type(exc).__name__}: {exc}") from None
     chosen = tuple(t for t in texts if t.strip())
@@ -157,7 +159,7 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
                               supports_prefix(navigator), carried)
     episode_id = f"field-{index}"
-    log_path = episode_log(config.out, config.profile.name, runtime_name, index)
+    log_path = new_episode_log(config.out, config.profile.name, runtime_name, index)
     log = EventLog(log_path, {"runtime": runtime_name, "profile": config.profile.name,
                               "episode": index, "episode_id": episode_id,
                               "instruction": instruction, "time_scale": config.time_scale,
@@ -236,8 +238,7 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
                 "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
     doc = summarize(config.profile, settings, ran)
     doc["faults"] = faults
-    config.out.mkdir(parents=True, exist_ok=True)
-    (config.out / f"{config.profile.name}.json").write_text(json.dumps(doc))
+    write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc
 
 

@@ -29,6 +29,7 @@ from livevln.core.metrics import continuity_metrics
 from livevln.core.variants import PRESETS
 from livevln.drivers.fleet import FleetDriver, FleetRun
 from livevln.drivers.virtual import VirtualDriver
+from livevln.experiments.files import run_folder, subfolder, write_text
 from livevln.experiments.motion import Carried
 from livevln.experiments.routes import generate_route
 from livevln.experiments.runner import episode_driver
@@ -325,9 +326,8 @@ FLEET_JSON = "fleet.json"
 def build_fleet_report(out: Path, docs: Sequence[dict[str, Any]], command: str) -> Path:
     """fleet.json (one document, or a list for several profiles), tables.md,
     img/capacity-<profile>.png and report.html; returns the HTML path."""
-    img = out / "img"
-    img.mkdir(parents=True, exist_ok=True)
-    (out / FLEET_JSON).write_text(fleet_json(docs))
+    img = subfolder(run_folder(out), "img")
+    write_text(out / FLEET_JSON, fleet_json(docs))
     parts = ["# livevln fleet tables", ""]
     sections = []
     for doc in docs:
@@ -339,11 +339,9 @@ def build_fleet_report(out: Path, docs: Sequence[dict[str, Any]], command: str) 
                         + "".join(to_html(t) for t in tables)
                         + f'<p><img src="img/{html.escape(figure.name)}" '
                           f'alt="capacity curves of {html.escape(name)}"></p>')
-    (out / "tables.md").write_text("\n".join(parts))
+    write_text(out / "tables.md", "\n".join(parts))
     page = (f"<!doctype html><meta charset=utf-8><title>livevln fleet</title>"
             f"<h1>livevln fleet</h1><p>Command: <code>{html.escape(command)}</code><br>"
             f"livevln {html.escape(__version__)}; robots sharing one server in virtual time: "
             "every number on this page is simulated.</p>" + "".join(sections))
-    path = out / "report.html"
-    path.write_text(page)
-    return path
+    return write_text(out / "report.html", page)

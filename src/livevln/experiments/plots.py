@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import io
 import itertools
 import math
 import textwrap
@@ -33,10 +34,15 @@ def _save(plt: Any, fig: Any, path: Path, layout: bool = True) -> Path:
     it to ``path`` and free it."""
     if layout:
         fig.tight_layout()
+    from livevln.experiments.files import write_bytes
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    png = io.BytesIO()
+    try:
+        fig.savefig(png, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    return write_bytes(path, png.getvalue())
 
 
 def timeline(episodes: Sequence[tuple[str, dict[str, Any]]], path: Path, until: float | None = None

@@ -9,6 +9,7 @@ from typing import Any
 
 from livevln import __version__
 from livevln.core.errors import LiveVLNError
+from livevln.experiments.files import run_folder, subfolder, write_text
 from livevln.experiments.tables import tables_for, to_html, to_markdown
 
 STYLE = """
@@ -27,9 +28,7 @@ def write_tables(run_dir: Path, docs: dict[str, dict[str, Any]],
     parts = [f"# {heading}", ""]
     for doc in docs.values():
         parts += [to_markdown(t) for t in tables_for(doc)]
-    path = run_dir / "tables.md"
-    path.write_text("\n".join(parts))
-    return path
+    return write_text(run_dir / "tables.md", "\n".join(parts))
 
 
 SIMULATE_JSON = "simulate.json"
@@ -95,8 +94,7 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
 
     left_out: list[str] = [] if notes is None else notes
 
-    img = run_dir / "img"
-    img.mkdir(parents=True, exist_ok=True)
+    img = subfolder(run_folder(run_dir), "img")
     write_tables(run_dir, docs)
     first = next(iter(docs.values()))
     names = runtimes or tuple(n for n in ("blocking", "livevln", "livevln-ours")
@@ -129,10 +127,9 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
              f"{html.escape(facts)}</p>")
     body = ('<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" '
             'alt="waiting ratio per runtime">\n' + "".join(sections))
-    path = run_dir / "report.html"
-    path.write_text(_page("livevln bench", intro, [*manifest.get("notes", []), *left_out],
-                          body))
-    return path
+    return write_text(run_dir / "report.html",
+                      _page("livevln bench", intro, [*manifest.get("notes", []), *left_out],
+                            body))
 
 
 def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: str,
@@ -143,9 +140,8 @@ def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: st
     from livevln.experiments.simulate import documents_json
 
     left_out: list[str] = [] if notes is None else notes
-    img = out / "img"
-    img.mkdir(parents=True, exist_ok=True)
-    (out / SIMULATE_JSON).write_text(documents_json(docs))
+    img = subfolder(run_folder(out), "img")
+    write_text(out / SIMULATE_JSON, documents_json(docs))
     by_profile = {str(doc["config"]["profile"]["name"]): doc for doc in docs}
     for stale in img.glob("pareto-*.png"):  # a previous report's profiles
         if stale.name not in {pareto_name(p) for p in by_profile}:
@@ -161,9 +157,8 @@ def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: st
     intro = (f"<p>Command: <code>{html.escape(command)}</code><br>\n"
              f"livevln {html.escape(__version__)}; timing-only simulation in virtual time: "
              "every number on this page is simulated.</p>")
-    path = out / "report.html"
-    path.write_text(_page("livevln simulate", intro, left_out, "".join(sections)))
-    return path
+    return write_text(out / "report.html",
+                      _page("livevln simulate", intro, left_out, "".join(sections)))
 
 
 def _figure(figs: list[tuple[str, Path]], notes: list[str], where: str, title: str,
