@@ -4,11 +4,13 @@ one deadline for a whole navigator call, bounded reads, no secret or escape sequ
 from __future__ import annotations
 
 import contextlib
+import gzip
 import json
 import threading
 import time
 from collections.abc import Callable, Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -19,6 +21,7 @@ from livevln.adapters.navigators.openai_chat import ChatNavigator, chat_config
 from livevln.adapters.navigators.proxies import LiveVLNDemoProxy, ProxyConfig, StreamVLNProxy
 from livevln.adapters.robots.route import RouteRobot
 from livevln.core import Runtime, make_config
+from livevln.core.errors import ConfigError, EpisodeError
 from livevln.core.events import Outcome
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.ports.navigator import NavReply, NavRequest, Observation
@@ -43,7 +46,8 @@ class Hostile:
     - ``keepalive``: an event stream (``text/event-stream``) of SSE comments only;
     - ``huge``: a ``Content-Length`` of ``size`` bytes (the start of an answer, then
       spaces), sent as fast as the client reads;
-    - ``text``: a whole chat answer whose content is ``answer`` (a string).
+    - ``text``: a whole chat answer whose content is ``answer`` (a string);
+    - ``raw``: ``answer`` (bytes) as the whole body.
     """
 
     def __init__(self, mode: str, answer: Any = None, size: int = 0) -> None:
@@ -105,6 +109,10 @@ class Hostile:
             doc["choices"][0]["message"]["content"] = self.answer
             self._write(handler, b"")
             handler._whole(json.dumps(doc).encode())  # type: ignore[attr-defined]
+            return
+        if self.mode == "raw":
+            self._write(handler, b"")
+            handler._whole(self.answer)  # type: ignore[attr-defined]
             return
         if self.mode == "huge":
             handler.send_response(200)
@@ -226,3 +234,85 @@ def test_an_episode_whose_navigator_stops_answering_ends_in_error_not_at_the_tim
     assert record.outcome is Outcome.ERROR, (record.outcome, record.reason)
     assert "rounds in a row failed" in record.reason and "no whole answer" in record.reason
     assert record.units == []  # the robot never moved
+
+
+# ---- 5. bounded reads ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("proxy", ["streamvln", "livevln-demo"])
+def test_a_huge_proxy_answer_is_refused_at_the_limit_without_reading_it(
+        hostile: Callable[..., Hostile], proxy: str) -> None:
+    size = 64 << 20
+    server = hostile("huge", size=size)
+    config = ProxyConfig(server.url(), 20.0)
+    nav = StreamVLNProxy(config) if proxy == "streamvln" else LiveVLNDemoProxy(config)
+    reply, _ = bounded(lambda: nav.infer(request()), within_s=20.0)
+    assert not reply.readable
+    assert "larger than 1 MiB" in reply.text and "MAX_REPLY_BYTES" in reply.text
+    deadline = time.monotonic() + 5.0
+    while server.sent < size and not server.stop.is_set() and time.monotonic() < deadline:
+        time.sleep(0.05)  # the server writes on until the closed socket stops it
+    assert server.sent < size  # the client hung up instead of reading it all
+
+
+@pytest.mark.parametrize("adapter", ["chat", "streamvln", "livevln-demo"])
+def test_an_answer_nested_too_deep_is_a_miss_not_a_crash(hostile: Callable[..., Hostile],
+                                                         adapter: str) -> None:
+    server = hostile("raw", b"[" * 200_000)  # json.loads recurses once per bracket
+    navs = {"chat": lambda: chat(server, 5.0),
+            "streamvln": lambda: StreamVLNProxy(ProxyConfig(server.url(), 5.0)),
+            "livevln-demo": lambda: LiveVLNDemoProxy(ProxyConfig(server.url(), 5.0))}
+    nav = navs[adapter]()
+    reply, _ = bounded(lambda: nav.infer(request()), within_s=20.0)
+    assert not reply.readable and reply.units == ()
+
+
+def _bomb(path: Path, size: int) -> Path:
+    """A gzip file that decompresses to ``size`` bytes of spaces (a few KiB on disk)."""
+    block = b" " * (1 << 20)
+    with gzip.open(path, "wb", compresslevel=9) as out:
+        for start in range(0, size, len(block)):
+            out.write(block[: size - start])
+    return path
+
+
+LIMIT = 64 << 20  # livevln.world.files.DEFAULT_MAX_FILE_BYTES
+
+
+def test_an_episode_or_instruction_gzip_bomb_is_refused_at_the_limit(tmp_path: Path) -> None:
+    from livevln.experiments.field import load_instructions
+    from livevln.world.episodes import load_episodes
+
+    bomb = _bomb(tmp_path / "bomb.json.gz", LIMIT + 1)
+    assert bomb.stat().st_size < 1 << 20
+    with pytest.raises(EpisodeError, match="more than 64 MiB") as episodes:
+        load_episodes(bomb)
+    with pytest.raises(ConfigError, match="more than 64 MiB") as instructions:
+        load_instructions(bomb)
+    for caught in (episodes, instructions):
+        assert "LIVEVLN_MAX_FILE_BYTES" in str(caught.value)  # how to raise it
+    from livevln.world.files import DEFAULT_MAX_FILE_BYTES
+
+    assert DEFAULT_MAX_FILE_BYTES == LIMIT
+
+
+def test_the_file_limit_is_raised_by_its_variable(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from livevln.experiments.field import load_instructions
+    from livevln.world.episodes import load_episodes
+
+    monkeypatch.setenv("LIVEVLN_MAX_FILE_BYTES", str(1 << 20))
+    lines = tmp_path / "instructions.txt"
+    lines.write_bytes(b"go to the kitchen\n" * ((1 << 20) // 18 + 1))
+    with pytest.raises(ConfigError, match="more than 1 MiB"):
+        load_instructions(lines)
+    bomb = _bomb(tmp_path / "bomb.json.gz", 2 << 20)
+    with pytest.raises(EpisodeError, match="more than 1 MiB"):
+        load_episodes(bomb)
+    monkeypatch.setenv("LIVEVLN_MAX_FILE_BYTES", str(4 << 20))
+    assert len(load_instructions(lines)) == (1 << 20) // 18 + 1
+    with pytest.raises(EpisodeError, match="not a VLN-CE episode file") as parsed:
+        load_episodes(bomb)  # spaces are no JSON: the next check, once the size passes
+    assert "LIVEVLN_MAX_FILE_BYTES" not in str(parsed.value)
+    monkeypatch.setenv("LIVEVLN_MAX_FILE_BYTES", "lots")
+    with pytest.raises(ConfigError, match="LIVEVLN_MAX_FILE_BYTES must be a whole number"):
+        load_instructions(lines)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln.core.errors import EpisodeError
+from livevln.world.files import read_bounded
 from livevln.world.navmesh import geodesic_field
 from livevln.world.scene import Scene, generate_scene, scene_id, seed_of
 from livevln.world.sim import Pose, World, wrap
@@ -315,11 +316,14 @@ def parse_episode(entry: Any, source: str, index: int) -> Episode:
 def load_episodes(path_or_split: str | Path) -> list[Episode]:
     """Load a shipped split (``val_seen``, ``val_unseen``) or a VLN-CE json.gz (or .json)
     file; a file that cannot be read, is not one, holds no episode or has a bad field is an
-    ``EpisodeError`` naming the file, the episode and the field."""
+    ``EpisodeError`` naming the file, the episode and the field. A file is read up to
+    ``files.max_file_bytes()`` once decompressed (64 MiB; over it, an ``EpisodeError`` that
+    says how to raise it)."""
     name = str(path_or_split)
     if name in SPLITS:
         res = resources.files("livevln.world") / "data" / f"{name}.json.gz"
-        raw, source = res.read_bytes(), f"{name}.json.gz"
+        raw: bytes | bytearray = gzip.decompress(res.read_bytes())  # shipped: a few KiB
+        source = f"{name}.json.gz"
     else:
         path = Path(name)
         if path.is_dir():
@@ -327,16 +331,19 @@ def load_episodes(path_or_split: str | Path) -> list[Episode]:
         if not path.is_file():
             raise EpisodeError(f"episode file {name!r} does not exist (shipped splits: "
                                f"{', '.join(SPLITS)})")
+        source = str(path)
         try:
-            raw, source = path.read_bytes(), str(path)
+            raw = read_bounded(path, EpisodeError)
+        except (gzip.BadGzipFile, EOFError, zlib.error) as exc:
+            why = "truncated gzip" if isinstance(exc, EOFError) else str(exc)
+            raise EpisodeError(f"{source}: not a VLN-CE episode file ({why})") from None
         except OSError as exc:
             raise EpisodeError(f"episode file {name!r}: cannot read it "
                                f"({exc.strerror or exc})") from None
     try:
-        text = gzip.decompress(raw).decode("utf-8") if raw[:2] == b"\x1f\x8b" else raw.decode()
-        doc = json.loads(text)
-    except (OSError, EOFError, zlib.error, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        why = "truncated gzip" if isinstance(exc, EOFError) else str(exc)
+        doc = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        why = "JSON nested too deep" if isinstance(exc, RecursionError) else str(exc)
         raise EpisodeError(f"{source}: not a VLN-CE episode file ({why})") from None
     entries = _need(doc, "episodes", source)
     if not isinstance(entries, list):

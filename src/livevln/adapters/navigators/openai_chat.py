@@ -475,7 +475,7 @@ def _event_stream(reply: Any, on_text: Callable[[str], None]) -> tuple[str, dict
         try:
             chunk = json.loads(data)
             choices = chunk["choices"]
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, RecursionError):
             raise http.client.HTTPException(f"unreadable stream chunk: {data[:80]!r}") from None
         report.update(answer_report(chunk))
         # A chunk without choices (usage, content filters) or without text carries none.
@@ -514,7 +514,7 @@ def server_message(raw: bytes) -> str:
     {"message"}}``, older vLLM's ``{"message"}``, FastAPI's ``{"detail"}``, or the text."""
     try:
         doc = json.loads(raw)
-    except (ValueError):
+    except (ValueError, RecursionError):
         return " ".join(raw[:300].decode("utf-8", "replace").split())
     found: Any = doc
     if isinstance(doc, dict):
@@ -536,7 +536,7 @@ def model_ids(raw: bytes) -> list[str] | None:
     try:
         data = json.loads(raw)["data"]
         ids = [str(entry["id"]) for entry in data]
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, RecursionError):
         return None
     return ids
 
@@ -547,7 +547,7 @@ def chat_answer(raw: bytes) -> tuple[str | None, dict[str, float]]:
     try:
         doc = json.loads(raw)
         content = doc["choices"][0]["message"]["content"]
-    except (ValueError, KeyError, IndexError, TypeError):
+    except (ValueError, KeyError, IndexError, TypeError, RecursionError):
         return None, {}
     return (content if isinstance(content, str) else None), answer_report(doc)
 

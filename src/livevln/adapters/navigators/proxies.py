@@ -126,6 +126,14 @@ def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str
     return raw, ""
 
 
+def _json(raw: bytes) -> Any:
+    """The answer's JSON; ValueError when it is none (too deep a nesting included)."""
+    try:
+        return json.loads(raw)
+    except RecursionError:
+        raise ValueError("JSON nested too deep") from None
+
+
 @dataclass(frozen=True, slots=True)
 class ProxyConfig:
     url: str  # the server's base URL, e.g. http://gpu:5801
@@ -166,7 +174,7 @@ class StreamVLNProxy:
         self.calls += 1
         self._first = False
         try:
-            actions = json.loads(raw)["action"]
+            actions = _json(raw)["action"]
             units = tuple(STREAMVLN_IDS[int(a)] for a in actions)
         except (ValueError, KeyError, TypeError, OverflowError) as exc:
             return NavReply(request.round, (), False,
@@ -219,7 +227,7 @@ class LiveVLNDemoProxy:
         self.calls += 1
         self._history = [png]
         try:
-            answer = json.loads(raw)
+            answer = _json(raw)
         except ValueError:
             return NavReply(request.round, (), False, "livevln server answered non-JSON")
         units = self._units(answer)
