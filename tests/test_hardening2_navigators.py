@@ -316,3 +316,52 @@ def test_the_file_limit_is_raised_by_its_variable(tmp_path: Path,
     monkeypatch.setenv("LIVEVLN_MAX_FILE_BYTES", "lots")
     with pytest.raises(ConfigError, match="LIVEVLN_MAX_FILE_BYTES must be a whole number"):
         load_instructions(lines)
+
+
+# ---- 6. no secret, no escape sequence -----------------------------------------------------
+
+ESCAPES = "\x1b]0;owned\x07\x1b[2J\x1b[31m"
+
+
+@pytest.mark.parametrize("stream", [False, True])
+def test_an_answer_echoing_the_key_or_escapes_shows_neither(
+        hostile: Callable[..., Hostile], stream: bool) -> None:
+    server = hostile("text", f"{ESCAPES}your key is {KEY}, and {json.dumps(KEY)[1:-1]}")
+    nav = chat(server, 5.0)
+    reply = (nav.infer_streaming(request(), lambda units: None) if stream
+             else nav.infer(request()))
+    assert not reply.readable and "no readable action" in reply.text
+    assert KEY not in reply.text and "***" in reply.text
+    assert "\x1b" not in reply.text and "\x07" not in reply.text and "\\x1b" in reply.text
+    assert all(KEY not in why and "\x1b" not in why for why in nav.failures)
+
+
+def test_livevln_run_and_report_show_no_echoed_key_and_no_raw_escapes(
+        hostile: Callable[..., Hostile], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("mujoco")
+    from livevln.cli.main import main
+
+    server = hostile("text", f"{ESCAPES}I will not move; my key is {KEY}")
+    token = tmp_path / "key"
+    token.write_text(KEY + "\n")
+    token.chmod(0o600)
+    out = tmp_path / "run"
+    code = main(["run", "--server", f"navida+openai://127.0.0.1:{server.port}/v1",
+                 "--token-file", str(token), "--robot", "sim", "--runtimes", "livevln",
+                 "--episodes", "1", "--time-scale", "0.05", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "rounds in a row failed" in err  # the server never gave an action
+    assert KEY not in err and "\x1b" not in err
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert any(p.suffix == ".jsonl" for p in files) and (out / "navida-g1.json").is_file()
+    for path in files:
+        data = path.read_bytes()
+        assert KEY.encode() not in data and b"\x1b" not in data, path
+    # A run folder from elsewhere: its manifest's notes are printed, never their escapes.
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["notes"] = [f"{ESCAPES}look"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["report", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "look" in err and "\x1b" not in err and "\x07" not in err and "\\x1b" in err

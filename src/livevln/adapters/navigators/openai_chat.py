@@ -16,7 +16,8 @@ connections and garbage text are unreadable replies whose text says what happene
 
 One deadline, ``timeout_s``, bounds each whole call (connect, send, every byte of the answer,
 its decoding), however slowly the server keeps sending; an answer is read up to
-``MAX_REPLY_BYTES``.
+``MAX_REPLY_BYTES``. Every reply's text leaves through ``_shown``: the key removed, control
+characters escaped.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from livevln.adapters.navigators.hf_qwen import PROMPT, after_prefix, evenly_spa
 from livevln.adapters.navigators.remote import ServerError
 from livevln.adapters.robots.deadline_http import deadline_response
 from livevln.core.errors import ConfigError
+from livevln.core.text import printable
 from livevln.core.units import ActionUnit
 from livevln.core.validation import require_finite
 from livevln.drivers.replies import report_number
@@ -264,9 +266,26 @@ class ChatNavigator:
         return on_text
 
     def _scrub(self, text: str) -> str:
-        """``text`` (a server's words) without the API key, should the server echo it."""
+        """``text`` (a server's words) without the API key, should the server echo it, as it
+        is or JSON-escaped."""
         key = self.config.api_key
-        return text.replace(key, "***") if key else text
+        if not key:
+            return text
+        for form in dict.fromkeys((key, json.dumps(key)[1:-1],
+                                   json.dumps(key)[1:-1].replace("/", "\\/"))):
+            text = text.replace(form, "***")
+        return text
+
+    def _shown(self, reply: NavReply) -> NavReply:
+        """The reply as it leaves the navigator: every reply's text, whatever it holds (the
+        model's answer, a server's error, an exception's message), goes to the runtime's
+        reasons, hence to stderr, the run's JSON and the event log. The key is removed and
+        control characters escaped (``printable``) here, once for all of them."""
+        text = printable(self._scrub(reply.text))
+        if not reply.readable:
+            self.failures.append(text)
+        return reply if text == reply.text else NavReply(reply.round, reply.units,
+                                                         reply.readable, text, reply.timing)
 
     def _message(self, raw: bytes) -> str:
         """What an error answer says, the key removed before it is cut short, and again
@@ -376,6 +395,9 @@ class ChatNavigator:
         return self._infer(request, on_units)
 
     def _infer(self, request: NavRequest, on_units: OnUnits | None) -> NavReply:
+        return self._shown(self._answer(request, on_units))
+
+    def _answer(self, request: NavRequest, on_units: OnUnits | None) -> NavReply:
         started = time.perf_counter()
         deadline = self._deadline()
         with self._lock:
@@ -436,7 +458,7 @@ class ChatNavigator:
         units: tuple[ActionUnit, ...] | None = parsed.units
         if prefix:
             units = after_prefix(parsed.units, request.pending)
-        shown = repr(text[:80])
+        shown = repr(self._scrub(text)[:80])  # the key out before it is cut short
         if units is None:
             return self._failed(request, f"answer does not continue the forced prefix: "
                                          f"{shown}", timing)
@@ -447,7 +469,6 @@ class ChatNavigator:
 
     def _failed(self, request: NavRequest, why: str, timing: dict[str, float] | None = None
                 ) -> NavReply:
-        self.failures.append(why)
         return NavReply(request.round, (), False, why, timing or {})
 
 

@@ -5,7 +5,8 @@ False): the runtime aligns each reply with what ran since its frame was captured
 
 Each call has one deadline (``ProxyConfig.timeout_s``) for the whole of it: connect, send,
 every byte of the answer and its decoding, however slowly the server keeps sending; an answer
-is read up to ``MAX_REPLY_BYTES`` and no further.
+is read up to ``MAX_REPLY_BYTES`` and no further. Reply texts are made printable (control
+characters escaped) before they leave.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import numpy as np
 from livevln.adapters.grammars import grammar
 from livevln.adapters.robots.deadline_http import deadline_request
 from livevln.core.errors import ConfigError
+from livevln.core.text import printable
 from livevln.core.units import STOP, ActionUnit, Kind
 from livevln.core.validation import require_finite
 from livevln.ports.navigator import NavReply, NavRequest
@@ -134,6 +136,12 @@ def _json(raw: bytes) -> Any:
         raise ValueError("JSON nested too deep") from None
 
 
+def _reply(round_: int, units: tuple[ActionUnit, ...], readable: bool, text: str
+           ) -> NavReply:
+    """A proxy's reply, its text printable (a server's words, shown in reasons and logs)."""
+    return NavReply(round_, units, readable, printable(text))
+
+
 @dataclass(frozen=True, slots=True)
 class ProxyConfig:
     url: str  # the server's base URL, e.g. http://gpu:5801
@@ -170,14 +178,14 @@ class StreamVLNProxy:
                                 [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
         raw, why = _ask(self.config, "/eval_vln", body, ctype, "streamvln")
         if raw is None:
-            return NavReply(request.round, (), False, why)
+            return _reply(request.round, (), False, why)
         self.calls += 1
         self._first = False
         try:
             actions = _json(raw)["action"]
             units = tuple(STREAMVLN_IDS[int(a)] for a in actions)
         except (ValueError, KeyError, TypeError, OverflowError) as exc:
-            return NavReply(request.round, (), False,
+            return _reply(request.round, (), False,
                           f"bad streamvln answer: {type(exc).__name__}: {str(exc)[:200]}")
         if not units:
             return NavReply(request.round, (), False, "streamvln answered no action")
@@ -223,7 +231,7 @@ class LiveVLNDemoProxy:
         body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
         raw, why = _ask(self.config, "/get_action", body, ctype, "livevln")
         if raw is None:
-            return NavReply(request.round, (), False, why)
+            return _reply(request.round, (), False, why)
         self.calls += 1
         self._history = [png]
         try:
@@ -233,7 +241,7 @@ class LiveVLNDemoProxy:
         units = self._units(answer)
         if not units:
             return NavReply(request.round, (), False, "livevln server answered no action")
-        return NavReply(request.round, units, True, str(answer.get("llm_output", "")))
+        return _reply(request.round, units, True, str(answer.get("llm_output", "")))
 
     @staticmethod
     def _units(answer: Any) -> tuple[ActionUnit, ...]:
