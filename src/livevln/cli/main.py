@@ -19,6 +19,7 @@ from typing import Any
 from livevln import __version__
 from livevln.cli.console import make_console
 from livevln.core.errors import ConfigError, LiveVLNError
+from livevln.core.text import printable
 from livevln.core.variants import VARIANT_HELP, VARIANTS
 from livevln.motion.chain import MotionMode
 
@@ -1041,7 +1042,8 @@ def _report(run_dir: Path, episode: int, runtimes: tuple[str, ...] | None) -> in
     path = build_report(run_dir, docs, manifest, episode=episode, runtimes=runtimes,
                         notes=figures)
     for note in [*manifest.get("notes", []), *figures]:
-        print(f"livevln report: note: {note}", file=sys.stderr)
+        # A run folder may come from anywhere: its notes' control characters are escaped.
+        print(f"livevln report: note: {printable(str(note))}", file=sys.stderr)
     print(f"report rebuilt: {path}")
     return 0
 
