@@ -1,18 +1,24 @@
 """Shared test helpers: a runtime of a variant with StreamVLN-like unit durations, a check
-that an event log's lines are the core's final records, and a local Ray instance."""
+that an event log's lines are the core's final records, a local Ray instance, and for tests
+with child processes a poll with a deadline, a child's lines and a guard against hangs."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
-from collections.abc import Iterator
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, TypeVar
 
 from livevln.core import Runtime, make_config
 from livevln.core.config import DurationPrior
 
+T = TypeVar("T")
 STREAM_PRIOR = DurationPrior(forward_per_step_s=1.14, turn_per_step_s=1.14)
 
 
@@ -76,3 +82,44 @@ def local_ray(auth_token: Path) -> Iterator[None]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def poll(read: Callable[[], T], done: Callable[[T], bool], timeout: float, what: str,
+         every_s: float = 0.005) -> T:
+    """``read()`` until ``done`` says yes; past ``timeout`` seconds, fail naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = read()
+        if done(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {value}")
+        time.sleep(every_s)
+
+
+def stream_lines(stream: IO[str]) -> queue.Queue[str]:
+    """The lines of ``stream`` (a child's stdout) as a reader thread gets them; "" at its end."""
+    lines: queue.Queue[str] = queue.Queue()
+
+    def pump() -> None:
+        for line in stream:
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=pump, daemon=True).start()
+    return lines
+
+
+def hang_guard(seconds: int) -> Iterator[None]:
+    """For an autouse fixture (``yield from hang_guard(60)``): a test that runs past
+    ``seconds`` fails with TimeoutError instead of hanging the run."""
+    def expire(signum: int, frame: Any) -> None:
+        raise TimeoutError(f"the test ran past its {seconds} s guard")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)

@@ -18,7 +18,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "profiles.md"
 
 
 def doc_example() -> str:
-    blocks = re.findall(r"```toml\n(.*?)```", DOC.read_text(), flags=re.S)
+    blocks = re.findall(r"```toml[^\n]*\n(.*?)```", DOC.read_text(), flags=re.S)
     assert blocks, "docs/profiles.md lost its worked example"
     return blocks[0]
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
 
 import pytest
+from helpers import hang_guard, poll
 
 from livevln.adapters.robots.ros2 import (
     ROBOT_EXTRA_HINT,
@@ -50,16 +51,7 @@ def _domain() -> int:
 @pytest.fixture(autouse=True)
 def _guard() -> Iterator[None]:
     """Every test ends within 60 s: a hang is a failure, not a stuck run."""
-    def expire(signum: int, frame: Any) -> None:
-        raise TimeoutError("the test ran past its 60 s guard")
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(60)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
+    yield from hang_guard(60)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -69,17 +61,6 @@ def _loopback() -> Iterator[None]:
         mp.setenv("CYCLONEDDS_URI", loopback_dds_config())
         mp.delenv("ROS_DOMAIN_ID", raising=False)
         yield
-
-
-def _poll(read: Callable[[], T], done: Callable[[T], bool], timeout: float, what: str) -> T:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = read()
-        if done(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {value}")
-        time.sleep(0.005)
 
 
 # ---- configuration and packaging (no DDS) ------------------------------------------------------
@@ -268,6 +249,13 @@ class FakeBase:
         with self._stamp_lock:
             self._stamp = (t, step)
 
+    def cmd_vel_writers(self) -> int:
+        """The writers this base's cmd_vel reader has matched (discovery is two-sided: the
+        client's writer can see this reader before this reader knows the writer, and a
+        volatile reader drops what came before)."""
+        assert self.cmd is not None
+        return len(self.cmd.get_matched_publications())
+
     def twists(self) -> list[tuple[float, float]]:
         assert self.cmd is not None
         return [(s.linear.x, s.angular.z) for s in self.cmd.take(100) if s.sample_info.valid_data]
@@ -300,7 +288,7 @@ def test_the_adapter_reads_odometry_and_images_and_clips_commands_on_the_wire() 
     try:
         assert isinstance(robot, VelocityRobot) and robot.cmd_timeout_s == 0.5
         base.stream_odom()
-        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the base's cmd_vel reader")
+        poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the base's cmd_vel reader")
         base.send_image(_jpeg())
         robot.reset()  # odometry, an image and a subscriber: then zero velocity
         odo = robot.odometry()
@@ -315,7 +303,7 @@ def test_the_adapter_reads_odometry_and_images_and_clips_commands_on_the_wire() 
         robot.command(2.0, -5.0)  # clipped to max_v, max_omega
         with pytest.raises(ValueError, match="finite"):
             robot.command(float("nan"), 0.0)  # refused, and the base is told to stop
-        wire = _poll(base.twists, lambda tw: len(tw) >= 4, 5, "four twists")
+        wire = poll(base.twists, lambda tw: len(tw) >= 4, 5, "four twists")
         assert wire == [(0.0, 0.0), (0.3, -0.2), (0.4, -1.0), (0.0, 0.0)]
         assert robot.commands == 4
     finally:
@@ -341,10 +329,10 @@ def test_stamped_commands_carry_this_computers_clock() -> None:
                                          image_topic="", cmd_vel_stamped=True,
                                          domain_id=base.dp.get_domain_id()))
     try:
-        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the stamped reader")
+        poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the stamped reader")
         sent = time.time()
         robot.command(0.2, 0.1)
-        got = _poll(lambda: [s for s in reader.take(10) if s.sample_info.valid_data],
+        got = poll(lambda: [s for s in reader.take(10) if s.sample_info.valid_data],
                     bool, 5, "a TwistStamped")
         sample = got[0]
         assert (sample.twist.linear.x, sample.twist.angular.z) == (0.2, 0.1)
@@ -362,22 +350,22 @@ def test_bad_samples_raise_robot_error_naming_the_topic() -> None:
     robot = Ros2VelocityRobot(base.config("f", odom_timeout_s=0.3, frame_timeout_s=0.3,
                                           connect_timeout_s=1.0))
     try:
-        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "discovery")
+        poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "discovery")
         base.send_odom(x=float("nan"), t=2.5)
-        _poll(lambda: robot._odom.count, lambda n: n >= 1, 5, "the NaN odometry")
+        poll(lambda: robot._odom.count, lambda n: n >= 1, 5, "the NaN odometry")
         with pytest.raises(RobotError, match=r"non-finite odometry on rt/f/odom"):
             robot.odometry()
         base.send_odom(x=3.0, t=2.6)
-        odo = _poll(_try(robot.odometry), lambda o: o is not None, 5, "good odometry again")
+        odo = poll(_try(robot.odometry), lambda o: o is not None, 5, "good odometry again")
         assert odo is not None and odo.x == 3.0
         # The latest image decides: corrupt, then good, then stale.
         base.send_image(b"\xff\xd8 not really a jpeg")
-        _poll(lambda: robot._frame.count, lambda n: n >= 1, 5, "the corrupt image")
+        poll(lambda: robot._frame.count, lambda n: n >= 1, 5, "the corrupt image")
         with pytest.raises(RobotError, match=r"corrupt image on rt/f/image \(format 'jpeg', "
                                              r"20 bytes\): not a JPEG image"):
             robot.sense()
         base.send_image(_jpeg())
-        _poll(lambda: robot._frame.count, lambda n: n >= 2, 5, "the good image")
+        poll(lambda: robot._frame.count, lambda n: n >= 2, 5, "the good image")
         base.send_odom(t=2.7)
         assert robot.sense()["rgb"].shape == (24, 32, 3)
         time.sleep(0.35)
@@ -426,7 +414,7 @@ def test_a_sample_arriving_while_a_reader_is_built_is_no_fault(
     try:
         base.stream_odom()
         base.send_image(_jpeg())
-        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the base's cmd_vel reader")
+        poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the base's cmd_vel reader")
         robot.reset()
         assert robot.odometry().x == 1.0
     finally:
@@ -465,10 +453,10 @@ def test_odometry_whose_stamps_stop_or_go_back_raises_robot_error() -> None:
     base.stream_odom(t=0.0, step=0.0)  # a bridge that leaves header.stamp at 0
     robot = Ros2VelocityRobot(base.config("c", image_topic="", odom_timeout_s=0.3))
     try:
-        first = _poll(_try(robot.odometry), lambda o: o is not None, 5, "the first odometry")
+        first = poll(_try(robot.odometry), lambda o: o is not None, 5, "the first odometry")
         assert first is not None and first.t == 0.0
         began = time.monotonic()
-        error = _poll(_error(robot.odometry), lambda e: e is not None, 2.0,
+        error = poll(_error(robot.odometry), lambda e: e is not None, 2.0,
                       "constant stamps to raise")
         elapsed = time.monotonic() - began
         assert error is not None and re.fullmatch(
@@ -480,11 +468,11 @@ def test_odometry_whose_stamps_stop_or_go_back_raises_robot_error() -> None:
         assert robot._odom.count > 20  # samples kept coming: not the stale-odometry fault
 
         base.restamp(10.0)  # the stamps advance again: good odometry
-        odo = _poll(_try(robot.odometry), lambda o: o is not None, 5, "advancing stamps")
+        odo = poll(_try(robot.odometry), lambda o: o is not None, 5, "advancing stamps")
         assert odo is not None and odo.t >= 10.0
 
         base.restamp(1.0)  # the clock jumps back, then advances from there
-        error = _poll(_error(robot.odometry), lambda e: e is not None, 5, "the jump back")
+        error = poll(_error(robot.odometry), lambda e: e is not None, 5, "the jump back")
         assert error is not None and re.fullmatch(
             r"ros2: the odometry stamps on rt/c/odom went backwards, from 10\.\d{3} s to "
             r"1\.000 s of the base's clock \(it jumped back: a restarted simulator or "
@@ -656,10 +644,10 @@ def test_the_wire_carries_ros2_topic_and_type_names(node: tuple[Any, int]) -> No
             ("pub", "local", "rt/cmd_vel"): ("geometry_msgs::msg::dds_::Twist_ reliable", 10),
             ("sub", "local", "rt/odom"): ("nav_msgs::msg::dds_::Odometry_ best_effort", 10),
         }
-        _poll(look, lambda s: all(k in s for k in want), 10, "the endpoints")
+        poll(look, lambda s: all(k in s for k in want), 10, "the endpoints")
         assert {k: seen[k] for k in want} == want
         # The node's reader (reliable) matched this writer: the type names agree on both sides.
-        _poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the node's cmd_vel reader")
+        poll(robot.cmd_vel_subscribers, lambda n: n == 1, 5, "the node's cmd_vel reader")
     finally:
         robot.close()
         spy.__del__()
@@ -688,14 +676,14 @@ def test_commands_move_the_node_robot_and_odometry_and_images_show_it(
         assert (moving.v, moving.omega) == (0.3, 0.0)
         assert math.hypot(moving.x - start.x, moving.y - start.y) > 0.15
         robot.stop()
-        rest = _poll(robot.odometry, lambda o: o.v == 0.0, 5, "rest after stop")
+        rest = poll(robot.odometry, lambda o: o.v == 0.0, 5, "rest after stop")
         drive(0.0, 0.4, 1.0)
         turning = robot.odometry()
         assert turning.omega == 0.4
         assert math.remainder(turning.yaw - rest.yaw, math.tau) > 0.2
         assert (turning.x, turning.y) == (rest.x, rest.y)
         robot.stop()
-        _poll(robot.odometry, lambda o: o.omega == 0.0, 5, "rest after the turn")
+        poll(robot.odometry, lambda o: o.omega == 0.0, 5, "rest after the turn")
 
 
 def test_velocity_units_run_over_dds(node: tuple[Any, int]) -> None:
@@ -765,8 +753,8 @@ def test_a_sigkilled_client_leaves_the_robot_at_rest(tmp_path: Path) -> None:
         try:
             assert client.stdout is not None
             assert client.stdout.readline() == "streaming\n", client.stderr
-            moving = _poll(observer.odometry, lambda o: o.v == speed, 30, "the robot to move")
-            _poll(observer.odometry, lambda o: o.t >= moving.t + 2 * CMD_TIMEOUT, 30,
+            moving = poll(observer.odometry, lambda o: o.v == speed, 30, "the robot to move")
+            poll(observer.odometry, lambda o: o.t >= moving.t + 2 * CMD_TIMEOUT, 30,
                   "a second of streaming")
             client.send_signal(signal.SIGKILL)
             client.wait(timeout=10)
@@ -774,9 +762,9 @@ def test_a_sigkilled_client_leaves_the_robot_at_rest(tmp_path: Path) -> None:
             # delivery), read before the watchdog fires.
             time.sleep(CMD_TIMEOUT * SCALE / 2)
             killed = observer.odometry()
-            rest = _poll(observer.odometry, lambda o: o.v == 0.0 and o.omega == 0.0, 30,
+            rest = poll(observer.odometry, lambda o: o.v == 0.0 and o.omega == 0.0, 30,
                          "the robot to come to rest")
-            _poll(lambda: list(read_trace(trace_path)),
+            poll(lambda: list(read_trace(trace_path)),
                   lambda tr: bool(tr) and tr[-1]["t"] > rest.t + 0.2, 10, "the trace")
         finally:
             if client.poll() is None:

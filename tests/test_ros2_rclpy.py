@@ -23,18 +23,17 @@ import re
 import signal
 import subprocess
 import textwrap
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any, TypeVar
+from typing import Any
 
 import pytest
+from helpers import hang_guard, poll, stream_lines
 
 from livevln.adapters.robots.ros2 import loopback_dds_config
 from livevln.core.errors import ConfigError, RobotError
 
-T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[1]
 ROS2_VENV = Path(os.environ.get("LIVEVLN_ROS2_VENV", ROOT / ".venv-ros2"))
 ROS2_PYTHON = ROS2_VENV / "bin" / "python"
@@ -76,16 +75,7 @@ def ros_env(tmp: Path, **extra: str) -> dict[str, str]:
 @pytest.fixture(autouse=True)
 def _guard() -> Iterator[None]:
     """Every test ends within 120 s: a hang is a failure, not a stuck run."""
-    def expire(signum: int, frame: Any) -> None:
-        raise TimeoutError("the test ran past its 120 s guard")
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(120)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
+    yield from hang_guard(120)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -95,30 +85,6 @@ def _loopback() -> Iterator[None]:
         mp.setenv("CYCLONEDDS_URI", loopback_dds_config())
         mp.delenv("ROS_DOMAIN_ID", raising=False)
         yield
-
-
-def _poll(read: Callable[[], T], done: Callable[[T], bool], timeout: float, what: str) -> T:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = read()
-        if done(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {value}")
-        time.sleep(0.02)
-
-
-def _lines(stream: IO[str]) -> queue.Queue[str]:
-    """The lines of ``stream`` as a reader thread gets them ("" at the end)."""
-    lines: queue.Queue[str] = queue.Queue()
-
-    def pump() -> None:
-        for line in stream:
-            lines.put(line)
-        lines.put("")
-
-    threading.Thread(target=pump, daemon=True).start()
-    return lines
 
 
 # ---- configuration, and rclpy imported only when used ------------------------------------------
@@ -204,8 +170,8 @@ class Driver:
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, env=ros_env(tmp))
         assert self.proc.stdout is not None and self.proc.stderr is not None
-        self._out = _lines(self.proc.stdout)
-        self._err = _lines(self.proc.stderr)
+        self._out = stream_lines(self.proc.stdout)
+        self._err = stream_lines(self.proc.stderr)
         self._answer(60)  # {"ready": ...}
 
     def _answer(self, timeout: float) -> dict[str, Any]:
@@ -322,14 +288,15 @@ def test_commands_on_the_wire_and_a_refused_one(driver: Driver, backend: str) ->
     try:
         assert robot.get("type") == {"dds": "DdsVelocityRobot",
                                      "rclpy": "RclpyVelocityRobot"}[backend]
-        _poll(lambda: robot.call("cmd_vel_subscribers"), lambda n: n == 1, 20,
+        poll(lambda: robot.call("cmd_vel_subscribers"), lambda n: n == 1, 20,
               "the base's cmd_vel reader")
+        poll(base.cmd_vel_writers, lambda n: n == 1, 20, "the client's writer, at the base")
         robot.call("reset")
         robot.call("command", 0.3, -0.2)
         robot.call("command", 2.0, -5.0)  # clipped to max_v, max_omega
         with pytest.raises(ValueError, match="velocity command must be finite"):
             robot.call("command", math.nan, 0.0)  # refused, after a zero Twist
-        wire = _poll(base.twists, lambda tw: len(tw) >= 4, 10, "four twists")
+        wire = poll(base.twists, lambda tw: len(tw) >= 4, 10, "four twists")
         assert wire == [(0.0, 0.0), (0.3, -0.2), (0.4, -1.0), (0.0, 0.0)]
         assert robot.get("commands") == 4
     finally:
@@ -347,9 +314,9 @@ def test_odometry_stamps_that_stop_or_go_back(driver: Driver, backend: str) -> N
                                   connect_timeout_s=10.0))
     odom = robot.topic(f"{prefix}/odom")
     try:
-        first = _poll(robot.attempt("odometry"), lambda o: o is not None, 20, "odometry")
+        first = poll(robot.attempt("odometry"), lambda o: o is not None, 20, "odometry")
         assert first["t"] == 0.0
-        error = _poll(robot.error("odometry"), lambda e: e is not None, 5, "constant stamps")
+        error = poll(robot.error("odometry"), lambda e: e is not None, 5, "constant stamps")
         assert error is not None and re.fullmatch(
             rf"ros2: the odometry stamps on {odom} do not advance: samples keep arriving, but "
             r"header\.stamp has stayed at 0\.000 s for \d\.\d\d s \(odom_timeout_s 0\.3\); does "
@@ -358,16 +325,16 @@ def test_odometry_stamps_that_stop_or_go_back(driver: Driver, backend: str) -> N
         assert robot.get("odom_count") > 10  # samples kept coming: not stale odometry
 
         base.restamp(10.0)  # the stamps advance again
-        odo = _poll(robot.attempt("odometry"), lambda o: o is not None, 5, "advancing stamps")
+        odo = poll(robot.attempt("odometry"), lambda o: o is not None, 5, "advancing stamps")
         assert odo["t"] >= 10.0
         base.restamp(1.0)  # the clock jumps back
-        error = _poll(robot.error("odometry"), lambda e: e is not None, 5, "the jump back")
+        error = poll(robot.error("odometry"), lambda e: e is not None, 5, "the jump back")
         assert error is not None and re.fullmatch(
             rf"ros2: the odometry stamps on {odom} went backwards, from 10\.\d{{3}} s to "
             r"1\.000 s of the base's clock \(it jumped back: a restarted simulator or "
             r"/clock\?\); reset\(\) accepts the new clock", error), error
         robot.call("reset")  # a new episode on the new clock
-        assert 1.0 < robot.call("odometry")["t"] < 10.0
+        assert 1.0 <= robot.call("odometry")["t"] < 10.0  # the new clock, not the old one
     finally:
         robot.call("close")
         base.close()
@@ -391,7 +358,7 @@ def test_no_image_then_a_dead_base(driver: Driver, backend: str) -> None:
         assert robot.call("odometry")["x"] == 1.0  # odometry flows all the same
         base.close()  # the base dies
         killed = time.monotonic()
-        error = _poll(robot.error("odometry"), lambda e: e is not None, 10, "stale odometry")
+        error = poll(robot.error("odometry"), lambda e: e is not None, 10, "stale odometry")
         noticed = time.monotonic() - killed
         assert error is not None and re.fullmatch(
             rf"ros2: odometry on {robot.topic(prefix + '/odom')} is stale: the latest arrived "
@@ -477,10 +444,12 @@ def test_the_rclpy_backend_is_a_node_with_parameters_and_sim_time(driver: Driver
             clock.write(Clock_(m.Time_(1234, 500_000_000)))
             return float(robot.get("clock"))
 
-        _poll(tick, lambda t: t == 1234.5, 20, "the node's clock on /clock")
-        _poll(lambda: robot.call("cmd_vel_subscribers"), lambda n: n == 1, 20, "the reader")
+        poll(tick, lambda t: t == 1234.5, 20, "the node's clock on /clock")
+        poll(lambda: robot.call("cmd_vel_subscribers"), lambda n: n == 1, 20, "the reader")
+        poll(lambda: len(stamped.get_matched_publications()), lambda n: n == 1, 20,
+             "the client's writer, at the reader")
         robot.call("command", 0.2, 0.1)
-        got = _poll(lambda: [s for s in stamped.take(10) if s.sample_info.valid_data], bool, 10,
+        got = poll(lambda: [s for s in stamped.take(10) if s.sample_info.valid_data], bool, 10,
                     "a TwistStamped")
         sample = got[-1]
         assert (sample.header.stamp.sec, sample.header.stamp.nanosec) == (1234, 500_000_000)
@@ -508,8 +477,8 @@ class RclpyRobot:
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=ros_env(tmp))
         assert self.proc.stdout is not None and self.proc.stderr is not None
-        self._out = _lines(self.proc.stdout)
-        self._err = _lines(self.proc.stderr)
+        self._out = stream_lines(self.proc.stdout)
+        self._err = stream_lines(self.proc.stderr)
         try:
             line = self._out.get(timeout=60)
         except queue.Empty:
@@ -660,7 +629,7 @@ def test_the_client_exits_1_when_the_robot_is_killed(server: str, tmp_path: Path
     client = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env=ros_env(tmp_path))
     try:
-        moving = _poll(robot.report, lambda r: r.get("commands", 0) > 20
+        moving = poll(robot.report, lambda r: r.get("commands", 0) > 20
                        and r["velocity"][0] > 0, 60, "the robot to move")
         robot.kill()  # SIGKILL, mid-episode
         killed = time.monotonic()
@@ -705,13 +674,13 @@ def test_ctrl_c_halts_the_robot_and_exits_130(server: str, tmp_path: Path) -> No
     client = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env=ros_env(tmp_path))
     try:
-        _poll(robot.report, lambda r: r.get("commands", 0) > 20 and r["velocity"][0] > 0, 60,
+        poll(robot.report, lambda r: r.get("commands", 0) > 20 and r["velocity"][0] > 0, 60,
               "the robot to move")
         client.send_signal(signal.SIGINT)
         interrupted = time.monotonic()
         _, err = client.communicate(timeout=60)
         exited = time.monotonic() - interrupted
-        rest = _poll(robot.report, lambda r: r["velocity"] == [0.0, 0.0], 10, "rest")
+        rest = poll(robot.report, lambda r: r["velocity"] == [0.0, 0.0], 10, "rest")
     finally:
         if client.poll() is None:
             client.kill()

@@ -7,7 +7,6 @@ import contextlib
 import http.client
 import json
 import math
-import queue
 import re
 import signal
 import socket
@@ -18,9 +17,10 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any, TypeVar
+from typing import Any
 
 import pytest
+from helpers import poll, stream_lines
 
 from livevln.adapters.robots.trail import OdometryTrail
 from livevln.adapters.robots.velocity_http import (
@@ -35,7 +35,6 @@ from livevln.ports.velocity import Odometry, VelocityLimits, VelocityRobot
 from livevln.world.episodes import load_episodes
 from livevln.world.sim import World
 
-T = TypeVar("T")
 LIMITS = VelocityLimits()
 MODULE = "livevln.adapters.robots.velocity_http"
 EPISODE = load_episodes("val_unseen")[0]  # what the command line serves by default
@@ -452,7 +451,7 @@ def test_the_server_process_exits_0_on_sigint() -> None:
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert server.stdout is not None
-        listening = _lines(server.stdout).get(timeout=60)
+        listening = stream_lines(server.stdout).get(timeout=60)
         assert listening.startswith("listening on http://127.0.0.1:"), listening
         url = listening.split()[-1]
         assert HttpVelocityRobot(url, timeout_s=2.0).odometry().v == 0.0
@@ -493,31 +492,6 @@ CLIENT = textwrap.dedent("""
 """)
 
 
-def _lines(stream: IO[str]) -> queue.Queue[str]:
-    """The stream's lines, read on a daemon thread; "" at its end."""
-    lines: queue.Queue[str] = queue.Queue()
-
-    def pump() -> None:
-        for line in stream:
-            lines.put(line)
-        lines.put("")
-
-    threading.Thread(target=pump, daemon=True).start()
-    return lines
-
-
-def _poll(read: Callable[[], T], done: Callable[[T], bool], timeout: float, what: str) -> T:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = read()
-        if done(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}; "
-                                 f"last: {value}")
-        time.sleep(0.005)
-
-
 def _trace(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
@@ -537,7 +511,7 @@ def test_a_sigkilled_client_leaves_the_robot_at_rest(tmp_path: Path) -> None:
     client: subprocess.Popen[str] | None = None
     try:
         assert server.stdout is not None
-        listening = _lines(server.stdout).get(timeout=60)
+        listening = stream_lines(server.stdout).get(timeout=60)
         match = re.fullmatch(r"listening on (http://127\.0\.0\.1:\d+)\n", listening)
         assert match, (listening, (tmp_path / "server.err").read_text())
         url = match.group(1)
@@ -546,17 +520,17 @@ def test_a_sigkilled_client_leaves_the_robot_at_rest(tmp_path: Path) -> None:
         client = subprocess.Popen([sys.executable, "-c", CLIENT, url, str(SCALE), str(SPEED)],
                                   stdout=subprocess.PIPE, stderr=client_err, text=True)
         assert client.stdout is not None
-        assert _lines(client.stdout).get(timeout=60) == "streaming\n"
-        moving = _poll(observer.odometry, lambda o: o.v == SPEED, 30, "the robot to move")
+        assert stream_lines(client.stdout).get(timeout=60) == "streaming\n"
+        moving = poll(observer.odometry, lambda o: o.v == SPEED, 30, "the robot to move")
         # Stream a while at speed (longer than the watchdog's timeout), then kill mid-motion.
-        _poll(observer.odometry, lambda o: o.t >= moving.t + 2 * CMD_TIMEOUT, 30,
+        poll(observer.odometry, lambda o: o.t >= moving.t + 2 * CMD_TIMEOUT, 30,
               "a second of streaming")
         client.send_signal(signal.SIGKILL)
         client.wait(timeout=10)
         killed = observer.odometry()
-        rest = _poll(observer.odometry, lambda o: o.v == 0.0 and o.omega == 0.0, 30,
+        rest = poll(observer.odometry, lambda o: o.v == 0.0 and o.omega == 0.0, 30,
                      "the robot to come to rest")
-        _poll(lambda: _trace(trace_path), lambda tr: bool(tr) and tr[-1]["t"] > rest.t + 0.2,
+        poll(lambda: _trace(trace_path), lambda tr: bool(tr) and tr[-1]["t"] > rest.t + 0.2,
               10, "the trace to show the rest")
         server.send_signal(signal.SIGTERM)
         assert server.wait(timeout=30) == 0
