@@ -21,6 +21,7 @@ from typing import TextIO
 
 from livevln.core.events import Outcome
 from livevln.core.records import EpisodeRecord
+from livevln.core.text import printable
 from livevln.drivers.status import Status, StatusSource
 
 BACK_SHOWN_S = 3.0
@@ -238,9 +239,12 @@ class LiveStatus:
             self._shown = False
 
     def _permanent(self, text: str) -> None:
+        # Its words may come from outside (a server's reason, a robot's error, a log record):
+        # control characters are escaped, so none of them drives the terminal; lines kept.
+        shown = "\n".join(printable(line) for line in text.split("\n"))
         with self._lock:
             self._clear()
-            self._write(text + "\n")
+            self._write(shown + "\n")
             self._draw()  # the live line comes back under it at once
 
     def _write(self, text: str) -> None:
