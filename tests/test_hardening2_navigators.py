@@ -365,3 +365,16 @@ def test_livevln_run_and_report_show_no_echoed_key_and_no_raw_escapes(
     assert main(["report", str(out)]) == 0
     err = capsys.readouterr().err
     assert "look" in err and "\x1b" not in err and "\x07" not in err and "\\x1b" in err
+
+
+def test_the_live_status_lines_escape_what_came_from_outside() -> None:
+    import io
+
+    from livevln.cli.live import LiveStatus
+
+    stream = io.StringIO()
+    LiveStatus(stream, live=False).connection("lost", f"closed: {ESCAPES}gone\rforged line")
+    shown = stream.getvalue()
+    assert "server lost" in shown and "gone" in shown and shown.endswith("\n")
+    assert "\x1b" not in shown and "\x07" not in shown and "\r" not in shown
+    assert "\\x1b]0;owned\\x07" in shown and "\\x0dforged" in shown
