@@ -88,17 +88,17 @@ class ReplyTooLarge(http.client.HTTPException):
     """An answer over ``MAX_REPLY_BYTES``: refused unread past the limit."""
 
 
-def _post(config: ProxyConfig, path: str, body: bytes, ctype: str) -> tuple[int, bytes]:
+def _post(config: ProxyConfig, path: str, body: bytes, ctype: str, deadline: float
+          ) -> tuple[int, bytes]:
     """POST ``body`` to the server's ``path``, the whole call (connect, send, every byte of
-    the answer) by one deadline ``config.timeout_s`` away: (status, body). Raises
+    the answer) by ``deadline`` (a ``time.monotonic()`` instant): (status, body). Raises
     TimeoutError past it, ReplyTooLarge over ``MAX_REPLY_BYTES``, OSError or
     http.client.HTTPException when the call fails."""
     host, port, base, https = _address(config.url)
     tls = ssl.create_default_context() if https else None
     headers = {"Content-Type": ctype, "Connection": "close", "User-Agent": "livevln"}
-    status, raw = deadline_request(host, port, "POST", base + path, body, headers,
-                                   time.monotonic() + config.timeout_s, MAX_REPLY_BYTES + 1,
-                                   tls)
+    status, raw = deadline_request(host, port, "POST", base + path, body, headers, deadline,
+                                   MAX_REPLY_BYTES + 1, tls)
     if len(raw) > MAX_REPLY_BYTES:
         raise ReplyTooLarge(f"answer larger than {MAX_REPLY_BYTES >> 20} MiB "
                             "(proxies.MAX_REPLY_BYTES), refused unread past it")
@@ -110,15 +110,18 @@ def _frame_rgb(request: NavRequest) -> Any:
     return frame.get("rgb") if isinstance(frame, dict) else None
 
 
-def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str
+def _late(config: ProxyConfig, who: str) -> str:
+    return (f"{who} server unreachable: no whole answer within {config.timeout_s:g} s (the "
+            "deadline of one call: connect, send, every byte)")
+
+
+def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str, deadline: float
          ) -> tuple[bytes | None, str]:
     """POST to an upstream server: (body, "") on 200, else (None, why) for a miss."""
     try:
-        status, raw = _post(config, path, body, ctype)
+        status, raw = _post(config, path, body, ctype, deadline)
     except TimeoutError:
-        return None, (f"{who} server unreachable: no whole answer within "
-                      f"{config.timeout_s:g} s (the deadline of one call: connect, send, "
-                      "every byte)")
+        return None, _late(config, who)
     except ReplyTooLarge as exc:
         return None, f"bad {who} answer: {exc}"
     except (OSError, http.client.HTTPException) as exc:
@@ -171,12 +174,13 @@ class StreamVLNProxy:
         self._first = True
 
     def infer(self, request: NavRequest) -> NavReply:
+        deadline = time.monotonic() + self.config.timeout_s  # the whole call's, decoding too
         rgb = _frame_rgb(request)
         if rgb is None:
             return NavReply(request.round, (), False, "no RGB frame to send")
         body, ctype = multipart([("json", json.dumps({"reset": self._first}))],
                                 [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
-        raw, why = _ask(self.config, "/eval_vln", body, ctype, "streamvln")
+        raw, why = _ask(self.config, "/eval_vln", body, ctype, "streamvln", deadline)
         if raw is None:
             return _reply(request.round, (), False, why)
         self.calls += 1
@@ -187,6 +191,8 @@ class StreamVLNProxy:
         except (ValueError, KeyError, TypeError, OverflowError) as exc:
             return _reply(request.round, (), False,
                           f"bad streamvln answer: {type(exc).__name__}: {str(exc)[:200]}")
+        if time.monotonic() > deadline:
+            return _reply(request.round, (), False, _late(self.config, "streamvln"))
         if not units:
             return NavReply(request.round, (), False, "streamvln answered no action")
         stop = next((i for i, u in enumerate(units) if u.is_stop), None)
@@ -218,9 +224,11 @@ class LiveVLNDemoProxy:
         self._history = []
         # If the server is down, the next get_action reports it as unreachable.
         with contextlib.suppress(OSError, http.client.HTTPException):
-            _post(self.config, "/reset", b"{}", "application/json")
+            _post(self.config, "/reset", b"{}", "application/json",
+                  time.monotonic() + self.config.timeout_s)
 
     def infer(self, request: NavRequest) -> NavReply:
+        deadline = time.monotonic() + self.config.timeout_s  # the whole call's, decoding too
         rgb = _frame_rgb(request)
         if rgb is None:
             return NavReply(request.round, (), False, "no RGB frame to send")
@@ -229,7 +237,7 @@ class LiveVLNDemoProxy:
                  for i, data in enumerate(self._history[-self.history_limit:])]
         files.append(("image", "image.png", png, "image/png"))
         body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
-        raw, why = _ask(self.config, "/get_action", body, ctype, "livevln")
+        raw, why = _ask(self.config, "/get_action", body, ctype, "livevln", deadline)
         if raw is None:
             return _reply(request.round, (), False, why)
         self.calls += 1
@@ -239,6 +247,8 @@ class LiveVLNDemoProxy:
         except ValueError:
             return NavReply(request.round, (), False, "livevln server answered non-JSON")
         units = self._units(answer)
+        if time.monotonic() > deadline:
+            return _reply(request.round, (), False, _late(self.config, "livevln"))
         if not units:
             return NavReply(request.round, (), False, "livevln server answered no action")
         return _reply(request.round, units, True, str(answer.get("llm_output", "")))
