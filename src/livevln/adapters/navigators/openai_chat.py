@@ -98,6 +98,12 @@ class ChatConfig:
         if not self.base_url.startswith(("http://", "https://")):
             raise ConfigError(f"chat.base_url must be an http:// or https:// URL, "
                               f"got {self.base_url!r}")
+        try:
+            port = urllib.parse.urlsplit(self.base_url).port
+        except ValueError as exc:  # not a number, or out of range
+            raise ConfigError(f"chat.base_url {self.base_url!r}: {exc}") from None
+        if port == 0:
+            raise ConfigError(f"chat.base_url {self.base_url!r}: port 0")
         if not 0 <= self.history <= MAX_HISTORY:
             raise ConfigError(f"chat.history must be in 0..{MAX_HISTORY}, got {self.history}")
         if not 1 <= self.max_tokens <= MAX_TOKENS:
