@@ -161,3 +161,115 @@ def test_a_folder_linked_out_of_the_tree_is_refused_in_one_line(where: str, tmp_
                 str(tree / "latest"))
     assert done.returncode == 0, done.stderr
     assert (tree / "b1" / "report.html").is_file()
+
+
+# ---- item 3: SIGTERM and SIGHUP stop `run` as Ctrl-C does -------------------------------------
+
+# The CLI in a new session whose controlling terminal is the pty named in argv[1]: when the
+# test closes the pty's master, the kernel hangs the terminal up and sends SIGHUP, as sshd
+# does when an SSH session closes.
+ON_A_TERMINAL = """
+import os, sys
+os.setsid()
+fd = os.open(sys.argv[1], os.O_RDWR)  # a session leader opening a tty: its controlling one
+for n in (0, 1, 2):
+    os.dup2(fd, n)
+os.execv(sys.executable, [sys.executable, "-m", "livevln.cli.main", *sys.argv[2:]])
+"""
+
+
+class _Terminal:
+    """A pty whose output is read (and dropped) until ``hang_up`` closes it."""
+
+    def __init__(self) -> None:
+        import os
+        import threading
+
+        self.master, self.slave = os.openpty()
+        self.name = os.ttyname(self.slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        import os
+        import select
+
+        while not self._stop.is_set():
+            if select.select([self.master], [], [], 0.05)[0]:
+                try:
+                    os.read(self.master, 65536)
+                except OSError:
+                    break
+        os.close(self.master)  # here, so that no read holds it open: the hangup is now
+
+    def hang_up(self) -> None:
+        import os
+
+        os.close(self.slave)
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_signal_halts_the_robot_then_writes_what_was_measured(sig: str, server: str,
+                                                                 tmp_path: Path) -> None:
+    import signal
+    import threading
+    import time
+    import urllib.request
+
+    api, url = _motion_api()
+    calls: list[tuple[float, str]] = []
+
+    def pump() -> None:
+        assert api.stderr is not None
+        for line in api.stderr:
+            calls.append((time.monotonic(), line))
+
+    threading.Thread(target=pump, daemon=True).start()
+    out = tmp_path / "run"
+    argv = ["run", "--server", server, "--robot", "http", "--robot-url", url, "--instruction",
+            "walk to the door", "--step-limit", "400", "--time-scale", str(SCALE), "--out",
+            str(out)]
+    terminal = _Terminal() if sig == "SIGHUP" else None
+    try:
+        if terminal is not None:  # a real hangup: the terminal goes, then SIGHUP comes
+            client = subprocess.Popen([PY, "-c", ON_A_TERMINAL, terminal.name, *argv],
+                                      cwd=ROOT, stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        else:
+            client = subprocess.Popen([PY, "-m", "livevln.cli.main", *argv], cwd=ROOT,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      text=True)
+        deadline = time.monotonic() + 60
+        while sum("POST /forward" in c for _, c in calls) < 3:  # the robot is on its way
+            assert time.monotonic() < deadline and client.poll() is None, calls[-5:]
+            time.sleep(0.02)
+        signalled = time.monotonic()
+        if terminal is not None:
+            terminal.hang_up()
+        else:
+            client.send_signal(signal.SIGTERM)
+        _, err = client.communicate(timeout=30)
+        pose = []
+        for _ in range(2):
+            time.sleep(0.2)
+            pose.append(urllib.request.urlopen(f"{url}/pose", timeout=2).read())
+    finally:
+        api.terminate()
+        api.wait(timeout=10)
+    code = 128 + int(signal.Signals[sig])
+    assert client.returncode == code, (client.returncode, err)
+    assert any("POST /stop" in c for t, c in calls if t >= signalled), "no stop after " + sig
+    assert pose[0] == pose[1]  # the robot is at rest
+    if err:
+        assert "Traceback" not in err and f"interrupted by {sig}" in err, err
+    doc = json.loads((out / "navida-g1.json").read_text())
+    assert doc["interrupted"] == sig
+    episode = doc["runtimes"]["livevln"]["episodes"][0]
+    assert episode["outcome"] == "error" and sig in episode["reason"]
+    assert episode["metrics"]["n_round"] >= 1 and episode["metrics"]["path_length"] > 0
+    assert "Continuity" in (out / "tables.md").read_text()
+    assert json.loads((out / "manifest.json").read_text())["profiles"] == ["navida-g1"]
+    assert (out / "logs" / "navida-g1_livevln_ep0.summary.json").is_file()

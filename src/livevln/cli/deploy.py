@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -182,13 +183,37 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
-    render_tables(tables_for(doc), fmt, make_console())
     failed = [e for entry in doc["runtimes"].values() for e in entry["episodes"]
               if e["outcome"] == "error"]
-    for e in failed:
-        console.print(f"[red]episode {e['episode_id']} ended in error: {e['reason']}[/red]")
-    console.print(f"results and JSONL event logs in {out}/")
-    return 1 if failed else 0
+    with _said(doc, out):
+        render_tables(tables_for(doc), fmt, make_console())
+        for e in failed:
+            console.print(f"[red]episode {e['episode_id']} ended in error: {e['reason']}[/red]")
+        console.print(f"results and JSONL event logs in {out}/")
+    return _exit_code(doc, 1 if failed else 0)
+
+
+@contextlib.contextmanager
+def _said(doc: dict[str, Any], out: Path) -> Iterator[None]:
+    """What a run prints once its files are written; after an interrupt, the line that says
+    so, and nothing fails for want of a terminal (SIGHUP: the session that had it is gone)."""
+    interrupted = doc.get("interrupted")
+    try:
+        yield
+        if interrupted:
+            print(f"livevln: interrupted by {interrupted}: the robot was halted; what was "
+                  f"measured is in {out}/ (JSON, tables.md, manifest.json, logs/)",
+                  file=sys.stderr)
+    except OSError:
+        if not interrupted:
+            raise
+
+
+def _exit_code(doc: dict[str, Any], code: int) -> int:
+    """128 + the signal's number for a run cut short by one (130 Ctrl-C, 143 SIGTERM, 129
+    SIGHUP), else ``code``."""
+    interrupted = doc.get("interrupted")
+    return 128 + int(signal.Signals[interrupted]) if interrupted else code
 
 
 @contextlib.contextmanager
@@ -231,15 +256,16 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})
-    render_tables(tables_for(doc), fmt, make_console())
     bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
-    for e in bad:
-        print(f"livevln run: episode {e['episode'] + 1} ({e['instruction'][:40]!r}) ended "
-              f"in error: {episode_error(e)}", file=sys.stderr)
-    for fault in doc.get("faults", []):
-        print(f"livevln run: {fault}", file=sys.stderr)
-    console.print(f"results and JSONL event logs in {out}/")
-    return 1 if bad or doc.get("faults") else 0
+    with _said(doc, out):
+        render_tables(tables_for(doc), fmt, make_console())
+        for e in bad:
+            print(f"livevln run: episode {e['episode'] + 1} ({e['instruction'][:40]!r}) ended "
+                  f"in error: {episode_error(e)}", file=sys.stderr)
+        for fault in doc.get("faults", []):
+            print(f"livevln run: {fault}", file=sys.stderr)
+        console.print(f"results and JSONL event logs in {out}/")
+    return _exit_code(doc, 1 if bad or doc.get("faults") else 0)
 
 
 _FAULT = re.compile(r"(.+?): [A-Z]\w*: (.+)", re.S)  # "halt failed: RobotError: <cause>"
@@ -306,6 +332,8 @@ def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: 
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+    if code > 128:  # interrupted (its files written): no comparison
+        return code
     wall = time.perf_counter() - started
     realtime = json.loads((out / f"{profile.name}.json").read_text())
     # The velocity robot integrates its commands exactly: compare with a world without

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import ipaddress
 import math
@@ -1162,8 +1163,36 @@ def _redacted(argv: Sequence[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit code. SIGTERM and SIGHUP stop every command but ``serve``
+    (which stops on its own terms) as Ctrl-C does (``cli.signals``): 130, 143, 129."""
+    from livevln.cli.signals import stop_signals
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    with contextlib.nullcontext() if args.command == "serve" else stop_signals():
+        code = _dispatch(parser, args, argv)
+    _settle_streams()
+    return code
+
+
+def _settle_streams() -> None:
+    """Flush stdout and stderr; one that cannot be written any more (a terminal hung up, a
+    closed pipe) is pointed at /dev/null, so that the interpreter's own flush at exit does not
+    turn the exit code into 120."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            try:
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, stream.fileno())
+                os.close(devnull)
+            except (OSError, ValueError):
+                pass
+
+
+def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace,
+              argv: Sequence[str] | None) -> int:
     command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
     try:
         check_outputs(args)
@@ -1231,9 +1260,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"livevln: error: {missing_extra(exc.name or 'a package', args.command)}",
               file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("livevln: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: 130, 143, 129
+        from livevln.cli.signals import exit_code
+
+        with contextlib.suppress(OSError):
+            print("livevln: interrupted", file=sys.stderr)
+        return exit_code(exc)
     parser.error(f"unknown command {args.command!r}")
     return 2
 

@@ -6,6 +6,7 @@ import dataclasses
 import logging
 import math
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -88,6 +89,18 @@ _RANKS = {_Fault: RANK_SENT, _Sent: RANK_SENT, _Replied: RANK_REPLY, _Streamed: 
           _Done: RANK_DONE}
 
 
+def interrupt_signal(exc: BaseException) -> signal.Signals:
+    """The signal behind a ``KeyboardInterrupt``: the one it names (the CLI raises
+    ``KeyboardInterrupt("SIGTERM")`` on SIGTERM, ``"SIGHUP"`` on SIGHUP), else SIGINT (Ctrl-C)."""
+    name = str(exc)
+    return signal.Signals[name] if name in signal.Signals.__members__ else signal.SIGINT
+
+
+INTERRUPT_JOIN_S = 0.5
+"""After an interrupt, how long the threads get to end: a request in flight is not waited for
+(the navigator is not used again), the robot is halted before."""
+
+
 def arrival_order(items: list[Any]) -> list[Any]:
     """Items that are already queued, in the order their stamps say they happened (at equal
     stamps a reply before a unit boundary), not in the order the threads queued them."""
@@ -104,6 +117,9 @@ class RealtimeDriver:
     Every timestamp is taken where it happens and divided by ``time_scale``, so the core and its
     metrics see profile seconds while the episode runs ``1 / time_scale`` times faster.
     Whatever happens (an exception, an interrupt), the robot is halted before ``run`` returns.
+    An interrupt (Ctrl-C, or the CLI's SIGTERM and SIGHUP: ``interrupt_signal``) ends the
+    episode in ``error`` with "interrupted by the operator (SIGINT)" and is raised again once the
+    robot is halted, without waiting for a request in flight.
 
     After every step the core's thread publishes a ``Status`` snapshot (labelled ``label``):
     ``status()`` returns the latest from any thread, and ``on_status``, if given, is called
@@ -245,6 +261,7 @@ class RealtimeDriver:
         for thread in threads:
             thread.start()
         self._t0 = self.clock()
+        join_s = self.join_timeout_s
         try:
             self._feed(Start(), 0.0)
             while not self._ended:
@@ -262,8 +279,11 @@ class RealtimeDriver:
                     pending = arrival_order([*pending, *self._drain()])
                     self._on_item(pending.pop(0))
         except BaseException as exc:  # an interrupt or a bug: record why, and halt (its End)
-            self._abort("interrupted by the operator" if isinstance(exc, KeyboardInterrupt)
-                        else f"driver error: {type(exc).__name__}: {exc}")
+            if isinstance(exc, KeyboardInterrupt):
+                join_s = min(join_s, INTERRUPT_JOIN_S)
+                self._abort(f"interrupted by the operator ({interrupt_signal(exc).name})")
+            else:
+                self._abort(f"driver error: {type(exc).__name__}: {exc}")
             raise
         finally:
             self._ended = True
@@ -278,7 +298,7 @@ class RealtimeDriver:
                 self._halt()
             # A request still in flight finishes (or meets its deadline) before the navigator
             # is used again for the next episode; its reply is dropped.
-            deadline = time.monotonic() + self.join_timeout_s
+            deadline = time.monotonic() + join_s
             for thread in threads:
                 thread.join(timeout=max(0.0, deadline - time.monotonic()))
             self._sync()

@@ -106,6 +106,15 @@ def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
     return long + short
 
 
+def _abandon(pool: ProcessPoolExecutor) -> None:
+    """An interrupted bench's pool: the tasks not started cancelled, the workers ended now."""
+    # _processes is private: read defensively (a pool without it ends as shutdown says)
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+
+
 def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
               ) -> tuple[dict[str, dict[str, Any]], dict[str, float]]:
     """Run the matrix; returns one document per profile (simulate's schema plus task metrics)
@@ -125,6 +134,7 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
     slots = max(1, config.workers)
     startup: dict[str, float] = {}
     started = time.perf_counter()
+    pool: ProcessPoolExecutor | None = None
     with contextlib.ExitStack() as stack:
         outputs: Iterator[_Done]
         if config.ray is not None:  # ray is imported there, and only then
@@ -138,13 +148,18 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
             pool = stack.enter_context(ProcessPoolExecutor(max_workers=config.workers,
                                                            mp_context=ctx))
             outputs = pool.map(_task, tasks, chunksize=1)
-        for name, done, spent in outputs:
-            for index, out in done:
-                results[name].setdefault(index, {}).update(out)
-                n_runs += len(out)
-                if progress is not None:
-                    progress(len(out))
-            busy += spent
+        try:
+            for name, done, spent in outputs:
+                for index, out in done:
+                    results[name].setdefault(index, {}).update(out)
+                    n_runs += len(out)
+                    if progress is not None:
+                        progress(len(out))
+                busy += spent
+        except BaseException:  # Ctrl-C, SIGTERM: not after every queued task has run
+            if pool is not None:
+                _abandon(pool)
+            raise
     wall = time.perf_counter() - started
     docs: dict[str, dict[str, Any]] = {}
     for profile in profiles:

@@ -25,7 +25,7 @@ from livevln.core.errors import ConfigError
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.drivers.eventlog import EventLog, summary_of
-from livevln.drivers.realtime import RealtimeDriver
+from livevln.drivers.realtime import RealtimeDriver, interrupt_signal
 from livevln.drivers.status import StatusSource
 from livevln.experiments.files import run_folder, subfolder, write_text
 from livevln.experiments.motion import Carried, carried_budget, runtime_config
@@ -145,29 +145,48 @@ class Driven:
     driver: RealtimeDriver
     wall_s: float
     reconnects: int  # this episode's, not the run's
+    interrupt: KeyboardInterrupt | None = None  # Ctrl-C or a signal cut it short: the robot
+    # is halted; the caller keeps the episode, then raises it again (``raise_if_interrupted``)
 
     def client_fields(self) -> dict[str, Any]:
         """The client-side entries of a bench document's episode."""
-        return {"server_timing": {str(k): v for k, v in self.driver.reply_timing.items()},
-                "wall_s": self.wall_s, "reconnects": self.reconnects,
-                "prefix_mode": prefix_mode(self.driver.runtime)}
+        fields = {"server_timing": {str(k): v for k, v in self.driver.reply_timing.items()},
+                  "wall_s": self.wall_s, "reconnects": self.reconnects,
+                  "prefix_mode": prefix_mode(self.driver.runtime)}
+        if self.interrupt is not None:
+            fields["interrupted"] = interrupt_signal(self.interrupt).name
+        return fields
 
 
 def drive(runtime: Runtime, navigator: ClientNavigator, robot: Any, log: EventLog,
           label: str, instruction: str, time_scale: float, observer: Observer | None
           ) -> Driven:
-    """Run one episode with the real-time driver, followed by ``observer``."""
+    """Run one episode with the real-time driver, followed by ``observer``. An interrupt
+    (Ctrl-C, SIGTERM, SIGHUP) ends the episode with the robot halted and is returned in
+    ``Driven.interrupt``, so that the caller keeps what was measured."""
     driver = RealtimeDriver(runtime, navigator, robot, time_scale=time_scale,
                             instruction=instruction, log=log, label=label)
     if observer is not None:
         observer.start_episode(label, driver)
     reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
     started = time.perf_counter()
-    record = driver.run()
+    interrupt = None
+    try:
+        record = driver.run()
+    except KeyboardInterrupt as exc:  # the driver halted the robot before it raised
+        interrupt, record = exc, driver.runtime.record
     wall = time.perf_counter() - started
     if observer is not None:
         observer.end_episode(record)
-    return Driven(record, driver, wall, getattr(navigator, "reconnects", 0) - reconnects)
+    return Driven(record, driver, wall, getattr(navigator, "reconnects", 0) - reconnects,
+                  interrupt)
+
+
+def raise_if_interrupted(entry: dict[str, Any]) -> None:
+    """Raise again the interrupt that cut an episode short (its entry's ``"interrupted"``, the
+    signal's name), once the entry is kept."""
+    if entry.get("interrupted"):
+        raise KeyboardInterrupt(entry["interrupted"])
 
 
 def close_log(log: EventLog, log_path: Path, record: EpisodeRecord, extra: dict[str, Any],

@@ -19,6 +19,7 @@ from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError
 from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
+from livevln.drivers.realtime import interrupt_signal
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
@@ -31,6 +32,7 @@ from livevln.experiments.client import (
     needs_images,
     new_episode_log,
     open_navigator,
+    raise_if_interrupted,
 )
 from livevln.experiments.files import run_folder, write_text
 from livevln.experiments.motion import TRACE_HZ, Carried
@@ -178,27 +180,37 @@ def speed_metrics(base: SimVelocityRobot, profile: Profile) -> dict[str, float]:
 
 
 def run_realtime(config: RunConfig) -> dict[str, Any]:
-    """Every runtime on every episode in real time; returns the bench-schema document."""
+    """Every runtime on every episode in real time; returns the bench-schema document. An
+    interrupt (Ctrl-C, SIGTERM, SIGHUP) ends the run, the robot halted, the episodes that ran
+    kept (``"interrupted"`` in the document and the episode cut: the signal's name)."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
                                config.observer.connection if config.observer else None,
                                config.ca_file)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     carried: Carried = {}  # the latency models of the runtimes that keep theirs
+    interrupted: str | None = None
     try:
         for name in config.runtimes:
             for index, episode in enumerate(config.episodes):
                 entries[name].append(run_realtime_episode(config, name, index, episode,
                                                           navigator, cache, carried))
+                raise_if_interrupted(entries[name][-1])
+    except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
+        interrupted = interrupt_signal(exc).name
     finally:
         cache.close()
         if isinstance(navigator, RemoteNavigator):
             navigator.close()
-    settings = {"runtimes": list(config.runtimes), "episodes": len(config.episodes),
+    ran = {k: v for k, v in entries.items() if v}
+    settings = {"runtimes": list(ran), "episodes": max((len(v) for v in ran.values()),
+                                                        default=0),
                 "seed": config.seed, "split": "val_unseen", "scenario": "realtime",
                 "robot": config.robot, "motion": config.motion.value,
                 "time_scale": config.time_scale, "server": config.server,
                 "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
-    doc = summarize(config.profile, settings, entries)
+    doc = summarize(config.profile, settings, ran)
+    if interrupted is not None:
+        doc["interrupted"] = interrupted
     write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc

@@ -21,6 +21,7 @@ from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.metrics import continuity_metrics
 from livevln.drivers.eventlog import EventLog
+from livevln.drivers.realtime import interrupt_signal
 from livevln.experiments.aggregate import summarize
 from livevln.experiments.client import (
     ClientNavigator,
@@ -32,6 +33,7 @@ from livevln.experiments.client import (
     needs_images,
     new_episode_log,
     open_navigator,
+    raise_if_interrupted,
     unit_rows,
 )
 from livevln.experiments.files import run_folder, write_text
@@ -210,12 +212,15 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     An episode that ends in error ends the run: the next would start from wherever the
     failure left the robot. What stopped the run outside an episode (the server lost before
     one started, the robot failing to close) is in the document's ``"faults"``; the episodes
-    that ran are kept either way."""
+    that ran are kept either way. An interrupt (Ctrl-C, SIGTERM, SIGHUP) during the episodes
+    ends the run too, the robot halted, its episode kept (``"interrupted"`` in the episode and
+    the document: the signal's name)."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
                                config.observer.connection if config.observer else None,
                                config.ca_file)
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     faults: list[str] = []
+    interrupted: str | None = None
     try:
         robot, trail = open_robot(config)
         if needs_images(navigator) and not has_camera(config):
@@ -224,6 +229,8 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
                               "only; ros2 needs --ros2-image)")
         try:
             _episodes(config, navigator, robot, trail, entries, faults)
+        except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
+            interrupted = interrupt_signal(exc).name
         finally:
             faults += _closed(robot, trail)
     finally:
@@ -238,6 +245,8 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
                 "prefix_mode": "force" if supports_prefix(navigator) else "skip"}
     doc = summarize(config.profile, settings, ran)
     doc["faults"] = faults
+    if interrupted is not None:
+        doc["interrupted"] = interrupted
     write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc
 
@@ -265,6 +274,7 @@ def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot
             entry = run_field_episode(config, name, index, instruction, navigator, robot,
                                       trail, carried)
             entries[name].append(entry)
+            raise_if_interrupted(entry)
             if failed(entry):
                 return
 
