@@ -33,15 +33,25 @@ def _cli(*argv: str, timeout: float = 120.0, python: str = PY) -> subprocess.Com
                           text=True, timeout=timeout, cwd=ROOT)
 
 
-def test_a_ros2_base_without_odometry_is_said_once(server: str, tmp_path: Path) -> None:
-    """No base on the domain: the reset, the halt and the last odometry reading all fail with
-    the same sentence, which the operator reads once."""
-    done = _cli("run", "--server", server, "--robot", "ros2", "--ros2-backend",
-                "dds", "--ros2-domain", "97", "--motion", "continuous", "--instruction", "walk",
-                "--time-scale", str(SCALE), "--out", str(tmp_path / "run"), "--format", "csv")
-    assert "Traceback" not in done.stderr, done.stderr
-    final = [line for line in done.stderr.splitlines() if line.startswith("livevln run: ep")]
-    assert len(final) == 1 and final[0].count("no odometry on") == 1, done.stderr
+@pytest.mark.parametrize("robot", ["http", "ros2"])
+def test_a_robot_unreachable_at_the_start_is_one_line_and_exit_2(robot: str, server: str,
+                                                                 tmp_path: Path) -> None:
+    """As for an unreachable server: one line naming the robot, no tables of zeros, nothing
+    written. No HTTP server on the port; no ROS 2 base on the domain (whose reset, halt and
+    last odometry reading all failed with one sentence, said three times)."""
+    where = (["--robot", "http", "--robot-url", "http://127.0.0.1:9"] if robot == "http" else
+             ["--robot", "ros2", "--ros2-backend", "dds", "--ros2-domain", "97", "--motion",
+              "continuous"])
+    out = tmp_path / "run"
+    done = _cli("run", "--server", server, *where, "--instruction", "walk", "--time-scale",
+                str(SCALE), "--out", str(out))
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("livevln: error: cannot reach the robot "
+                                                   f"(--robot {robot}"), lines
+    assert lines[0].count("Connection refused" if robot == "http" else "no odometry on") == 1
+    assert done.stdout == ""  # no tables
+    assert not out.exists() or not any(out.iterdir())
 
 
 # ---- item 4: writers replace files atomically and never write through a link ----------------

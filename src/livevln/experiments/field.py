@@ -18,7 +18,7 @@ from livevln.adapters.robots.trail import OdometryTrail
 from livevln.adapters.robots.velocity_units import VelocityUnitRobot
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
-from livevln.core.errors import ConfigError, LiveVLNError
+from livevln.core.errors import ConfigError, LiveVLNError, RobotError
 from livevln.core.metrics import continuity_metrics
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.realtime import interrupt_signal
@@ -228,6 +228,7 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
                               f"{config.robot} sends none (velocity-http frames carry the pose "
                               "only; ros2 needs --ros2-image)")
         try:
+            reach(config, robot)
             _episodes(config, navigator, robot, trail, entries, faults)
         except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
             interrupted = interrupt_signal(exc).name
@@ -249,6 +250,18 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
         doc["interrupted"] = interrupted
     write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc
+
+
+def reach(config: FieldConfig, robot: FieldRobot) -> None:
+    """The robot's first contact, before any episode or log: a robot that does not answer
+    its reset (no HTTP server there, no odometry on the DDS domain) is one ``RobotError``,
+    as an unreachable server is, instead of an episode of zeros."""
+    try:
+        robot.reset()
+    except Exception as exc:
+        where = f" {config.robot_url}" if config.robot_url else ""
+        raise RobotError(f"cannot reach the robot (--robot {config.robot}{where}): "
+                         f"{exc}") from None
 
 
 def has_camera(config: FieldConfig) -> bool:
