@@ -30,18 +30,37 @@ Scenarios (``--only NAME[,NAME]``; default: all, in this order):
   fds         RLIMIT_NOFILE ``--nofile`` in the server, ``--sockets`` idle TCP sockets to it:
               an open session's latency, new sessions' handshake and hello, the log
   sigterm     SIGTERM with 4 sessions open, both workers asleep in 30 s of simulated time
+  tls-idle    a wss:// server (a self-signed certificate made with ``openssl``): ``--tls-sockets``
+              TCP connections (from a hostile process) that never finish the TLS handshake,
+              first idle (nothing sent), then each with the first bytes of a ClientHello, held
+              ``--tls-hold-s`` once all are open: the server's RSS before, at its peak and
+              ``--tls-settle-s`` after they closed, /healthz (HTTPS, a new connection each) and a new session meanwhile
+  pipeline    an authenticated session pipelining infers as fast as it can send them for
+              ``--pipeline-s``, reconnecting whenever it is closed: the frames it sent, the
+              ``rate_limited`` errors it got back, how its sessions ended; a legitimate session
+  jpeg        ``--jpeg-sessions`` authenticated sessions sending progressive JPEGs of
+              ``--jpeg-sides`` pixels a side (one phase each) in a closed loop; a legitimate
+              session sending a 640x480 JPEG every ``--period`` s: its p50/p99 against idle
+  hellos      a wrong token every ``--hello-period`` s from 127.0.0.1, the legitimate
+              clients' own address, for ``--hello-s``: new legitimate sessions from there
+              meanwhile (welcomed or refused, and how fast), ``RemoteNavigator.connect()`` (what
+              ``livevln run`` does), and an open session's p50/p99
 
 Each prints its figures and its verdict. The exit status is 0 when every verdict holds (the
 server alive, the hostile frames refused, no traceback or ERROR in its log, the legitimate
 sessions served, exit within ``--sigterm-limit`` s of SIGTERM, RSS within ``--rss-limit-mib``
-of idle) and 1 otherwise, naming what failed. Nothing is compared with stored figures: the
-latencies are printed, not judged. The whole run takes about 35 s on 2 cores.
+of idle; for tls-idle, ``--tls-rss-limit-mib`` and back within ``--tls-rss-back-mib`` of the
+start once the sockets closed) and 1 otherwise, naming what failed. Nothing is compared with
+stored figures: the latencies are printed, not judged. The whole run takes about 80 s on 2
+cores.
 
     .venv/bin/python benchmarks/hostile_clients.py                   # every scenario
     .venv/bin/python benchmarks/hostile_clients.py --only hostile --repeat 1
     .venv/bin/python benchmarks/hostile_clients.py --only hostile --flood --attack-s 10
     .venv/bin/python benchmarks/hostile_clients.py --only fds,sigterm --logs runs/hostile
     .venv/bin/python benchmarks/hostile_clients.py --quick           # every scenario, smaller
+    .venv/bin/python benchmarks/hostile_clients.py --only tls-idle --tls-sockets 6000
+    .venv/bin/python benchmarks/hostile_clients.py --only pipeline,jpeg,hellos
 """
 
 from __future__ import annotations
@@ -49,6 +68,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import http.client
+import io
 import json
 import logging
 import multiprocessing
@@ -56,11 +77,14 @@ import os
 import resource
 import secrets
 import select
+import shutil
 import signal
 import socket
+import ssl
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -77,6 +101,7 @@ from procstat import cpu_s, pct, proc_status
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
+from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
 from livevln.adapters.transport.codec import pack
 from livevln.adapters.transport.protocol import (
     PROTOCOL_VERSION,
@@ -94,7 +119,8 @@ TOKEN_ENV = "LIVEVLN_TOKEN"
 LEGIT = "127.0.0.1"  # every legitimate session's source address
 FIRST_FRAME_BYTES = 16 * 2**20
 SEED_INTS = 1_900
-SCENARIOS = ("hostile", "guess", "seed", "token-type", "delay", "sessions", "fds", "sigterm")
+SCENARIOS = ("hostile", "guess", "seed", "token-type", "delay", "sessions", "fds", "sigterm",
+             "tls-idle", "pipeline", "jpeg", "hellos")
 ALIASES = {"first-frames": "hostile", "pending": "hostile", "idle": "sessions"}
 
 
@@ -102,7 +128,8 @@ ALIASES = {"first-frames": "hostile", "pending": "hostile", "idle": "sessions"}
 # fewer sockets against a lower descriptor limit (still beyond it).
 QUICK = {"repeat": 1, "frames": 1, "pending": 1, "idle_s": 0.5, "guess_s": 1.0,
          "max_delay": 0.5, "idle_timeout": 0.5, "max_sessions": 2, "sockets": 200,
-         "nofile": 128}
+         "nofile": 128, "tls_sockets": 400, "tls_hold_s": 0.3, "tls_settle_s": 1.3, "pipeline_s": 1.0, "jpeg_sessions": 2,
+         "jpeg_s": 1.0, "jpeg_sides": "4096", "hello_s": 1.5}
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +178,31 @@ class Args:
         "fds: idle TCP sockets opened to the server")})
     nofile: int = field(default=1_024, metadata={"metavar": "N", "help": (
         "fds: the server's RLIMIT_NOFILE (its max_connections stays at the default, 256)")})
+    tls_sockets: int = field(default=6_000, metadata={"metavar": "N", "help": (
+        "tls-idle: TCP connections that never finish the TLS handshake (the server's "
+        "RLIMIT_NOFILE is raised above them)")})
+    tls_hold_s: float = field(default=1.0, metadata={"metavar": "S", "help": (
+        "tls-idle: how long the sockets are held once all are open")})
+    tls_settle_s: float = field(default=2.0, metadata={"metavar": "S", "help": (
+        "tls-idle: when the server's RSS is read again after they closed (its memory is "
+        "reclaimed within a second of a burst)")})
+    tls_rss_limit_mib: float = field(default=300.0, metadata={"metavar": "MIB", "help": (
+        "verdict, tls-idle: the most the server's peak RSS may exceed its RSS before")})
+    tls_rss_back_mib: float = field(default=50.0, metadata={"metavar": "MIB", "help": (
+        "verdict, tls-idle: how close to its RSS before the server must be once the sockets "
+        "closed")})
+    pipeline_s: float = field(default=5.0, metadata={"metavar": "S", "help": (
+        "pipeline: how long the hostile session pipelines")})
+    jpeg_sessions: int = field(default=4, metadata={"metavar": "N", "help": (
+        "jpeg: hostile sessions sending big JPEGs (from 127.0.0.60 up)")})
+    jpeg_s: float = field(default=4.0, metadata={"metavar": "S", "help": (
+        "jpeg: how long each phase's hostile sessions send")})
+    jpeg_sides: str = field(default="4096,2048", metadata={"metavar": "PX[,PX]", "help": (
+        "jpeg: the side of the hostile square progressive JPEGs, one phase per side")})
+    hello_period: float = field(default=0.4, metadata={"metavar": "S", "help": (
+        "hellos: seconds between two wrong-token hellos from 127.0.0.1")})
+    hello_s: float = field(default=5.0, metadata={"metavar": "S", "help": (
+        "hellos: how long the wrong hellos go on")})
     sigterm_limit: float = field(default=2.0, metadata={"metavar": "S", "help": (
         "verdict: the most seconds a server may take from SIGTERM to its exit")})
     rss_limit_mib: float = field(default=256.0, metadata={"metavar": "MIB", "help": (
@@ -159,7 +211,8 @@ class Args:
         "write every server's log there (LABEL.log); default: kept in memory only")})
     quick: bool = field(default=False, metadata={"help": (
         "a smoke run of every scenario (about 17 s on 2 cores): "
-        + " ".join(f"--{k.replace('_', '-')} {v:g}" for k, v in QUICK.items())
+        + " ".join(f"--{k.replace('_', '-')} {v if isinstance(v, str) else f'{v:g}'}"
+                   for k, v in QUICK.items())
         + " (options given as well win); the same verdicts; tests/test_benchmarks.py runs it")})
 
 
@@ -168,7 +221,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
-        shown = "" if f.name in ("only", "logs") else f" (default: {f.default})"
+        shown = "" if f.name in ("only", "logs", "jpeg_sides") else f" (default: {f.default})"
         helptext = f.metadata["help"] + shown
         if f.name == "quick":
             parser.add_argument(flag, action="store_true", help=f.metadata["help"])
@@ -190,9 +243,22 @@ def parse_args(argv: list[str] | None = None) -> Args:
         parser.error("--frames must be in 0..18 (127.0.0.2-19) and --pending in 0..200 "
                      "(127.0.0.20-219)")
     if min(args.attack_s, args.idle_s, args.period, args.guess_s, args.max_delay,
-           args.idle_timeout) <= 0 or not 0 <= args.nice <= 19:
+           args.idle_timeout, args.pipeline_s, args.jpeg_s, args.hello_period,
+           args.hello_s) <= 0 or not 0 <= args.nice <= 19:
         parser.error("the durations must be > 0 and --nice in 0..19")
+    if not 1 <= args.jpeg_sessions <= 40 or args.tls_sockets < 1:
+        parser.error("--jpeg-sessions must be in 1..40 (127.0.0.60-99), --tls-sockets >= 1")
+    try:
+        sides = jpeg_sides(args)
+    except ValueError:
+        sides = []
+    if not sides or not all(16 <= n <= 8192 for n in sides):
+        parser.error("--jpeg-sides: comma-separated sides of 16..8192 pixels")
     return args
+
+
+def jpeg_sides(args: Args) -> list[int]:
+    return [int(n) for n in args.jpeg_sides.split(",") if n.strip()]
 
 
 def selected(args: Args) -> list[str]:
@@ -380,16 +446,21 @@ def session(port: int, token: str, source: str = LEGIT, index: int = 0,
     return ws
 
 
-def infer_frame(round_: int, pending: list[list[Any]] | None = None) -> bytes:
+def infer_frame(round_: int, pending: list[list[Any]] | None = None,
+                jpeg: bytes | None = None) -> bytes:
     if pending is not None:  # built without encode(): dataclasses.asdict would copy the list
         return pack({"type": "infer", "round": round_, "t": 0.0,
                      "frame": {"pose": [0.0, 0.0, 0.0]}, "pending": pending})
-    return encode(Infer(round_, 0.01 * round_, {"pose": [0.0, 0.0, 0.0]}, steps_since_last=1))
+    frame: dict[str, Any] = {"pose": [0.0, 0.0, 0.0]}
+    if jpeg is not None:
+        frame["rgb_jpeg"] = jpeg
+    return encode(Infer(round_, 0.01 * round_, frame, steps_since_last=1))
 
 
-def ask(ws: ClientConnection, round_: int, timeout: float) -> Any:
-    """One infer; its reply (or an error) once it comes."""
-    ws.send(infer_frame(round_))
+def ask(ws: ClientConnection, round_: int, timeout: float, jpeg: bytes | None = None) -> Any:
+    """One infer (with this JPEG in its frame, if given); its reply (or an error) once it
+    comes."""
+    ws.send(infer_frame(round_, jpeg=jpeg))
     deadline = time.monotonic() + timeout
     while True:
         message = receive(ws, max(0.0, deadline - time.monotonic()))
@@ -411,9 +482,11 @@ class Sample(NamedTuple):
 class Pinger(threading.Thread):
     """A legitimate session's requests every ``period`` s (a fixed schedule) until stopped."""
 
-    def __init__(self, ws: ClientConnection, period: float, start_round: int = 0) -> None:
+    def __init__(self, ws: ClientConnection, period: float, start_round: int = 0,
+                 jpeg: bytes | None = None) -> None:
         super().__init__(daemon=True, name="legit-session")
         self.ws = ws
+        self.jpeg = jpeg
         self.period = period
         self.round = start_round
         self.samples: list[Sample] = []
@@ -425,7 +498,7 @@ class Pinger(threading.Thread):
         while not self._halt.is_set():
             sent = time.monotonic()
             try:
-                message = ask(self.ws, self.round, 10.0)
+                message = ask(self.ws, self.round, 10.0, self.jpeg)
             except Exception as exc:  # the session was lost: counted, and the end of it
                 self.samples.append(Sample(sent, time.monotonic(), False))
                 self.failure = f"{type(exc).__name__}: {exc}"[:120]
@@ -1129,6 +1202,515 @@ def scenario_sigterm(args: Args, token: str) -> Scenario:
     return sc
 
 
+# ---- 9. tls-idle: connections that never finish the TLS handshake ---------------------------
+
+# A TLS record header (handshake, 512 bytes announced), then a ClientHello's type, length and
+# version, and nothing more: the server's TLS layer waits for the rest.
+CLIENT_HELLO_START = bytes.fromhex("16030102000100" "01fc" "0303")
+
+
+def make_certificate(folder: Path) -> tuple[Path, Path]:
+    """A self-signed EC certificate for 127.0.0.1 (the ``openssl`` command line)."""
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        raise RuntimeError("tls-idle needs the openssl command line")
+    cert, key = folder / "server.crt", folder / "server.key"
+    subprocess.run([openssl, "req", "-x509", "-newkey", "ec", "-pkeyopt",
+                    "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(key), "-out",
+                    str(cert), "-days", "2", "-subj", "/CN=hostile-bench",
+                    "-addext", "subjectAltName=IP:127.0.0.1"],
+                   check=True, capture_output=True, timeout=30)
+    return cert, key
+
+
+class HealthPoller(threading.Thread):
+    """``GET /healthz`` over HTTPS every ``period`` s, each on a new connection (a monitor's
+    probe: TCP, TLS and the request), until stopped."""
+
+    def __init__(self, port: int, context: ssl.SSLContext, period: float) -> None:
+        super().__init__(daemon=True, name="healthz")
+        self.port, self.context, self.period = port, context, period
+        self.samples: list[Sample] = []
+        self.failure = ""
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            sent = time.monotonic()
+            ok = False
+            try:
+                conn = http.client.HTTPSConnection("127.0.0.1", self.port, timeout=10,
+                                                   context=self.context)
+                conn.request("GET", "/healthz")
+                answer = conn.getresponse()
+                ok = answer.status == 200 and answer.read().startswith(b"ok ")
+                conn.close()
+            except Exception as exc:
+                self.failure = f"{type(exc).__name__}: {exc}"[:120]
+            self.samples.append(Sample(sent, time.monotonic(), ok))
+            self._halt.wait(max(0.0, sent + self.period - time.monotonic()))
+
+    def take(self) -> list[Sample]:
+        out, self.samples = self.samples, []
+        return out
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(timeout=15)
+
+
+def wss_hello(port: int, token: str, context: ssl.SSLContext) -> tuple[str, float]:
+    """A new wss:// session's TLS and WebSocket handshakes and hello: the answer, the time."""
+    started = time.monotonic()
+    try:
+        ws = connect(f"wss://127.0.0.1:{port}", open_timeout=10, close_timeout=1.0,
+                     max_size=None, compression=None, proxy=None, ssl=context).__enter__()
+        try:
+            answer = describe(hello(ws, token, "legit"))
+        finally:
+            ws.close()
+    except Exception as exc:
+        answer = f"{type(exc).__name__}: {exc}"[:80]
+    return answer, time.monotonic() - started
+
+
+def idle_sockets(port: int, source: str, n: int, first_bytes: bytes, hold_s: float, nice: int,
+                 go: ProcessEvent, stop: ProcessEvent, out: ProcessQueue[Hit]) -> None:
+    """``n`` TCP connections from ``source`` that send ``first_bytes`` (maybe none) and then
+    nothing, held ``hold_s`` once all are open, then closed."""
+    os.nice(nice)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < n + 256:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(n + 256, hard), hard))
+    out.put(Hit("ready", source, time.monotonic(), time.monotonic(), "ok"))
+    go.wait(120)
+    socks: list[socket.socket] = []
+    failed = 0
+    start = time.monotonic()
+    for _ in range(n):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.bind((source, 0))
+            sock.settimeout(3.0)
+            sock.connect(("127.0.0.1", port))
+            if first_bytes:
+                sock.sendall(first_bytes)
+            socks.append(sock)
+        except OSError:
+            failed += 1
+            sock.close()
+    opened = time.monotonic()
+    out.put(Hit("opened", source, start, opened, json.dumps({"opened": len(socks),
+                                                              "failed": failed})))
+    time.sleep(hold_s)
+    for sock in socks:
+        sock.close()
+    out.put(Hit("closed", source, opened, time.monotonic(), "ok"))
+
+
+def tls_phase(srv: Server, poller: HealthPoller, token: str, context: ssl.SSLContext,
+              source: str, args: Args, first_bytes: bytes) -> dict[str, Any]:
+    """--tls-sockets connections from a hostile process (``idle_sockets``), held
+    --tls-hold-s once open: RSS, /healthz and a new session meanwhile, and RSS --tls-settle-s
+    after they closed."""
+    hostiles = Hostiles()
+    hostiles.add(idle_sockets, srv.port, source, args.tls_sockets, first_bytes, args.tls_hold_s,
+                 args.nice)
+    hostiles.start()
+    poller.take()
+    rss0 = srv.reset_peak()
+    hostiles.release()
+    opened: Hit | None = None
+    deadline = time.monotonic() + 120
+    while opened is None and time.monotonic() < deadline:
+        with contextlib.suppress(Empty):
+            hit = hostiles.queue.get(timeout=0.05)
+            hostiles.hits.append(hit)
+            opened = hit if hit.kind == "opened" else None
+    time.sleep(min(0.3, args.tls_hold_s / 2))
+    answer, took = wss_hello(srv.port, token, context)
+    fds = srv.fds()
+    hits = hostiles.collect(timeout=60)
+    during = poller.take()
+    peak = srv.peak_kb
+    time.sleep(args.tls_settle_s)
+    after = srv.rss_kb()
+    info = json.loads(opened.outcome) if opened is not None else {"opened": 0, "failed": 0}
+    closed = [h for h in hits if h.kind == "closed"]
+    return {"rss0": rss0, "peak": peak, "after": after, **info,
+            "opened_s": opened.end - opened.start if opened is not None else float("nan"),
+            "during": during, "hello": answer, "hello_s": took, "fds": fds,
+            "closed": bool(closed)}
+
+
+def scenario_tls_idle(args: Args, token: str) -> Scenario:
+    sc = Scenario("tls-idle")
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    nofile = min(hard, args.tls_sockets + 1024) if hard != resource.RLIM_INFINITY \
+        else args.tls_sockets + 1024
+    with tempfile.TemporaryDirectory() as folder:
+        cert, key = make_certificate(Path(folder))
+        context = ssl.create_default_context(cafile=str(cert))
+        with Server("tls-idle", token, args.logs, {"tls_cert": str(cert), "tls_key": str(key)},
+                    nofile=nofile) as srv:
+            poller = HealthPoller(srv.port, context, args.period)
+            poller.start()
+            time.sleep(args.idle_s)
+            idle = rtts(poller.take()[3:])
+            phases = [("idle", tls_phase(srv, poller, token, context, "127.0.0.2", args,
+                                         b"")),
+                      ("ClientHello started", tls_phase(srv, poller, token, context,
+                                                        "127.0.0.3", args,
+                                                        CLIENT_HELLO_START))]
+            poller.stop()
+            print(f"tls-idle: wss:// server (max_connections 256, RLIMIT_NOFILE {nofile}); "
+                  f"/healthz over HTTPS every {ms(args.period)}, idle p50 {ms(pct(idle, 50))} "
+                  f"p99 {ms(pct(idle, 99))} (n {len(idle)})", flush=True)
+            for what, ph in phases:
+                during, ok = rtts(ph["during"]), [s.ok for s in ph["during"]]
+                growth = (ph["peak"] - ph["rss0"]) / 1024
+                back = (ph["after"] - ph["rss0"]) / 1024
+                print(f"  {args.tls_sockets} sockets from a hostile process, {what}: opened "
+                      f"{ph['opened']} in "
+                      f"{ph['opened_s']:.2f} s ({ph['failed']} failed), server fds "
+                      f"{ph['fds']} a second later; RSS {ph['rss0'] / 1024:.0f} -> peak "
+                      f"{ph['peak'] / 1024:.0f} MiB (+{growth:.0f}), "
+                      f"{ph['after'] / 1024:.0f} MiB {args.tls_settle_s:g} s after they "
+                      f"closed ({back:+.0f}); "
+                      f"/healthz meanwhile p50 {ms(pct(during, 50))} p99 "
+                      f"{ms(pct(during, 99))} max {ms(max(during, default=float('nan')))} "
+                      f"({sum(ok)}/{len(ok)} answered); a new wss session: {ph['hello']} "
+                      f"in {ms(ph['hello_s'])}", flush=True)
+                sc.check(growth <= args.tls_rss_limit_mib,
+                         f"{what}: RSS +{growth:.0f} MiB (limit {args.tls_rss_limit_mib:g})")
+                sc.check(back <= args.tls_rss_back_mib,
+                         f"{what}: RSS {back:+.0f} MiB once closed (limit "
+                         f"{args.tls_rss_back_mib:g})")
+                sc.check(bool(ok) and all(ok), f"{what}: /healthz answered {sum(ok)}/{len(ok)}"
+                         + (f" ({poller.failure})" if not all(ok) and poller.failure else ""))
+                sc.check(ph["hello"] == "welcome", f"{what}: a new session {ph['hello']}")
+                sc.check(ph["opened"] > 0 and ph["closed"],
+                         f"{what}: {ph['opened']} sockets opened and closed")
+            sc.server(srv, args)
+    worst = max(phases, key=lambda p: p[1]["peak"] - p[1]["rss0"])[1]
+    p99 = max(pct(rtts(p["during"]), 99) for _, p in phases)
+    sc.summary = (f"RSS +{(worst['peak'] - worst['rss0']) / 1024:.0f} MiB at worst, "
+                  f"{(worst['after'] - worst['rss0']) / 1024:+.0f} once closed; /healthz p99 "
+                  f"{ms(p99)}")
+    return sc
+
+
+# ---- 10. pipeline: one session sending as fast as it can ------------------------------------
+
+
+def _drain(ws: ClientConnection, got: Counter[str]) -> None:
+    """Count what the server sends until the connection closes."""
+    try:
+        while True:
+            got[describe(receive(ws, 30.0))] += 1
+    except ConnectionClosed as exc:
+        got[f"ended: {closed_code(exc)}"] += 1
+    except Exception as exc:
+        got[f"ended: {type(exc).__name__}"] += 1
+
+
+def pipeliner(port: int, token: str, source: str, seconds: float, nice: int, go: ProcessEvent,
+              stop: ProcessEvent, out: ProcessQueue[Hit]) -> None:
+    """Infers pipelined as fast as they can be sent, for ``seconds``; a new session whenever
+    the server closes one. The counts: frames sent, sessions, what came back."""
+    os.nice(nice)
+    logging.getLogger("websockets.client").setLevel(logging.CRITICAL)
+    payload = infer_frame(0)
+    out.put(Hit("ready", source, time.monotonic(), time.monotonic(), "ok"))
+    go.wait(120)
+    start = time.monotonic()
+    got: Counter[str] = Counter()
+    sent = sessions = 0
+    while time.monotonic() - start < seconds:
+        try:
+            ws = session(port, token, source)
+        except Exception as exc:
+            got[f"session refused: {exc}"[:60]] += 1
+            time.sleep(0.05)
+            continue
+        sessions += 1
+        reader = threading.Thread(target=_drain, args=(ws, got), daemon=True)
+        reader.start()
+        try:
+            while time.monotonic() - start < seconds:
+                ws.send(payload)
+                sent += 1
+        except Exception:
+            pass  # closed: the reader says how
+        ws.close()
+        reader.join(timeout=10)
+    out.put(Hit("pipeline", source, start, time.monotonic(),
+                json.dumps({"sent": sent, "sessions": sessions, **got})))
+
+
+def scenario_pipeline(args: Args, token: str) -> Scenario:
+    sc = Scenario("pipeline")
+    source = "127.0.0.50"
+    with Server("pipeline", token, args.logs) as srv:
+        hostiles = Hostiles()
+        hostiles.add(pipeliner, srv.port, token, source, args.pipeline_s, args.nice)
+        hostiles.start()
+        legit = session(srv.port, token)
+        pinger = Pinger(legit, args.period)
+        pinger.start()
+        time.sleep(args.idle_s)
+        idle = rtts(pinger.take()[5:])
+        rss0, cpu0 = srv.reset_peak(), srv.cpu_s()
+        hostiles.release()
+        hits = hostiles.collect(timeout=args.pipeline_s + 60)
+        cpu = srv.cpu_s() - cpu0
+        pinger.stop()
+        during_samples = pinger.take()
+        during = rtts(during_samples)
+        found = [h for h in hits if h.kind == "pipeline"]
+        got: Counter[str] = Counter(json.loads(found[0].outcome) if found else {})
+        sent, sessions = got.pop("sent", 0), got.pop("sessions", 0)
+        elapsed = found[0].end - found[0].start if found else float("nan")
+        limited = got["error rate_limited"]
+        print(f"pipeline: one session from {source} pipelining infers for "
+              f"{args.pipeline_s:g} s (nice {args.nice}): {sent:,} frames sent "
+              f"({sent / elapsed:,.0f}/s) over {sessions} session(s); back: "
+              f"{counts(got.elements())}", flush=True)
+        print(f"  legit session: idle p50 {ms(pct(idle, 50))} p99 {ms(pct(idle, 99))} | "
+              f"during p50 {ms(pct(during, 50))} p99 {ms(pct(during, 99))} (n {len(during)}) "
+              f"| server RSS {rss0 / 1024:.0f} -> peak {srv.peak_kb / 1024:.0f} MiB, CPU "
+              f"{cpu:.2f} s", flush=True)
+        sc.check(bool(found) and sent > 0, f"the pipeliner ran ({sent} frames)")
+        sc.check(sessions > 0 and limited <= 100 * sessions,
+                 f"{limited} rate_limited errors for {sessions} session(s): at most 100 each")
+        sc.check(bool(during_samples) and all(s.ok for s in during_samples)
+                 and not pinger.failure, f"legit session served ({len(during_samples)})")
+        growth = (srv.peak_kb - rss0) / 1024
+        sc.check(growth <= args.rss_limit_mib, f"RSS +{growth:.0f} MiB")
+        sc.server(srv, args)
+        legit.close()
+    sc.summary = (f"{sent / elapsed:,.0f} frames/s, {limited} rate_limited back over {sessions} "
+                  f"session(s); legit p50 {ms(pct(during, 50))} p99 {ms(pct(during, 99))}")
+    return sc
+
+
+# ---- 11. jpeg: big progressive JPEGs from several sessions ----------------------------------
+
+
+def _picture(width: int, height: int) -> Any:
+    """A picture with gradients, a pattern and a little noise (compresses like a photo)."""
+    import numpy as np
+
+    y, x = np.mgrid[0:height, 0:width]
+    rgb = np.stack([x * 255 // width, y * 255 // height, (x ^ y) & 0xFF], -1)
+    noise = np.random.default_rng(0).integers(-8, 8, rgb.shape)
+    return np.clip(rgb + noise, 0, 255).astype(np.uint8)
+
+
+@cache
+def big_jpeg(side: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(_picture(side, side)).save(buf, format="JPEG", quality=80, progressive=True)
+    return buf.getvalue()
+
+
+@cache
+def robot_jpeg() -> bytes:
+    """A 640x480 camera frame, as a robot sends it."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(_picture(640, 480) // 2 + 64).save(buf, format="JPEG", quality=85)
+    return buf.getvalue()
+
+
+def jpeg_sender(port: int, token: str, source: str, jpeg: bytes, seconds: float, nice: int,
+                go: ProcessEvent, stop: ProcessEvent, out: ProcessQueue[Hit]) -> None:
+    """An authenticated session sending this JPEG in every infer, one after the other."""
+    os.nice(nice)
+    try:
+        ws = session(port, token, source)
+    except Exception as exc:
+        out.put(Hit("ready", source, time.monotonic(), time.monotonic(), f"failed: {exc}"))
+        return
+    out.put(Hit("ready", source, time.monotonic(), time.monotonic(), "ok"))
+    go.wait(120)
+    answers: Counter[str] = Counter()
+    start = time.monotonic()
+    round_ = 0
+    while time.monotonic() - start < seconds:
+        try:
+            answers[describe(ask(ws, round_, 60.0, jpeg))] += 1
+        except ConnectionClosed as exc:
+            answers[closed_code(exc)] += 1
+            break
+        except TimeoutError:
+            answers["no answer in 60 s"] += 1
+            break
+        round_ += 1
+    ws.close()
+    out.put(Hit("jpeg", source, start, time.monotonic(), json.dumps(answers)))
+
+
+def scenario_jpeg(args: Args, token: str) -> Scenario:
+    sc = Scenario("jpeg")
+    frame = robot_jpeg()
+    results: list[str] = []
+    with Server("jpeg", token, args.logs) as srv:
+        legit = session(srv.port, token)
+        pinger = Pinger(legit, args.period, jpeg=frame)
+        pinger.start()
+        print(f"jpeg: {args.jpeg_sessions} sessions (127.0.0.60 up, nice {args.nice}) sending "
+              f"progressive JPEGs in a closed loop for {args.jpeg_s:g} s per phase; legit "
+              f"session: a {len(frame) / 1024:.0f} KiB 640x480 JPEG every {ms(args.period)}",
+              flush=True)
+        for side in jpeg_sides(args):
+            payload = big_jpeg(side)
+            time.sleep(args.idle_s)
+            idle = rtts(pinger.take()[5:])
+            rss0, cpu0 = srv.reset_peak(), srv.cpu_s()
+            hostiles = Hostiles()
+            for i in range(args.jpeg_sessions):
+                hostiles.add(jpeg_sender, srv.port, token, f"127.0.0.{60 + i}", payload,
+                             args.jpeg_s, args.nice)
+            hostiles.start()
+            pinger.take()
+            hostiles.release()
+            hits = hostiles.collect(timeout=args.jpeg_s + 120)
+            cpu = srv.cpu_s() - cpu0
+            samples = pinger.take()
+            during = rtts(samples)
+            answers: Counter[str] = Counter()
+            for h in hits:
+                if h.kind == "jpeg":
+                    answers.update(json.loads(h.outcome))
+            growth = (srv.peak_kb - rss0) / 1024
+            print(f"  {side}x{side} ({len(payload) / 1024:.0f} KiB): hostile answers "
+                  f"{counts(answers.elements())} | legit idle p50 {ms(pct(idle, 50))} p99 "
+                  f"{ms(pct(idle, 99))}, during p50 {ms(pct(during, 50))} p99 "
+                  f"{ms(pct(during, 99))} (n {len(during)}) | server RSS {rss0 / 1024:.0f} -> "
+                  f"peak {srv.peak_kb / 1024:.0f} MiB (+{growth:.0f}), CPU {cpu:.2f} s",
+                  flush=True)
+            sc.check(not hostiles.not_ready and sum(answers.values()) > 0,
+                     f"{side}: the hostile sessions ran ({sum(answers.values())} answers)")
+            sc.check(bool(samples) and all(s.ok for s in samples) and not pinger.failure,
+                     f"{side}: legit session served ({len(samples)})")
+            sc.check(growth <= args.rss_limit_mib, f"{side}: RSS +{growth:.0f} MiB")
+            results.append(f"{side}px legit p50 {ms(pct(during, 50))} p99 "
+                           f"{ms(pct(during, 99))} +{growth:.0f} MiB")
+        pinger.stop()
+        sc.server(srv, args)
+        legit.close()
+    sc.summary = "; ".join(results)
+    return sc
+
+
+# ---- 12. hellos: wrong tokens from the legitimate clients' own address ----------------------
+
+
+def wrong_hellos(port: int, source: str, period: float, seconds: float, nice: int,
+                 go: ProcessEvent, stop: ProcessEvent, out: ProcessQueue[Hit]) -> None:
+    """A wrong token every ``period`` s for ``seconds``: the answers counted."""
+    os.nice(nice)
+    out.put(Hit("ready", source, time.monotonic(), time.monotonic(), "ok"))
+    go.wait(120)
+    answers: Counter[str] = Counter()
+    start = tick = time.monotonic()
+    while time.monotonic() - start < seconds:
+        try:
+            ws = open_ws(port, source)
+            try:
+                answers[describe(hello(ws, "wrong-" + secrets.token_hex(4)))] += 1
+            finally:
+                ws.close()
+        except ConnectionClosed as exc:
+            answers[closed_code(exc)] += 1
+        except Exception as exc:
+            answers[type(exc).__name__] += 1
+        tick += period
+        time.sleep(max(0.0, tick - time.monotonic()))
+    out.put(Hit("hellos", source, start, time.monotonic(), json.dumps(answers)))
+
+
+def scenario_hellos(args: Args, token: str) -> Scenario:
+    sc = Scenario("hellos")
+    with Server("hellos", token, args.logs) as srv:
+        legit = session(srv.port, token)
+        pinger = Pinger(legit, args.period)
+        pinger.start()
+        time.sleep(args.idle_s)
+        idle = rtts(pinger.take()[5:])
+        hostiles = Hostiles()
+        hostiles.add(wrong_hellos, srv.port, LEGIT, args.hello_period, args.hello_s, args.nice)
+        hostiles.start()
+        rss0 = srv.reset_peak()
+        go = hostiles.release()
+        fresh: list[tuple[str, float]] = []
+        runs: list[tuple[str, float]] = []
+        k = 0
+        while time.monotonic() < go + args.hello_s:
+            time.sleep(max(0.0, go + 0.1 + 0.25 * k - time.monotonic()))
+            k += 1
+            if k % 4 == 0:  # what `livevln run` does: RemoteNavigator.connect()
+                started = time.monotonic()
+                nav = RemoteNavigator(RemoteConfig(f"ws://127.0.0.1:{srv.port}", token=token))
+                try:
+                    nav.connect()
+                    runs.append(("welcome", time.monotonic() - started))
+                except Exception as exc:
+                    runs.append((f"{type(exc).__name__}: {exc}"[:100],
+                                 time.monotonic() - started))
+                finally:
+                    nav.close()
+                continue
+            started = time.monotonic()
+            try:
+                ws = open_ws(srv.port)
+                try:
+                    answer = describe(hello(ws, token, "legit"))
+                finally:
+                    ws.close()
+            except Exception as exc:
+                answer = type(exc).__name__
+            fresh.append((answer, time.monotonic() - started))
+        hits = hostiles.collect(timeout=args.hello_s + 30)
+        pinger.stop()
+        samples = pinger.take()
+        during = rtts(samples)
+        found = [h for h in hits if h.kind == "hellos"]
+        answers: Counter[str] = Counter(json.loads(found[0].outcome) if found else {})
+        welcomed = [t for a, t in fresh if a == "welcome"]
+        connected = [t for a, t in runs if a == "welcome"]
+        print(f"hellos: a wrong token every {ms(args.hello_period)} from {LEGIT} for "
+              f"{args.hello_s:g} s: {counts(answers.elements())}", flush=True)
+        print(f"  new legitimate sessions from {LEGIT} meanwhile: {len(welcomed)}/{len(fresh)} "
+              f"welcomed (handshake + hello p50 {ms(pct(welcomed, 50))} max "
+              f"{ms(max(welcomed, default=float('nan')))})"
+              + ("" if len(welcomed) == len(fresh) else f", {counts(a for a, _ in fresh)}")
+              + f"; RemoteNavigator.connect(): {len(connected)}/{len(runs)} connected "
+              f"(max {ms(max((t for _, t in runs), default=float('nan')))})"
+              + ("" if len(connected) == len(runs) else
+                 f": {'; '.join(sorted({a for a, _ in runs if a != 'welcome'}))}"), flush=True)
+        print(f"  open session: idle p50 {ms(pct(idle, 50))} p99 {ms(pct(idle, 99))}, during "
+              f"p50 {ms(pct(during, 50))} p99 {ms(pct(during, 99))} (n {len(during)}); server "
+              f"RSS {rss0 / 1024:.0f} -> peak {srv.peak_kb / 1024:.0f} MiB", flush=True)
+        sc.check(bool(found) and answers["welcome"] == 0 and sum(answers.values()) > 0,
+                 f"no wrong token welcomed ({sum(answers.values())} tried)")
+        sc.check(bool(fresh) and len(welcomed) == len(fresh),
+                 f"{len(welcomed)}/{len(fresh)} legitimate hellos welcomed")
+        sc.check(bool(runs) and len(connected) == len(runs),
+                 f"RemoteNavigator connected {len(connected)}/{len(runs)}")
+        sc.check(bool(samples) and all(s.ok for s in samples) and not pinger.failure,
+                 f"the open session served ({len(samples)})")
+        sc.server(srv, args)
+        legit.close()
+    sc.summary = (f"legit hellos {len(welcomed)}/{len(fresh)} welcomed, connect() "
+                  f"{len(connected)}/{len(runs)}; open session p99 {ms(pct(during, 99))}")
+    return sc
+
+
 # ---- main -----------------------------------------------------------------------------------
 
 
@@ -1136,6 +1718,8 @@ RUNNERS: dict[str, Callable[[Args, str], Scenario]] = {
     "hostile": scenario_hostile, "guess": scenario_guess, "seed": scenario_seed,
     "token-type": scenario_token_type, "delay": scenario_delay,
     "sessions": scenario_sessions, "fds": scenario_fds, "sigterm": scenario_sigterm,
+    "tls-idle": scenario_tls_idle, "pipeline": scenario_pipeline, "jpeg": scenario_jpeg,
+    "hellos": scenario_hellos,
 }
 
 

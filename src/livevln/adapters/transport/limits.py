@@ -101,18 +101,33 @@ class Connections(Generic[T]):
     def __init__(self) -> None:
         self._open: set[T] = set()
         self._unauthenticated: dict[T, float] = {}  # insertion order: the oldest first
+        self.churn = 0  # connections opened and closed since the owner last reset it
 
     def opened(self, conn: T, now: float) -> None:
         self._open.add(conn)
         self._unauthenticated[conn] = now
+        self.churn += 1
 
     def authenticated(self, conn: T) -> None:
         self._unauthenticated.pop(conn, None)
+
+    def replace(self, old: T, new: T) -> None:
+        """``new`` stands for ``old`` from now on (a TCP connection whose TLS handshake is
+        done): counted once, opened when ``old`` was, in its place among the oldest."""
+        if old not in self._open:
+            return
+        self._open.discard(old)
+        self._open.add(new)
+        if old in self._unauthenticated:
+            self._unauthenticated = {(new if k is old else k): v
+                                     for k, v in self._unauthenticated.items()}
 
     def is_authenticated(self, conn: T) -> bool:
         return conn in self._open and conn not in self._unauthenticated
 
     def closed(self, conn: T) -> None:
+        if conn in self._open:
+            self.churn += 1
         self._open.discard(conn)
         self._unauthenticated.pop(conn, None)
 

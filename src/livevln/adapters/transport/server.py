@@ -6,7 +6,10 @@ Every frame is decoded within bounds (objects, depth, lengths) and every field i
 (protocol.SCHEMA) before use; frames above a few KiB are decoded off the event loop. Sessions,
 open connections, messages and bytes per second per session and failed authentications per
 address are limited (``ServerConfig``; docs/deployment.md, "Security"). With ``tls_cert`` and
-``tls_key`` the server speaks wss:// only.
+``tls_key`` the server speaks wss:// only, and accepts TCP itself (:class:`_TlsListener`): a
+connection counts among ``max_connections`` from its accept, its TLS layer (asyncio's, with a
+256 KiB buffer) is made only once the client has sent a first byte, and the first byte and the
+TLS handshake must come within ``hello_timeout_s`` of the accept.
 
 A session reads and writes its connection through a :class:`Channel` (receive, send, close
 with a code and reason, the peer's address): our own ``websockets`` server here, or Starlette
@@ -34,6 +37,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import gc
 import hashlib
 import hmac
 import http
@@ -41,6 +45,7 @@ import logging
 import math
 import secrets
 import signal
+import socket
 import ssl
 import threading
 import time
@@ -48,11 +53,15 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
+from websockets.asyncio.server import Server as WsServer
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
+from websockets.http11 import SERVER
+from websockets.protocol import State
+from websockets.server import ServerProtocol
 
 from livevln.adapters.transport.codec import printable
 from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
@@ -100,6 +109,27 @@ INLINE_DECODE_BYTES = 4 * 1024
 OVERSIZED_LINGER_S = 1.0
 """How long a connection whose first frame was oversized stays open, unread, for its peer to
 read the close (1009) before it is dropped."""
+
+ACCEPT_BATCH = 16
+"""wss://: connections accepted per wake-up of the listening socket."""
+
+ACCEPT_RETRY_S = 1.0
+"""After accept() failed for want of descriptors, how long until it is tried again (asyncio's
+own delay)."""
+
+TRIM_EVERY_S = 1.0
+TRIM_AFTER_CONNECTIONS = 256
+"""Every ``TRIM_EVERY_S``, once connections were opened or closed this many times since the
+last time, memory is reclaimed: a full garbage collection (a TLS handshake that failed leaves
+its SSLProtocol, 256 KiB of buffer, in a cycle through its exception's traceback, which only
+the collector frees) and glibc's ``malloc_trim`` (the heap a burst leaves full of holes is
+handed back; 25 ms for 120 MB here), in a thread. After 3,000 TLS handshakes begun and
+dropped: RSS +83 MB left without either, +2 MB with both."""
+
+WS_OPTIONS: dict[str, Any] = {"max_queue": 2, "ping_interval": 20.0, "ping_timeout": 20.0,
+                              "close_timeout": 10.0, "write_limit": 2**15}
+"""The WebSocket connection's options, the same on our ws:// and wss:// listeners (frames are
+limited to HELLO_FRAME_BYTES until the hello is accepted; no compression)."""
 
 
 class ChannelClosed(Exception):
@@ -186,6 +216,49 @@ def _closed(exc: ConnectionClosed) -> ChannelClosed:
     frame = exc.sent if exc.sent is not None else exc.rcvd
     return ChannelClosed(None if frame is None else int(frame.code),
                          exc.sent is not None and exc.sent.code == CloseCode.MESSAGE_TOO_BIG)
+
+
+class _Droppable(Protocol):
+    """What the server counts among its open connections: anything it can drop."""
+
+    def abort(self) -> None:
+        """Drop the connection now."""
+
+
+class _PreTls:
+    """A wss:// TCP connection from its accept until its TLS handshake is done: counted among
+    the open connections, dropped by :meth:`abort` (at ``hello_timeout_s`` after the accept,
+    or when shed); once the handshake is done its WebSocket channel stands in for it."""
+
+    __slots__ = ("_gone", "_loop", "channel", "deadline", "dropped", "opened", "sock", "task",
+                 "timer")
+
+    def __init__(self, sock: socket.socket, deadline: float, loop: asyncio.AbstractEventLoop,
+                 gone: Callable[[_PreTls], None]) -> None:
+        self.sock = sock
+        self.opened = time.monotonic()
+        self.deadline = deadline  # loop.time(): first byte and TLS handshake by then
+        self.channel: WebsocketsChannel | None = None
+        self.task: asyncio.Task[None] | None = None  # the TLS handshake, once a byte came
+        self.timer: asyncio.TimerHandle | None = None
+        self.dropped = False
+        self._loop = loop
+        self._gone = gone
+
+    def abort(self) -> None:
+        if self.channel is not None:
+            self.channel.abort()
+            return
+        if self.dropped:
+            return
+        self.dropped = True
+        if self.task is not None:  # cancelled, the handshake closes the socket
+            self.task.cancel()
+        else:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self.sock.fileno())
+            self.sock.close()
+        self._gone(self)  # no longer counted (nor picked again)
 
 
 @dataclass(slots=True)
@@ -384,7 +457,7 @@ class NavigatorServer:
         self._limits = Limits(max_frame_bytes=config.max_frame_bytes,
                               horizon=config.preset.horizon)
         self._auth = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
-        self._connections: Connections[Channel] = Connections()
+        self._connections: Connections[_Droppable] = Connections()
         self._throttle = LogThrottle(1.0)
         self._exhausted = 0  # accept() failures since descriptors last ran out
         self._halt = threading.Event()  # set on stop: wakes workers out of simulated time
@@ -392,6 +465,8 @@ class NavigatorServer:
         self._queues: dict[int, _BatchQueue] = {}  # by id() of the batch entry point
         self._sessions: dict[int, _Session] = {}  # the authenticated ones, by id()
         self._passes: set[asyncio.Task[None]] = set()
+        self._tracked = self._connection_class()
+        self._tls: _TlsListener | None = None  # wss://: our own accept loop, while serving
         self.bound_port: int | None = None
 
     # ---- HTTP side -----------------------------------------------------------------------
@@ -410,10 +485,16 @@ class NavigatorServer:
         server = self
 
         class _Tracked(ServerConnection):
+            pending: _PreTls | None = None  # wss://: the TCP connection, counted since accept
+
             def connection_made(self, transport: asyncio.BaseTransport) -> None:
                 super().connection_made(transport)
                 self.channel = WebsocketsChannel(self)
-                server._opened(self.channel)
+                if self.pending is None:
+                    server._opened(self.channel)
+                else:  # the TLS handshake is done: the channel stands for the connection
+                    self.pending.channel = self.channel
+                    server._connections.replace(self.pending, self.channel)
 
             def connection_lost(self, exc: Exception | None) -> None:
                 server._connections.closed(self.channel)
@@ -434,7 +515,7 @@ class NavigatorServer:
 
         return _Tracked
 
-    def _opened(self, conn: Channel) -> None:
+    def _opened(self, conn: _Droppable) -> None:
         now = time.monotonic()
         if self._exhausted:
             held = self._throttle.allow("descriptors-back", now, every_s=60.0)
@@ -444,10 +525,25 @@ class NavigatorServer:
         self._connections.opened(conn, now)
         over = self._connections.count - self.config.max_connections
         if over > 0:
-            self._shed(self._connections.oldest_unauthenticated(over),
+            self._shed(self._victims(over),
                        f"over max_connections={self.config.max_connections}", now)
 
-    def _shed(self, victims: list[Channel], why: str, now: float) -> None:
+    def _victims(self, n: int, opened_before: float | None = None) -> list[_Droppable]:
+        """Up to ``n`` unauthenticated connections to drop (only those opened before
+        ``opened_before`` when given): wss:// sockets whose TLS handshake is not done first,
+        then the rest, the oldest first in each. A flood of sockets that never finish their
+        TLS handshake thus never pushes out a connection that has finished its own (a
+        /healthz probe, a robot about to send its hello)."""
+        out: list[_Droppable] = []
+        if self._tls is not None:
+            out.extend(self._tls.oldest(n, opened_before))
+        if len(out) < n:
+            rest = self._connections.oldest_unauthenticated(n + len(out), opened_before)
+            chosen = set(map(id, out))
+            out.extend(c for c in rest if id(c) not in chosen)
+        return out[:n]
+
+    def _shed(self, victims: list[_Droppable], why: str, now: float) -> None:
         for conn in victims:
             self._connections.authenticated(conn)  # counted once, even if abort is slow
             with contextlib.suppress(Exception):
@@ -468,19 +564,7 @@ class NavigatorServer:
         def handle(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
             exc = context.get("exception")
             if isinstance(exc, OSError) and exc.errno in (errno.EMFILE, errno.ENFILE):
-                self.stats.accept_failures += 1
-                self._exhausted += 1
-                now = time.monotonic()
-                held = self._throttle.allow("descriptors", now, every_s=60.0)
-                if held is not None:
-                    log.warning("out of file descriptors (%s): new connections wait; existing "
-                                "sessions are served; dropping unauthenticated connections "
-                                "older than 1 s%s", errno.errorcode.get(exc.errno or 0, exc),
-                                f" ({held} more failed accepts in the last minute)"
-                                if held else "")
-                self._shed(self._connections.oldest_unauthenticated(
-                    self._connections.unauthenticated, opened_before=now - 1.0),
-                    "for want of file descriptors", now)
+                self._out_of_descriptors(exc)
                 return
             if previous is not None:
                 previous(loop, context)
@@ -488,6 +572,57 @@ class NavigatorServer:
                 loop.default_exception_handler(context)
 
         return handle
+
+    def _out_of_descriptors(self, exc: OSError) -> None:
+        """accept() failed for want of descriptors: logged once a minute at most; the
+        unauthenticated connections older than a second are dropped."""
+        self.stats.accept_failures += 1
+        self._exhausted += 1
+        now = time.monotonic()
+        held = self._throttle.allow("descriptors", now, every_s=60.0)
+        if held is not None:
+            log.warning("out of file descriptors (%s): new connections wait; existing "
+                        "sessions are served; dropping unauthenticated connections "
+                        "older than 1 s%s", errno.errorcode.get(exc.errno or 0, exc),
+                        f" ({held} more failed accepts in the last minute)" if held else "")
+        self._shed(self._victims(self._connections.unauthenticated, opened_before=now - 1.0),
+            "for want of file descriptors", now)
+
+    # ---- wss:// ----------------------------------------------------------------------------
+
+    def _new_connection(self, server: WsServer, pending: _PreTls) -> ServerConnection:
+        """The WebSocket connection of a wss:// socket whose TLS handshake is done (the
+        ServerConnection that websockets' serve() would make)."""
+        protocol = ServerProtocol(max_size=HELLO_FRAME_BYTES, logger=server.logger)
+        connection = self._tracked(protocol, server, **WS_OPTIONS)
+        connection.pending = pending  # type: ignore[attr-defined]
+        return connection
+
+    async def _tls_connection(self, connection: ServerConnection) -> None:
+        """A wss:// connection once its TLS handshake is done, as websockets' serve() runs
+        one: the WebSocket handshake within ``hello_timeout_s``, then the session."""
+        server = connection.server
+        try:
+            async with asyncio.timeout(self.config.hello_timeout_s):
+                await connection.handshake(self._process_request, None, SERVER)
+            if connection.protocol.state is not State.OPEN:
+                connection.transport.abort()
+                return
+            server.all_connections.add(connection)
+            connection.start_keepalive()
+            try:
+                async with connection:
+                    await self._handler(connection)
+            except Exception:
+                log.error("connection handler failed", exc_info=True)
+            finally:
+                server.all_connections.discard(connection)
+        except Exception:  # the handshake timed out or failed: nothing is left open
+            connection.transport.abort()
+        finally:
+            task = asyncio.current_task()
+            if task is not None:
+                server.handler_tasks.discard(task)
 
     # ---- one WebSocket session -----------------------------------------------------------
 
@@ -936,15 +1071,23 @@ class NavigatorServer:
         previous = loop.get_exception_handler()
         loop.set_exception_handler(self._loop_error(previous))
         _check_descriptors(cfg.max_connections)
+        trimmer = loop.create_task(self._trim_after_bursts())
         try:
-            async with serve(self._handler, cfg.host, cfg.port,
-                             process_request=self._process_request, ssl=self._ssl,
-                             max_size=HELLO_FRAME_BYTES, max_queue=2, compression=None,
-                             open_timeout=cfg.hello_timeout_s,
-                             # A burst of connections waits in the kernel, not in SYN resends
-                             # (the default backlog of 100 cost a connect 1 s of retries).
-                             backlog=max(100, cfg.max_connections),
-                             create_connection=self._connection_class()) as server:
+            if self._ssl is None:
+                listening = serve(self._handler, cfg.host, cfg.port,
+                                  process_request=self._process_request,
+                                  max_size=HELLO_FRAME_BYTES, compression=None,
+                                  open_timeout=cfg.hello_timeout_s,
+                                  # A burst of connections waits in the kernel, not in SYN
+                                  # resends (the default backlog of 100 cost a connect 1 s of
+                                  # retries).
+                                  backlog=_backlog(cfg.max_connections),
+                                  create_connection=self._tracked, **WS_OPTIONS)
+            else:
+                listener = self._tls = _TlsListener(self, self._ssl)
+                listening = WsServer(listener.create, self._tls_connection)
+                listener.ws = listening
+            async with listening as server:
                 sock = next(iter(server.sockets))
                 self.bound_port = int(sock.getsockname()[1])
                 log.info("serving %s on %s://%s:%s", cfg.name, cfg.scheme, cfg.host,
@@ -957,9 +1100,21 @@ class NavigatorServer:
                 await server.wait_closed()
         finally:
             self._halt.set()
+            trimmer.cancel()
+            self._tls = None
             loop.set_exception_handler(previous)
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._decoder.shutdown(wait=False, cancel_futures=True)
+
+    async def _trim_after_bursts(self) -> None:
+        """Reclaim memory after a burst of connections (see TRIM_AFTER_CONNECTIONS)."""
+        trim = _malloc_trim()
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(TRIM_EVERY_S)
+            if self._connections.churn >= TRIM_AFTER_CONNECTIONS:
+                self._connections.churn = 0
+                await loop.run_in_executor(None, _reclaim, trim)
 
     def stop(self) -> None:
         """Stop serving (from the server's loop): workers in simulated time wake at once."""
@@ -979,6 +1134,24 @@ def _settle(future: asyncio.Future[Reply | Error], answer: Reply | Error) -> Non
     """Answer a waiting request, unless it is answered or its session is gone."""
     if not future.done():
         future.set_result(answer)
+
+
+def _reclaim(trim: Callable[[int], object] | None) -> None:
+    """Free the cycles left behind, then hand the heap's free pages back (glibc)."""
+    gc.collect()
+    if trim is not None:
+        trim(0)
+
+
+def _malloc_trim() -> Callable[[int], object] | None:
+    """glibc's malloc_trim, or None (another C library, another system)."""
+    try:
+        import ctypes
+
+        trim = getattr(ctypes.CDLL(None), "malloc_trim", None)
+    except (ImportError, OSError, TypeError):
+        return None
+    return trim if callable(trim) else None
 
 
 def _check_descriptors(max_connections: int) -> None:
@@ -1023,6 +1196,192 @@ def request_from_wire(message: Infer) -> NavRequest:
     obs = Observation(message.round, float(message.t), message.frame, message.steps_since_last)
     return NavRequest(message.round, obs, units_from_wire(message.pending),
                       float(message.progress), message.instruction)
+
+
+def _backlog(max_connections: int) -> int:
+    """The listen backlog: a burst of connections waits in the kernel (which caps it at
+    net.core.somaxconn), not in SYN resends of a second each."""
+    return max(100, max_connections)
+
+
+def _listen(host: str, port: int, backlog: int) -> tuple[socket.socket, ...]:
+    """Listening sockets on every address of ``host`` (as asyncio's create_server binds)."""
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    sockets: list[socket.socket] = []
+    try:
+        for family, _, _, _, address in dict.fromkeys(infos):
+            sock = socket.create_server(address[:2], family=family, backlog=backlog)
+            sock.setblocking(False)
+            sockets.append(sock)
+    except OSError:
+        for sock in sockets:
+            sock.close()
+        raise
+    return tuple(sockets)
+
+
+class _Handshaking(asyncio.Protocol):
+    """The protocol of a wss:// connection while its TLS handshake runs: the WebSocket
+    connection (websockets' objects, futures) is built only once the handshake is done, and
+    takes the transport over then."""
+
+    def __init__(self, make: Callable[[], ServerConnection]) -> None:
+        self.make = make
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        connection = self.make()
+        transport.set_protocol(connection)
+        connection.connection_made(transport)
+
+
+class _TlsListener:
+    """wss://: TCP accepted here, standing in for the asyncio.Server that websockets' Server
+    wraps (``create``, ``close``, ``wait_closed``, ``is_serving``, ``sockets``).
+
+    asyncio's own TLS server makes every accepted connection an SSLProtocol at once (a
+    256 KiB buffer, zeroed), and counts it nowhere until its handshake is done: 6,000 idle TCP
+    sockets took 730 MB that stayed. Here each accepted socket is counted among the open
+    connections (the oldest unauthenticated dropped beyond ``max_connections``), waits for
+    its first byte without a TLS layer, gets one (``connect_accepted_socket``) only then, and
+    must be done with the handshake ``hello_timeout_s`` after its accept."""
+
+    def __init__(self, server: NavigatorServer, context: ssl.SSLContext) -> None:
+        self.server = server
+        self.context = context
+        self.ws: WsServer | None = None
+        self.sockets: tuple[socket.socket, ...] = ()
+        self._loop = asyncio.get_running_loop()
+        self._pre: dict[_PreTls, None] = {}  # before their TLS handshake is done, in accept order
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._serving = False
+
+    async def create(self) -> asyncio.Server:
+        """Bind and start accepting (websockets' Server calls it as its create_server)."""
+        cfg = self.server.config
+        self.sockets = _listen(cfg.host, cfg.port, _backlog(cfg.max_connections))
+        for sock in self.sockets:
+            self._loop.add_reader(sock.fileno(), self._accept, sock)
+        self._serving = True
+        return cast(asyncio.Server, self)
+
+    def _accept(self, listener: socket.socket) -> None:
+        # A few at a time: the handshakes under way move on between two batches, before
+        # newer connections can push them out (asyncio accepts a whole backlog at once).
+        for _ in range(ACCEPT_BATCH):
+            try:
+                sock, _ = listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
+                    self.server._out_of_descriptors(exc)
+                    self._loop.remove_reader(listener.fileno())
+                    self._loop.call_later(ACCEPT_RETRY_S, self._resume, listener)
+                    return
+                log.debug("accept failed: %s", exc)  # the peer gave up (ECONNABORTED)
+                continue
+            self._gate(sock)
+
+    def _resume(self, listener: socket.socket) -> None:
+        if self._serving:
+            self._loop.add_reader(listener.fileno(), self._accept, listener)
+
+    def _gate(self, sock: socket.socket) -> None:
+        """Count the connection; wait for its first byte (or drop it at the deadline)."""
+        sock.setblocking(False)
+        # asyncio sets TCP_NODELAY only on sockets whose proto says TCP; an accepted socket's
+        # is 0 (without it, every handshake waited 40 ms for a delayed ACK).
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        timeout = self.server.config.hello_timeout_s
+        pending = _PreTls(sock, self._loop.time() + timeout, self._loop, self._forget)
+        self._pre[pending] = None
+        pending.timer = self._loop.call_later(timeout, pending.abort)
+        self.server._opened(pending)  # beyond max_connections the oldest goes, not this one
+        if not pending.dropped:
+            self._readable(pending, waited=False)  # its first bytes are often there already
+
+    def oldest(self, n: int, opened_before: float | None) -> list[_PreTls]:
+        """Up to ``n`` of the connections not yet through their TLS handshake, the oldest
+        first."""
+        out: list[_PreTls] = []
+        for pending in self._pre:
+            if len(out) >= n or (opened_before is not None and pending.opened >= opened_before):
+                break
+            if not pending.dropped:
+                out.append(pending)
+        return out
+
+    def _readable(self, pending: _PreTls, waited: bool = True) -> None:
+        if waited:
+            self._loop.remove_reader(pending.sock.fileno())
+        try:
+            first = pending.sock.recv(1, socket.MSG_PEEK)
+        except (BlockingIOError, InterruptedError):
+            self._loop.add_reader(pending.sock.fileno(), self._readable, pending)
+            return
+        except OSError:
+            first = b""
+        if not first:  # closed (or reset) before its first byte: no TLS layer for it
+            pending.abort()
+            return
+        task = self._loop.create_task(self._handshake(pending))
+        pending.task = task
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _handshake(self, pending: _PreTls) -> None:
+        assert self.ws is not None
+        server = self.ws
+
+        def made() -> ServerConnection:
+            return self.server._new_connection(server, pending)
+
+        try:
+            await self._loop.connect_accepted_socket(
+                lambda: _Handshaking(made), pending.sock, ssl=self.context,
+                ssl_handshake_timeout=max(0.01, pending.deadline - self._loop.time()))
+        except (OSError, ssl.SSLError, TimeoutError) as exc:  # asyncio closed the socket
+            log.debug("TLS handshake failed: %s: %s", type(exc).__name__, exc)
+        finally:
+            pending.task = None  # no cycle through a cancelled task's traceback
+            if pending.channel is None:
+                self._forget(pending)
+            else:  # the channel is counted in its place
+                self._pre.pop(pending, None)
+                if pending.timer is not None:
+                    pending.timer.cancel()
+
+    def _forget(self, pending: _PreTls) -> None:
+        self._pre.pop(pending, None)
+        if pending.timer is not None:
+            pending.timer.cancel()
+        self.server._connections.closed(pending)
+
+    def close(self) -> None:
+        """Stop accepting; drop the connections whose TLS handshake is not done."""
+        if not self._serving:
+            return
+        self._serving = False
+        for sock in self.sockets:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(sock.fileno())
+            sock.close()
+        for pending in list(self._pre):
+            pending.abort()
+
+    async def wait_closed(self) -> None:
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    def is_serving(self) -> bool:
+        return self._serving
+
+    def get_loop(self) -> asyncio.AbstractEventLoop:
+        return self._loop
+
+    async def start_serving(self) -> None:
+        """Serving starts in :meth:`create`."""
 
 
 class ServerThread:
