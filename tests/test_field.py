@@ -232,9 +232,9 @@ def test_a_dds_robot_without_a_camera_is_refused_at_reset(
         started = time.monotonic()
         out, err = client.communicate(timeout=60)
         took = time.monotonic() - started
-    assert client.returncode == 1, (out, err)
-    assert "reset failed" in err and "image" in err and "Traceback" not in err, err
-    print(f"\nno camera -> exit 1 in {took:.2f} s: {err.strip().splitlines()[-1]}")
+    assert client.returncode == 2, (out, err)  # before any episode: as a bad input
+    assert "first reset" in err and "image" in err and "Traceback" not in err, err
+    print(f"\nno camera -> exit 2 in {took:.2f} s: {err.strip().splitlines()[-1]}")
 
 
 # ---- what stops a run between episodes: results kept, the reason said, exit 1 ----------------

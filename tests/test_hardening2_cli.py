@@ -47,8 +47,9 @@ def test_a_robot_unreachable_at_the_start_is_one_line_and_exit_2(robot: str, ser
                 str(SCALE), "--out", str(out))
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
-    assert len(lines) == 1 and lines[0].startswith("livevln: error: cannot reach the robot "
-                                                   f"(--robot {robot}"), lines
+    assert len(lines) == 1 and lines[0].startswith(
+        f"livevln: error: the robot failed its first reset, before any episode (--robot {robot}"
+    ), lines
     assert lines[0].count("Connection refused" if robot == "http" else "no odometry on") == 1
     assert done.stdout == ""  # no tables
     assert not out.exists() or not any(out.iterdir())

@@ -260,8 +260,8 @@ def reach(config: FieldConfig, robot: FieldRobot) -> None:
         robot.reset()
     except Exception as exc:
         where = f" {config.robot_url}" if config.robot_url else ""
-        raise RobotError(f"cannot reach the robot (--robot {config.robot}{where}): "
-                         f"{exc}") from None
+        raise RobotError(f"the robot failed its first reset, before any episode (--robot "
+                         f"{config.robot}{where}): {exc}") from None
 
 
 def has_camera(config: FieldConfig) -> bool:
