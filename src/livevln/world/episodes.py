@@ -235,10 +235,20 @@ def _number(value: Any, where: str, name: str, *, above: float | None = None,
     return float(value)
 
 
+MAX_COORDINATE_M = 1e6
+"""A point's coordinates are within +-1e6 m: an apartment is metres across, and a coordinate
+near 1e308 overflows the occupancy grid's cell index."""
+MAX_SCENE_DIGITS = 9
+"""apt-NNNNN: a scene id's seed has at most 9 digits (5,000 would overflow int())."""
+
+
 def _point(value: Any, where: str, name: str) -> list[float]:
     if not isinstance(value, list) or len(value) != 3 or not all(map(_finite, value)):
         raise EpisodeError(f"{where}: field '{name}' must be [x, y, z] finite numbers, got "
                            f"{value!r:.60}")
+    if any(abs(v) > MAX_COORDINATE_M for v in value):
+        raise EpisodeError(f"{where}: field '{name}' must lie within +-{MAX_COORDINATE_M:g} m, "
+                           f"got {value!r:.60}")
     return [float(v) for v in value]
 
 
@@ -277,9 +287,10 @@ def parse_episode(entry: Any, source: str, index: int) -> Episode:
                            f"whole number, got {episode_id!r:.60}")
     where = f"{source}: episode {str(episode_id)!r}"
     sid = _need(entry, "scene_id", where)
-    if not isinstance(sid, str) or not sid.startswith("apt-") or not sid[4:].isdigit():
+    if not isinstance(sid, str) or not sid.startswith("apt-") or not sid[4:].isdigit() \
+            or not sid[4:].isascii() or len(sid) - 4 > MAX_SCENE_DIGITS:
         raise EpisodeError(f"{where}: field 'scene_id' must name a generated apartment "
-                           f"(apt-NNNNN), got {sid!r:.60}")
+                           f"(apt-NNNNN, at most {MAX_SCENE_DIGITS} digits), got {sid!r:.60}")
     scene_seed = seed_of(sid)
     start = _point(_need(entry, "start_position", where), where, "start_position")
     yaw = _rotation(_need(entry, "start_rotation", where), where)
