@@ -284,3 +284,46 @@ def test_a_signal_halts_the_robot_then_writes_what_was_measured(sig: str, server
     assert "Continuity" in (out / "tables.md").read_text()
     assert json.loads((out / "manifest.json").read_text())["profiles"] == ["navida-g1"]
     assert (out / "logs" / "navida-g1_livevln_ep0.summary.json").is_file()
+
+
+# ---- item 9: what used to be a traceback is one line naming the field, exit 2 ---------------
+
+
+def _episode_file(tmp_path: Path, field: str, value: object) -> Path:
+    """val_unseen's first episode with ``field`` (a dotted path) set to ``value``."""
+    import gzip
+    from importlib import resources
+
+    raw = (resources.files("livevln.world") / "data" / "val_unseen.json.gz").read_bytes()
+    entry = json.loads(gzip.decompress(raw))["episodes"][0]
+    *parents, last = field.split(".")
+    inner = entry
+    for name in parents:
+        inner = inner[name]
+    inner[last] = value
+    path = tmp_path / "episodes.json"
+    path.write_text(json.dumps({"episodes": [entry]}))
+    return path
+
+
+@pytest.mark.parametrize(("case", "field"), [
+    ("profile nested 5,000 deep", "latency"),
+    ("start_position 1e308", "start_position"),
+    ("a scene id of 5,000 digits", "scene_id"),
+])
+def test_a_former_traceback_is_one_line_naming_the_field(case: str, field: str,
+                                                         tmp_path: Path) -> None:
+    if case.startswith("profile"):
+        path = tmp_path / "deep.toml"
+        path.write_text('version = 1\nname = "deep"\nnavigator = "navida"\n'
+                        f'latency = {"[" * 5000}{"]" * 5000}\n')
+        done = _cli("simulate", "--profile", str(path), "--episodes", "1")
+    else:
+        value = [1e308, 0.0, 0.0] if field == "start_position" else "apt-" + "1" * 5000
+        done = _cli("bench", "--split", str(_episode_file(tmp_path, field, value)),
+                    "--episodes", "1", "--runtimes", "livevln", "--profile", "navida-g1",
+                    "--out", str(tmp_path / "out"))
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith("livevln: error: "), lines[-3:]
+    assert f"field '{field}'" in lines[0], lines[0]

@@ -481,6 +481,59 @@ def _linear_fit(motion: MotionModel, kind: Kind) -> UnitTiming:
     return UnitTiming(per_step_s=two - one, overhead_s=max(0.0, 2 * one - two))
 
 
+MAX_NESTING = 16
+"""Arrays and inline tables nested deeper than this are refused before the TOML is parsed
+(tomllib recurses once per level: a few hundred levels end in RecursionError); a profile's
+values nest one level at most."""
+MAX_PROFILE_BYTES = 1 << 20
+"""A profile is a few kilobytes; a file over 1 MiB is refused before it is read."""
+
+
+def too_deep(text: str) -> tuple[str, int] | None:
+    """The first value of a TOML text nested deeper than ``MAX_NESTING`` (arrays and inline
+    tables, strings and comments skipped): its key (with its table's name) and line, or
+    None. A cheap scan, not a parser: the text's syntax is tomllib's to judge."""
+    depth, line, value = 0, 1, False  # value: after a key's '=' (or inside brackets)
+    table, key, line_start = "", "", 0
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if c == "\n":
+            line += 1
+            if depth == 0:
+                value, line_start = False, i + 1
+        elif c == "#":
+            end = text.find("\n", i)
+            i = n if end < 0 else end
+            continue
+        elif c in "\"'":
+            quote = c * 3 if text.startswith(c * 3, i) else c
+            j = i + len(quote)
+            while j < n and not text.startswith(quote, j):
+                if text[j] == "\n":
+                    if len(quote) == 1:
+                        break  # an unterminated string: tomllib's to report
+                    line += 1
+                j += 2 if c == '"' and text[j] == "\\" else 1
+            i = j if j >= n or text[j] == "\n" else j + len(quote)
+            continue
+        elif depth == 0 and not value:
+            if c == "=":
+                name = text[line_start:i].strip()
+                key, value = f"{table}.{name}" if table else name, True
+            elif c == "[" and not text[line_start:i].strip():  # a table header
+                end = text.find("\n", i)
+                table = text[i:n if end < 0 else end].split("#")[0].strip().strip("[]").strip()
+        elif c in "[{":
+            depth += 1
+            if depth > MAX_NESTING:
+                return key, line
+        elif c in "]}":
+            depth = max(0, depth - 1)
+        i += 1
+    return None
+
+
 def builtin_profiles() -> list[str]:
     folder = resources.files("livevln.adapters.timemodel") / "profiles"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
@@ -493,7 +546,11 @@ def load_profile(name_or_path: str | Path) -> Profile:
     if path.suffix == ".toml" or path.exists() or "/" in text_name:
         if not path.is_file():
             raise ProfileError(f"profile file {text_name!r} does not exist")
-        source, raw = str(path), path.read_bytes()
+        size = path.stat().st_size
+        if size > MAX_PROFILE_BYTES:
+            raise ProfileError(f"profile file {text_name!r} is {size} bytes: a profile is at "
+                               f"most {MAX_PROFILE_BYTES} (1 MiB)")
+        source, raw = str(path), path.read_bytes()[:MAX_PROFILE_BYTES + 1]
     else:
         if text_name not in builtin_profiles():
             raise ProfileError(
@@ -502,10 +559,20 @@ def load_profile(name_or_path: str | Path) -> Profile:
             )
         res = resources.files("livevln.adapters.timemodel") / "profiles" / f"{text_name}.toml"
         source, raw = f"{text_name}.toml", res.read_bytes()
+    if len(raw) > MAX_PROFILE_BYTES:  # it grew since it was measured
+        raise ProfileError(f"{source}: over {MAX_PROFILE_BYTES} bytes (1 MiB): not a profile")
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ProfileError(f"{source}: not UTF-8 text ({exc.reason})") from None
+    deep = too_deep(text)
+    if deep is not None:
+        raise ProfileError(f"{source}: field '{deep[0]}' (line {deep[1]}) nests arrays or "
+                           f"tables more than {MAX_NESTING} levels deep: not a profile")
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:  # a nesting the scan does not see (it should see them all)
+        raise ProfileError(f"{source}: nested too deeply to be read: not a profile") from None
     return parse_profile(data, source)
