@@ -327,3 +327,26 @@ def test_a_former_traceback_is_one_line_naming_the_field(case: str, field: str,
     assert done.returncode == 2, done.stderr[-2000:]
     assert len(lines) == 1 and lines[0].startswith("livevln: error: "), lines[-3:]
     assert f"field '{field}'" in lines[0], lines[0]
+
+
+def test_a_300_kb_instruction_is_cut_where_a_figure_draws_it(tmp_path: Path) -> None:
+    """The report's trajectory figure is titled with the instruction: 300 KB of it took 23 s
+    to lay out (1 MB kept bench busy past 120 s). Cut, the bench takes what a short one does
+    (the same episode, the same figures)."""
+    import time
+
+    took = {}
+    for name, text in (("short", "walk past the sofa and stop"),
+                       ("long", ("walk past the sofa and stop " * 11_000)[:300_000])):
+        folder = tmp_path / name
+        folder.mkdir()
+        split = _episode_file(folder, "instruction.instruction_text", text)
+        started = time.monotonic()
+        done = _cli("bench", "--split", str(split), "--episodes", "1", "--runtimes", "livevln",
+                    "--profile", "navida-g1", "--out", str(folder / "out"))
+        took[name] = time.monotonic() - started
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert (folder / "out" / "img" / "trajectory_navida-g1_ep0.png").stat().st_size > 1000
+    print(f"\nbench, 1 episode: {took['short']:.2f} s with a short instruction, "
+          f"{took['long']:.2f} s with 300 KB")
+    assert took["long"] < 3 * took["short"], took

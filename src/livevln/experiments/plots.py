@@ -25,6 +25,16 @@ def _pyplot() -> Any:
     return plt
 
 
+MAX_TITLE_CHARS = 240
+"""The most characters of a title a figure draws (an instruction can be a megabyte: laying out
+300 KB of title took 23 s); a longer one is cut, an ellipsis where it was."""
+
+
+def clipped(text: str, limit: int = MAX_TITLE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters, its end an ellipsis where it was cut."""
+    return text if len(text) <= limit else text[:limit - 1].rstrip() + "\u2026"
+
+
 LANE_COLOURS = {"sense": "#4c72b0", "infer": "#dd8452", "guard": "#55a868", "backup": "#c44e52",
                 "gap": "#f2c4c4"}
 
@@ -107,7 +117,7 @@ def trajectories(scene: Any, grid: Any, reference: Sequence[tuple[float, float]]
     ax.add_patch(plt.Circle(goal, 3.0, fill=False, linestyle=":", color="goldenrod"))
     ax.set_aspect("equal")
     ax.legend(fontsize=7, loc="best")
-    ax.set_title(textwrap.fill(title, 80), fontsize=8)
+    ax.set_title(textwrap.fill(clipped(title), 80), fontsize=8)
     return _save(plt, fig, path)
 
 
@@ -126,7 +136,7 @@ def odometry_paths(paths: dict[str, Sequence[Sequence[float]]], path: Path, titl
     ax.set_xlabel("x (m, odometry)")
     ax.set_ylabel("y (m, odometry)")
     ax.legend(fontsize=7, loc="best")
-    ax.set_title(textwrap.fill(title, 80), fontsize=8)
+    ax.set_title(textwrap.fill(clipped(title), 80), fontsize=8)
     return _save(plt, fig, path)
 
 
@@ -159,7 +169,7 @@ def speed_plot(series: Sequence[tuple[str, list[list[float]]]], path: Path, titl
     bottom.set_ylabel("omega (rad/s)")
     bottom.set_xlabel("time since episode start (s)")
     top.legend(fontsize=8, loc="upper right")
-    top.set_title("\n".join(textwrap.wrap(title, 120)), fontsize=9, loc="left")
+    top.set_title("\n".join(textwrap.wrap(clipped(title), 120)), fontsize=9, loc="left")
     return _save(plt, fig, path)
 
 
@@ -245,8 +255,8 @@ def pareto_chart(points: Sequence[tuple[str, float, float]], on_frontier: Sequen
                        fontsize=9, loc="left")
         ax.add_patch(Rectangle((zx[0], zy[0]), zx[1] - zx[0], zy[1] - zy[0], fill=False,
                                linestyle="--", edgecolor="0.4", linewidth=0.8, zorder=1))
-    fig.suptitle("\n".join(textwrap.wrap(title, 130, break_on_hyphens=False)), fontsize=10,
-                 x=0.01, ha="left")
+    fig.suptitle("\n".join(textwrap.wrap(clipped(title), 130, break_on_hyphens=False)),
+                 fontsize=10, x=0.01, ha="left")
     fig.tight_layout()
     avoid: list[Any] = []
     if cut is not None:
@@ -388,6 +398,6 @@ def capacity_chart(curves: dict[str, Sequence[tuple[int, float]]], limit: float,
     ax.set_yticks(ticks, [f"{t:g}" for t in ticks])
     ax.set_xlabel("robots sharing the server")
     ax.set_ylabel("waiting ratio eta_wait (%, log scale)")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(clipped(title), fontsize=10)
     ax.legend(fontsize=8)
     return _save(plt, fig, path)

@@ -179,10 +179,10 @@ def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]
     out = img / f"trajectory_{profile}_ep{episode}.png"
     paths = {name: e["trajectory"] for name, e in chosen if "trajectory" in e}
     if doc["config"].get("scenario") == "field":  # a real robot: its odometry, no world
-        from livevln.experiments.plots import odometry_paths
+        from livevln.experiments.plots import clipped, odometry_paths
 
         instruction = next((e.get("instruction", "") for _, e in chosen), "")
-        return odometry_paths(paths, out, f"{instruction} (odometry, measured)")
+        return odometry_paths(paths, out, f"{clipped(instruction, 200)} (odometry, measured)")
     from livevln.experiments.plots import trajectories
     from livevln.world.episodes import load_episodes
     from livevln.world.sim import World
