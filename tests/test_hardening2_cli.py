@@ -4,6 +4,7 @@ never follow links, and bad input is one line (real processes, real files, loopb
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -350,3 +351,32 @@ def test_a_300_kb_instruction_is_cut_where_a_figure_draws_it(tmp_path: Path) -> 
     print(f"\nbench, 1 episode: {took['short']:.2f} s with a short instruction, "
           f"{took['long']:.2f} s with 300 KB")
     assert took["long"] < 3 * took["short"], took
+
+
+ROBOT_VENV = Path(os.environ.get("LIVEVLN_ROBOT_VENV", ROOT / ".venv-robot"))
+ROBOT_PYTHON = ROBOT_VENV / "bin" / "python"
+
+
+@pytest.mark.skipif(not ROBOT_PYTHON.exists() and "LIVEVLN_ROBOT_VENV" not in os.environ,
+                    reason=f"no robot venv at {ROBOT_VENV} (make robot-install)")
+def test_report_on_the_robot_install_writes_the_tables_and_says_how_to_get_figures(
+        server: str, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    api, url = _motion_api()
+    try:
+        ran = _cli("run", "--server", server, "--robot", "http", "--robot-url", url,
+                   "--instruction", "walk to the door", "--step-limit", "4", "--time-scale",
+                   str(SCALE), "--out", str(out), python=str(ROBOT_PYTHON))
+    finally:
+        api.terminate()
+        api.wait(timeout=10)
+    assert ran.returncode == 0, ran.stderr
+    (out / "tables.md").unlink()
+    done = _cli("report", str(out), python=str(ROBOT_PYTHON))  # no matplotlib there
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("livevln report: note: no figures"), lines
+    assert "pip install '.[report]'" in lines[0]
+    assert "Continuity" in (out / "tables.md").read_text()
+    assert "Continuity" in (out / "report.html").read_text()
+    assert not (out / "img").exists()

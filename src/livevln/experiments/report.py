@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+import importlib.util
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,14 @@ def write_tables(run_dir: Path, docs: dict[str, dict[str, Any]],
     for doc in docs.values():
         parts += [to_markdown(t) for t in tables_for(doc)]
     return write_text(run_dir / "tables.md", "\n".join(parts))
+
+
+def no_figures() -> str:
+    """The note of a report written without its figures, for want of matplotlib."""
+    from livevln.adapters.extras import install_hint
+
+    return (f"no figures: they need matplotlib, which is not installed here ("
+            f"{install_hint('report')}); the tables are in tables.md and report.html")
 
 
 SIMULATE_JSON = "simulate.json"
@@ -89,35 +98,28 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
                  notes: list[str] | None = None) -> Path:
     """Write tables.md, img/*.png and report.html into ``run_dir``; returns the HTML path.
     A figure that cannot be drawn (the run's split or profile is gone, say) is left out, and
-    why is appended to ``notes`` and said on the page beside ``manifest["notes"]``."""
-    from livevln.experiments.plots import timeline, waiting_bars
+    why is appended to ``notes`` and said on the page beside ``manifest["notes"]``. Without
+    matplotlib (the robot computer's ``[robot]`` install) the tables are written alone and a
+    note says how to get the figures."""
+    from livevln.experiments.plots import waiting_bars
 
     left_out: list[str] = [] if notes is None else notes
-
-    img = subfolder(run_folder(run_dir), "img")
+    draw = importlib.util.find_spec("matplotlib") is not None
+    run_folder(run_dir)
     write_tables(run_dir, docs)
+    if not draw:
+        left_out.append(no_figures())
+    img = subfolder(run_dir, "img") if draw else run_dir / "img"
     first = next(iter(docs.values()))
     names = runtimes or tuple(n for n in ("blocking", "livevln", "livevln-ours")
                               if n in first["runtimes"]) or tuple(first["runtimes"])[:3]
     sections: list[str] = []
     bars = {p: {r: e["episode_mean"]["eta_wait"] for r, e in doc["runtimes"].items()}
             for p, doc in docs.items()}
-    waiting_bars(bars, img / "waiting_ratio.png")
+    if draw:
+        waiting_bars(bars, img / "waiting_ratio.png")
     for profile, doc in docs.items():
-        chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
-        figs: list[tuple[str, Path]] = []
-        _figure(figs, left_out, f"profile {profile}", PARETO_TITLE, pareto_figure, doc,
-                img / pareto_name(profile))
-        where = f"profile {profile}, episode {episode}"
-        if chosen:
-            _figure(figs, left_out, where,
-                    f"Per-round timeline, episode {chosen[0][1].get('episode_id', episode)}",
-                    timeline, chosen, img / f"timeline_{profile}_ep{episode}.png")
-            if "trajectory" in chosen[0][1]:
-                _figure(figs, left_out, where, "Trajectories", _trajectory_plot, doc, chosen,
-                        img, profile, episode)
-            _figure(figs, left_out, where, "Speed against time, discrete vs continuous motion",
-                    _speed_figure, doc, chosen, img, profile, episode, manifest)
+        figs = _figures(doc, profile, names, episode, img, manifest, left_out) if draw else []
         tables = "".join(to_html(t) for t in tables_for(doc))
         sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{_pictures(figs)}")
     timing = manifest.get("timing", {})
@@ -126,10 +128,34 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
              f"livevln {html.escape(str(manifest.get('livevln_version', '')))}; "
              f"{html.escape(facts)}</p>")
     body = ('<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" '
-            'alt="waiting ratio per runtime">\n' + "".join(sections))
+            'alt="waiting ratio per runtime">\n' if draw else "") + "".join(sections)
     return write_text(run_dir / "report.html",
                       _page("livevln bench", intro, [*manifest.get("notes", []), *left_out],
                             body))
+
+
+def _figures(doc: dict[str, Any], profile: str, names: tuple[str, ...], episode: int,
+             img: Path, manifest: dict[str, Any], left_out: list[str]
+             ) -> list[tuple[str, Path]]:
+    """One profile's figures of a bench or run report: the Pareto chart, and for ``episode``
+    the timeline, the trajectories and the speeds (each one that cannot be drawn: a note)."""
+    from livevln.experiments.plots import timeline
+
+    chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
+    figs: list[tuple[str, Path]] = []
+    _figure(figs, left_out, f"profile {profile}", PARETO_TITLE, pareto_figure, doc,
+            img / pareto_name(profile))
+    where = f"profile {profile}, episode {episode}"
+    if chosen:
+        _figure(figs, left_out, where,
+                f"Per-round timeline, episode {chosen[0][1].get('episode_id', episode)}",
+                timeline, chosen, img / f"timeline_{profile}_ep{episode}.png")
+        if "trajectory" in chosen[0][1]:
+            _figure(figs, left_out, where, "Trajectories", _trajectory_plot, doc, chosen,
+                    img, profile, episode)
+        _figure(figs, left_out, where, "Speed against time, discrete vs continuous motion",
+                _speed_figure, doc, chosen, img, profile, episode, manifest)
+    return figs
 
 
 def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: str,
