@@ -380,3 +380,21 @@ def test_report_on_the_robot_install_writes_the_tables_and_says_how_to_get_figur
     assert "Continuity" in (out / "tables.md").read_text()
     assert "Continuity" in (out / "report.html").read_text()
     assert not (out / "img").exists()
+
+
+def test_report_reads_a_manifest_of_other_types_without_a_traceback(tmp_path: Path) -> None:
+    """A run folder may come from anywhere: manifest fields of the wrong type are left out and
+    said, a note that is not a string is shown as its JSON."""
+    out = tmp_path / "bench"
+    assert _bench(out).returncode == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.update(notes=[{"x": 1}, "a plain note"], command={"rm": "-rf"}, timing="fast",
+                    livevln_version=7)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    done = _cli("report", str(out))
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    for said in ("'command' is not a string", "'livevln_version' is not a string",
+                 "'timing' is not an object of numbers", '{"x": 1}', "a plain note"):
+        assert said in done.stderr
+    page = (out / "report.html").read_text()
+    assert "{&quot;x&quot;: 1}" in page and "a plain note" in page

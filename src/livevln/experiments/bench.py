@@ -278,9 +278,34 @@ def load_run(run_dir: Path) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
     if not manifest:
         from_logs = (run_dir / "logs").is_dir()
         manifest = {"command": "(rebuilt from event logs)" if from_logs else "(unknown)"}
-    manifest = {**manifest, "profiles": list(docs), "notes": [*manifest.get("notes", []),
-                                                              *notes]}
+    manifest = _checked_manifest(manifest, notes)
+    manifest = {**manifest, "profiles": list(docs), "notes": [*manifest["notes"], *notes]}
     return docs, manifest
+
+
+def _checked_manifest(manifest: dict[str, Any], notes: list[str]) -> dict[str, Any]:
+    """The manifest's fields that the tables and the report read, as the types they read them
+    as (a run folder may come from anywhere): a field of another type is left out, and said in
+    ``notes``; a note that is not a string is kept as its JSON."""
+    checked = dict(manifest)
+    for key in ("command", "livevln_version"):
+        if key in checked and not isinstance(checked[key], str):
+            notes.append(f"manifest.json: '{key}' is not a string; left out")
+            del checked[key]
+    timing = checked.get("timing", {})
+    if not (isinstance(timing, dict) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in timing.values())):
+        notes.append("manifest.json: 'timing' is not an object of numbers; left out")
+        checked.pop("timing")
+    if "config" in checked and not isinstance(checked["config"], dict):
+        notes.append("manifest.json: 'config' is not an object; left out")
+        del checked["config"]
+    given = checked.get("notes", [])
+    if not isinstance(given, list):
+        notes.append("manifest.json: 'notes' is not a list; left out")
+        given = []
+    checked["notes"] = [n if isinstance(n, str) else json.dumps(n) for n in given]
+    return checked
 
 
 def _read_json(path: Path) -> tuple[Any, str | None]:
