@@ -20,7 +20,8 @@ Scenarios (``--only NAME[,NAME]``; default: all, in this order):
               B while the same attack hits A; B's figures are what this machine's CPU
               contention alone costs (aliases: first-frames, pending)
   guess       wrong tokens in a tight loop from one address for ``--guess-s``: attempts per
-              second, the codes (``backoff``), and legitimate hellos from 127.0.0.1 meanwhile
+              second (each answered once the address's backoff is over), the codes, and
+              legitimate hellos from 127.0.0.1 meanwhile
   seed        an authenticated ``reset`` whose ``seed`` is a list of 1,900 integers
   token-type  hellos whose token is an int, a list, nil or a non-ASCII string
   delay       simulated model time of 1e9 s for one session (workers=2, ``--max-delay``):
@@ -32,9 +33,10 @@ Scenarios (``--only NAME[,NAME]``; default: all, in this order):
   sigterm     SIGTERM with 4 sessions open, both workers asleep in 30 s of simulated time
   tls-idle    a wss:// server (a self-signed certificate made with ``openssl``): ``--tls-sockets``
               TCP connections (from a hostile process) that never finish the TLS handshake,
-              first idle (nothing sent), then each with the first bytes of a ClientHello, held
-              ``--tls-hold-s`` once all are open: the server's RSS before, at its peak and
-              ``--tls-settle-s`` after they closed, /healthz (HTTPS, a new connection each) and a new session meanwhile
+              first idle (nothing sent), then each with the first bytes of a ClientHello
+              (``--tls-phases``), held ``--tls-hold-s`` once all are open: the server's RSS
+              before, at its peak and ``--tls-settle-s`` after they closed, /healthz (HTTPS, a
+              new connection each) and a new session meanwhile
   pipeline    an authenticated session pipelining infers as fast as it can send them for
               ``--pipeline-s``, reconnecting whenever it is closed: the frames it sent, the
               ``rate_limited`` errors it got back, how its sessions ended; a legitimate session
@@ -124,12 +126,22 @@ SCENARIOS = ("hostile", "guess", "seed", "token-type", "delay", "sessions", "fds
 ALIASES = {"first-frames": "hostile", "pending": "hostile", "idle": "sessions"}
 
 
-# --quick: one hostile process of each kind attacking once, the waits and timeouts shortened,
-# fewer sockets against a lower descriptor limit (still beyond it).
-QUICK = {"repeat": 1, "frames": 1, "pending": 1, "idle_s": 0.5, "guess_s": 1.0,
+# --quick: one hostile process of each kind attacking once (no control run), the waits and
+# timeouts shortened, fewer sockets against a lower descriptor limit (still beyond it), one
+# phase of tls-idle and of jpeg.
+QUICK = {"repeat": 1, "control": False, "frames": 1, "pending": 1, "idle_s": 0.5, "guess_s": 1.0,
          "max_delay": 0.5, "idle_timeout": 0.5, "max_sessions": 2, "sockets": 200,
-         "nofile": 128, "tls_sockets": 400, "tls_hold_s": 0.3, "tls_settle_s": 1.3, "pipeline_s": 1.0, "jpeg_sessions": 2,
-         "jpeg_s": 1.0, "jpeg_sides": "4096", "hello_s": 1.5}
+         "nofile": 128, "tls_sockets": 400, "tls_phases": "hello", "tls_hold_s": 0.3,
+         "tls_settle_s": 1.3,
+         "pipeline_s": 0.7, "jpeg_sessions": 2, "jpeg_s": 0.7, "jpeg_sides": "4096",
+         "hello_s": 1.2}
+
+
+def _quick_option(name: str, value: object) -> str:
+    flag = name.replace("_", "-")
+    if isinstance(value, bool):
+        return f"--{flag}" if value else f"--no-{flag}"
+    return f"--{flag} {value if isinstance(value, str) else f'{value:g}'}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,6 +193,9 @@ class Args:
     tls_sockets: int = field(default=6_000, metadata={"metavar": "N", "help": (
         "tls-idle: TCP connections that never finish the TLS handshake (the server's "
         "RLIMIT_NOFILE is raised above them)")})
+    tls_phases: str = field(default="idle,hello", metadata={"metavar": "PHASE[,PHASE]", "help": (
+        "tls-idle: idle (the sockets send nothing) and hello (each sends a ClientHello's first "
+        "bytes)")})
     tls_hold_s: float = field(default=1.0, metadata={"metavar": "S", "help": (
         "tls-idle: how long the sockets are held once all are open")})
     tls_settle_s: float = field(default=2.0, metadata={"metavar": "S", "help": (
@@ -210,9 +225,8 @@ class Args:
     logs: str = field(default="", metadata={"metavar": "DIR", "help": (
         "write every server's log there (LABEL.log); default: kept in memory only")})
     quick: bool = field(default=False, metadata={"help": (
-        "a smoke run of every scenario (about 17 s on 2 cores): "
-        + " ".join(f"--{k.replace('_', '-')} {v if isinstance(v, str) else f'{v:g}'}"
-                   for k, v in QUICK.items())
+        "a smoke run of every scenario (about 26 s on 2 cores): "
+        + " ".join(_quick_option(k, v) for k, v in QUICK.items())
         + " (options given as well win); the same verdicts; tests/test_benchmarks.py runs it")})
 
 
@@ -221,7 +235,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
-        shown = "" if f.name in ("only", "logs", "jpeg_sides") else f" (default: {f.default})"
+        shown = ("" if f.name in ("only", "logs", "jpeg_sides", "tls_phases")
+                 else f" (default: {f.default})")
         helptext = f.metadata["help"] + shown
         if f.name == "quick":
             parser.add_argument(flag, action="store_true", help=f.metadata["help"])
@@ -254,6 +269,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
         sides = []
     if not sides or not all(16 <= n <= 8192 for n in sides):
         parser.error("--jpeg-sides: comma-separated sides of 16..8192 pixels")
+    phases = args.tls_phases.split(",")
+    if not phases or not set(phases) <= {"idle", "hello"}:
+        parser.error("--tls-phases: idle, hello or both, comma-separated")
     return args
 
 
@@ -897,13 +915,13 @@ def scenario_guess(args: Args, token: str) -> Scenario:
               flush=True)
         sc.check(bool(guess) and answers["welcome"] == 0 and total > 0,
                  f"no wrong token welcomed ({total} tried)")
-        sc.check(answers["error backoff"] > 0 and answers["error bad_token"] < total / 2,
-                 f"backoff engaged: {answers['error bad_token']} compared, "
-                 f"{answers['error backoff']} answered backoff")
+        sc.check(0 < total <= 3 * args.guess_s + 3,
+                 f"wrong tokens answered ever later: {total} in {elapsed:.1f} s "
+                 f"({answers['error bad_token']} bad_token)")
         sc.check(len(times) == len(legit), f"{len(times)}/{len(legit)} legitimate hellos "
                                            "welcomed")
         sc.server(srv, args)
-    sc.summary = (f"{total / elapsed:.0f} tries/s, {answers['error bad_token']} compared; "
+    sc.summary = (f"{total / elapsed:.1f} tries/s, {answers['error bad_token']} compared; "
                   f"legit hello max {ms(max(times, default=float('nan')))}")
     return sc
 
@@ -1357,11 +1375,12 @@ def scenario_tls_idle(args: Args, token: str) -> Scenario:
             poller.start()
             time.sleep(args.idle_s)
             idle = rtts(poller.take()[3:])
-            phases = [("idle", tls_phase(srv, poller, token, context, "127.0.0.2", args,
-                                         b"")),
-                      ("ClientHello started", tls_phase(srv, poller, token, context,
-                                                        "127.0.0.3", args,
-                                                        CLIENT_HELLO_START))]
+            wanted = args.tls_phases.split(",")
+            phases = [(what, tls_phase(srv, poller, token, context, source, args, first))
+                      for name, what, source, first in (
+                          ("idle", "idle", "127.0.0.2", b""),
+                          ("hello", "ClientHello started", "127.0.0.3", CLIENT_HELLO_START))
+                      if name in wanted]
             poller.stop()
             print(f"tls-idle: wss:// server (max_connections 256, RLIMIT_NOFILE {nofile}); "
                   f"/healthz over HTTPS every {ms(args.period)}, idle p50 {ms(pct(idle, 50))} "
@@ -1498,13 +1517,16 @@ def scenario_pipeline(args: Args, token: str) -> Scenario:
 
 
 def _picture(width: int, height: int) -> Any:
-    """A picture with gradients, a pattern and a little noise (compresses like a photo)."""
+    """A picture with gradients, a pattern and a little noise (compresses like a photo),
+    tiled from one of at most 512x512 pixels."""
     import numpy as np
 
-    y, x = np.mgrid[0:height, 0:width]
-    rgb = np.stack([x * 255 // width, y * 255 // height, (x ^ y) & 0xFF], -1)
+    w, h = min(width, 512), min(height, 512)
+    y, x = np.mgrid[0:h, 0:w]
+    rgb = np.stack([x * 255 // w, y * 255 // h, (x ^ y) & 0xFF], -1)
     noise = np.random.default_rng(0).integers(-8, 8, rgb.shape)
-    return np.clip(rgb + noise, 0, 255).astype(np.uint8)
+    tile = np.clip(rgb + noise, 0, 255).astype(np.uint8)
+    return np.tile(tile, (-(-height // h), -(-width // w), 1))[:height, :width]
 
 
 @cache

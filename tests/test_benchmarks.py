@@ -108,9 +108,9 @@ def test_fuzz_wire_quick() -> None:
 def test_hostile_clients_quick() -> None:
     out = quick("hostile_clients")
     for scenario in ("hostile", "guess", "seed", "token-type", "delay", "sessions", "fds",
-                     "sigterm"):
+                     "sigterm", "tls-idle", "pipeline", "jpeg", "hellos"):
         assert re.search(rf"^{scenario} +PASS ", out, re.M), scenario
-    assert "8/8 scenarios passed" in out and "FAILED" not in out
+    assert "12/12 scenarios passed" in out and "FAILED" not in out
     positive(*numbers(rf"guess +PASS +{NUMBER} tries/s", out))
 
 

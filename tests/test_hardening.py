@@ -423,30 +423,29 @@ def test_a_session_sending_too_many_bytes_is_read_more_slowly_and_others_are_not
         assert time.perf_counter() - started > 0.6
 
 
-def test_failed_authentications_back_off_per_address() -> None:
-    """The review: 324 wrong tokens per second from one thread, each one compared."""
-    with _server(auth_backoff_s=0.2, auth_backoff_max_s=1.0) as server:
+def test_wrong_tokens_are_answered_ever_later_and_a_right_one_at_once() -> None:
+    """The first review: 324 wrong tokens per second from one thread, each one answered at
+    once. The second: with those refused unchecked ("backoff"), a wrong hello every 0.4 s
+    from a robot's own address kept most of the robot's right hellos out."""
+    with _server(auth_backoff_s=1.0, auth_backoff_max_s=2.0) as server:
         url = server.url
         _, answer = _hello(url, "127.0.0.2", token="wrong")
-        assert answer.code == "bad_token" and "retry in 0.2 s" in answer.message
-        _, answer = _hello(url, "127.0.0.2", token=TOKEN)  # even the right one: not compared
-        assert answer.code == "backoff" and "retry in" in answer.message
-        _, answer = _hello(url, "127.0.0.3", token=TOKEN)  # another address is not affected
-        assert isinstance(answer, Welcome)
-        time.sleep(0.25)
-        _, answer = _hello(url, "127.0.0.2", token="wrong")  # the second failure: 0.4 s
-        assert answer.code == "bad_token" and "retry in 0.4 s" in answer.message
-        # A guessing loop from one address: almost every attempt is refused without a compare.
+        assert answer.code == "bad_token" and "answered after 1.0 s" in answer.message
+        started = time.perf_counter()
+        _, answer = _hello(url, "127.0.0.2", token="wrong again")  # held for the backoff
+        held = time.perf_counter() - started
+        assert answer.code == "bad_token" and held > 0.8, (answer, held)
+        started = time.perf_counter()
+        _, answer = _hello(url, "127.0.0.2", token=TOKEN)  # the same address, the right token
+        assert isinstance(answer, Welcome) and time.perf_counter() - started < held
+        # A guessing loop from one address gets an answer per backoff, never a welcome.
         codes: list[str] = []
-        deadline = time.monotonic() + 1.0
+        deadline = time.monotonic() + 1.5
         while time.monotonic() < deadline:
             ws, answer = _hello(url, "127.0.0.4", token="guess")
             codes.append(answer.code)
             ws.close()
-        assert codes.count("bad_token") <= 3 and codes.count("backoff") >= 5, codes
-        time.sleep(0.45)
-        _, answer = _hello(url, "127.0.0.2", token=TOKEN)
-        assert isinstance(answer, Welcome)  # a success clears the address
+        assert set(codes) == {"bad_token"} and len(codes) <= 3, codes
 
 
 def test_idle_sockets_beyond_max_connections_do_not_delay_a_handshake() -> None:

@@ -13,19 +13,33 @@ from __future__ import annotations
 import asyncio.sslproto
 import contextlib
 import gc
+import io
 import shutil
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
+from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator, ServerError
 from livevln.adapters.navigators.served import null_factory
-from livevln.adapters.transport.protocol import Hello, Welcome, decode, encode
+from livevln.adapters.transport.protocol import (
+    Error,
+    Hello,
+    Infer,
+    Ready,
+    Reply,
+    Reset,
+    Welcome,
+    decode,
+    encode,
+)
 from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
 from livevln.core.variants import PRESETS
 
@@ -126,3 +140,129 @@ def test_a_tls_handshake_that_stalls_is_dropped_at_the_hello_timeout(
             with contextlib.suppress(ConnectionResetError):
                 assert sock.recv(1024) == b""
         assert _live_tls_layers() == 0
+
+
+# ---- item 7: fairness and abuse -----------------------------------------------------------
+
+
+def _connect(url: str, src: str = "127.0.0.1") -> ClientConnection:
+    return connect(url, open_timeout=10, close_timeout=2, max_size=None, compression=None,
+                   source_address=(src, 0)).__enter__()
+
+
+def _session(url: str, src: str = "127.0.0.1") -> ClientConnection:
+    ws = _connect(url, src)
+    ws.send(encode(Hello(token=TOKEN)))
+    assert isinstance(_recv(ws), Welcome)
+    ws.send(encode(Reset()))
+    assert isinstance(_recv(ws), Ready)
+    return ws
+
+
+def _recv(ws: ClientConnection, timeout: float = 10.0) -> Any:
+    data = ws.recv(timeout=timeout)
+    assert isinstance(data, bytes)
+    return decode(data)
+
+
+def _served(ws: ClientConnection, round_: int, frame: dict[str, Any] | None = None) -> bool:
+    ws.send(encode(Infer(round_, 0.0, frame or {"pose": [0.0, 0.0, 0.0]})))
+    answer = _recv(ws)
+    return isinstance(answer, Reply) and answer.round == round_
+
+
+def _jpeg(width: int, height: int, progressive: bool = False) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (width, height), (90, 120, 150)).save(buf, format="JPEG",
+                                                           progressive=progressive)
+    return buf.getvalue()
+
+
+def test_a_pipelining_session_is_closed_after_a_bounded_number_of_violations() -> None:
+    """The probe: a session pipelining 24k messages a second got 203k rate_limited frames
+    back and kept its session."""
+    with _server(rate_per_s=5.0, rate_burst=3, max_rate_violations=5) as server:
+        flood, other = _session(server.url, "127.0.0.2"), _session(server.url)
+        for r in range(200):
+            with contextlib.suppress(ConnectionClosed):
+                flood.send(encode(Infer(r, 0.0, {"pose": [0.0, 0.0, 0.0]})))
+        codes: list[str] = []
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                answer = _recv(flood)
+                codes.append(answer.code if isinstance(answer, Error) else "reply")
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+        assert 1 <= codes.count("rate_limited") <= 10 and len(codes) <= 16, codes
+        assert _served(other, 0)  # the other session is served meanwhile
+
+
+def test_a_jpeg_too_big_is_refused_from_its_header_and_a_sessions_pixels_are_paced() -> None:
+    """The probe: 4 sessions sending 4096x4096 progressive JPEGs took another session's p50
+    from 6 to 202 ms and RSS to 930 MB: each was decoded in full (16.7 Mpixel allowed)."""
+    with _server(max_image_pixels=1_000_000, rate_pixels_per_s=1_000_000.0) as server:
+        big, heavy, light = (_session(server.url, f"127.0.0.{k}") for k in (2, 3, 4))
+        big.send(encode(Infer(0, 0.0, {"rgb_jpeg": _jpeg(4096, 4096, progressive=True)})))
+        refused = _recv(big)
+        assert isinstance(refused, Error) and refused.code == "malformed"
+        assert "a JPEG image of 4096x4096 pixels exceeds 1000000" in refused.message
+        assert _served(big, 1)  # the session goes on
+        frame = {"rgb_jpeg": _jpeg(1000, 1000)}  # at the cap: decoded, a second's share each
+        started = time.perf_counter()
+        for r in range(5):  # 5 Mpixel against a burst of 2 and 1 Mpixel/s: 3 s of pacing
+            assert _served(heavy, r, frame)
+        paced = time.perf_counter() - started
+        started = time.perf_counter()
+        assert _served(light, 0, {"rgb_jpeg": _jpeg(64, 48)})
+        assert paced > 2.0 and time.perf_counter() - started < paced / 2
+
+
+def test_wrong_hellos_from_a_robots_address_never_keep_its_right_token_out() -> None:
+    """The probe: one wrong hello every 0.4 s from an address answered most of the right
+    hellos from there with backoff, unchecked, and `livevln run` exited 2."""
+    with _server(auth_backoff_s=0.5, auth_backoff_max_s=4.0) as server:
+        stop = threading.Event()
+
+        def guess() -> None:
+            while not stop.is_set():
+                with contextlib.suppress(Exception):
+                    ws = _connect(server.url)
+                    ws.send(encode(Hello(token="wrong")))
+                    ws.recv(timeout=10)
+                    ws.close()
+                stop.wait(0.1)
+
+        guesser = threading.Thread(target=guess, daemon=True)
+        guesser.start()
+        try:
+            for _ in range(5):  # each within the backoff the guesses before it caused
+                time.sleep(0.3)
+                nav = RemoteNavigator(RemoteConfig(server.url, token=TOKEN))
+                assert nav.connect().navigator == "null"
+                nav.close()
+        finally:
+            stop.set()
+            guesser.join(timeout=15)
+
+
+def test_the_client_retries_a_busy_server_within_its_deadline() -> None:
+    """`livevln run` told to wait (busy, or backoff from an older server) gave up at once."""
+    with _server(max_sessions=1) as server:
+        first = RemoteNavigator(RemoteConfig(server.url, token=TOKEN))
+        first.connect()
+        timer = threading.Timer(0.6, first.close)
+        timer.start()
+        try:
+            second = RemoteNavigator(RemoteConfig(server.url, token=TOKEN,
+                                                  connect_timeout_s=5.0))
+            assert second.connect().navigator == "null"  # busy, then welcomed once it left
+            second.close()
+        finally:
+            timer.cancel()
+            first.close()
+        with pytest.raises(ServerError, match="busy"):  # past the deadline: one line
+            hog = RemoteNavigator(RemoteConfig(server.url, token=TOKEN))
+            hog.connect()
+            RemoteNavigator(RemoteConfig(server.url, token=TOKEN,
+                                         connect_timeout_s=0.5)).connect()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import ssl
 import threading
 import time
@@ -62,7 +63,20 @@ def loss_reason(exc: BaseException) -> str:
 
 class ServerError(LiveVLNError):
     """The server refused us (bad token, wrong protocol, bad episode, busy, backoff) or the
-    TLS handshake failed; the message says what to fix, in one line."""
+    TLS handshake failed; the message says what to fix, in one line. ``retry_s``: for a
+    refusal that passes (``busy``, ``backoff``), when to try again; None for one that does
+    not."""
+
+    def __init__(self, message: str, retry_s: float | None = None) -> None:
+        super().__init__(message)
+        self.retry_s = retry_s
+
+
+TRANSIENT = ("busy", "backoff")
+"""Refusals a client retries within its deadline: the server is full, or (servers before
+this one) its address backs off after failed authentications."""
+
+_RETRY_IN = re.compile(r"retry in ([0-9]+(?:\.[0-9]+)?) s")
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,8 +157,24 @@ class RemoteNavigator:
 
     def connect(self, deadline: float | None = None) -> Welcome:
         """Open the session (raises ServerError when refused or when TLS fails, OSError when
-        unreachable), within ``connect_timeout_s`` and, when given, by ``deadline`` (a
-        ``time.monotonic()`` instant: a call's own deadline)."""
+        unreachable): each attempt within ``connect_timeout_s``; a refusal that passes
+        (``busy``, ``backoff``) is tried again when the server says, until ``deadline`` (a
+        ``time.monotonic()`` instant: a call's own deadline) or without one for
+        ``connect_timeout_s``."""
+        if deadline is None:
+            deadline = time.monotonic() + self.config.connect_timeout_s
+        while True:
+            try:
+                return self._open(deadline)
+            except ServerError as exc:
+                left = deadline - time.monotonic()
+                if exc.retry_s is None or exc.retry_s >= left:
+                    raise
+                log.info("%s; retrying in %.1f s", exc, exc.retry_s)
+                time.sleep(exc.retry_s)
+
+    def _open(self, deadline: float | None = None) -> Welcome:
+        """One attempt at opening the session (see :meth:`connect`)."""
         self.close()
         timeout = self.config.connect_timeout_s
         if deadline is not None:
@@ -172,7 +202,12 @@ class RemoteNavigator:
             raise ServerError(f"handshake with {self.config.url} failed: {exc}") from None
         if isinstance(answer, Error):
             ws.close()
-            raise ServerError(f"server refused the session: {answer.code}: {answer.message}")
+            retry: float | None = None
+            if answer.code in TRANSIENT:
+                said = _RETRY_IN.search(answer.message)
+                retry = max(self.config.backoff_s, float(said.group(1)) if said else 0.0)
+            raise ServerError(f"server refused the session: {answer.code}: {answer.message}",
+                              retry)
         if not isinstance(answer, Welcome):
             ws.close()
             raise ServerError(f"expected welcome, got {type(answer).__name__}")
@@ -242,7 +277,7 @@ class RemoteNavigator:
                     return False
                 time.sleep(self._next_attempt - now)
             try:  # within the call's deadline: a reconnect must not outlast the call
-                self.connect(deadline)
+                self._open(deadline)
                 if self._reset is not None:
                     self._send_reset(deadline)
                 self.reconnects += 1
@@ -253,7 +288,8 @@ class RemoteNavigator:
                 self.close()
                 self.failures.append(f"reconnect: {type(exc).__name__}: {exc}")
                 self._lost(exc)
-                self._next_attempt = time.monotonic() + self._backoff
+                self._next_attempt = time.monotonic() + max(
+                    self._backoff, getattr(exc, "retry_s", None) or 0.0)
                 self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
                 if time.monotonic() >= deadline:
                     return False

@@ -38,6 +38,7 @@ class FieldError(RemoteProtocolError):
     def __init__(self, where: str, problem: str) -> None:
         super().__init__(f"{where}: {problem}" if where else problem)
         self.where = where
+        self.round: int | None = None  # the message's round, when it was readable
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,6 +228,55 @@ def jpeg_encode(rgb: np.ndarray, quality: int = 85) -> bytes:
 MAX_PIXELS = 4096 * 4096
 """Largest image :func:`jpeg_decode` decodes: a few hundred bytes of JPEG header can claim a
 gigapixel image, and decoding it would allocate gigabytes."""
+
+MAX_JPEG_SEGMENTS = 128
+"""Marker segments :func:`jpeg_size` reads before the frame header (a camera's JPEG has a
+dozen: APP0/APP1, quantization and Huffman tables)."""
+
+# Start-of-frame markers (baseline, extended, progressive, lossless; Huffman or arithmetic):
+# every 0xC0..0xCF but DHT (C4), JPG (C8) and DAC (CC).
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """A JPEG's (width, height) from its frame header, read without decoding anything (a few
+    dozen bytes of marker segments, at most MAX_JPEG_SEGMENTS of them); anything that is not
+    a JPEG with a frame header before its first scan is a RemoteProtocolError "not a JPEG
+    image: ..."."""
+    view = memoryview(data)
+    end = len(view)
+    if bytes(view[:2]) != b"\xff\xd8":
+        raise RemoteProtocolError("not a JPEG image: no start-of-image marker")
+    pos, segments = 2, 0
+    while pos + 4 <= end:
+        if view[pos] != 0xFF:
+            raise RemoteProtocolError(f"not a JPEG image: no marker at byte {pos}")
+        marker = view[pos + 1]
+        if marker == 0xFF:  # a fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):
+            raise RemoteProtocolError("not a JPEG image: no frame header before the scan")
+        segments += 1
+        if segments > MAX_JPEG_SEGMENTS:
+            raise RemoteProtocolError(f"not a JPEG image: more than {MAX_JPEG_SEGMENTS} "
+                                      "segments before the frame header")
+        length = int.from_bytes(view[pos + 2:pos + 4], "big")
+        if length < 2:
+            raise RemoteProtocolError("not a JPEG image: a segment shorter than its length")
+        if marker in _SOF:
+            if pos + 9 > end or length < 7:
+                break
+            height = int.from_bytes(view[pos + 5:pos + 7], "big")
+            width = int.from_bytes(view[pos + 7:pos + 9], "big")
+            if not width or not height:
+                raise RemoteProtocolError(f"not a JPEG image: a frame of {width}x{height}")
+            return width, height
+        pos += 2 + length
+    raise RemoteProtocolError("not a JPEG image: truncated before its frame header")
 
 
 def jpeg_decode(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray:

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from livevln.adapters.transport.codec import Bounds, pack, printable, unpack
+from livevln.adapters.transport.codec import MAX_PIXELS, Bounds, jpeg_size, pack, printable, unpack
 from livevln.adapters.transport.codec import FieldError as FieldError  # re-exported
 from livevln.core.errors import RemoteProtocolError
 from livevln.core.units import MAX_STEPS, ActionUnit, Kind
@@ -38,12 +38,14 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 @dataclass(frozen=True, slots=True)
 class Limits:
     """What a decoder accepts: the frame limit, the navigator's horizon (a request's pending
-    prefix and a reply's units hold at most ``2 * horizon`` units) and the objects one frame
-    may hold in all."""
+    prefix and a reply's units hold at most ``2 * horizon`` units), the objects one frame
+    may hold in all, and the pixels a frame's JPEG may claim in its header (refused before
+    anything decodes it)."""
 
     max_frame_bytes: int = MAX_FRAME_BYTES
     horizon: int = 64
     max_objects: int = 16_384
+    max_image_pixels: int = MAX_PIXELS
 
     @property
     def max_units(self) -> int:
@@ -282,6 +284,13 @@ def _frame(value: Any, where: str, limits: Limits) -> dict[str, Any]:
         if len(jpeg) > limits.max_frame_bytes:
             raise FieldError(f"{where}.rgb_jpeg", f"{len(jpeg)} bytes, more than "
                                                   f"{limits.max_frame_bytes}")
+        try:
+            width, height = jpeg_size(jpeg)
+        except RemoteProtocolError as exc:
+            raise FieldError(f"{where}.rgb_jpeg", str(exc)) from None
+        if width * height > limits.max_image_pixels:
+            raise FieldError(f"{where}.rgb_jpeg", f"a JPEG image of {width}x{height} pixels "
+                                                  f"exceeds {limits.max_image_pixels}")
     if "bumped" in out:
         _bool(out["bumped"], f"{where}.bumped", limits)
     return out
@@ -360,5 +369,11 @@ def decode(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
                and f.default_factory is dataclasses.MISSING]
     if missing:
         raise FieldError(name, f"missing field(s) {', '.join(missing)}")
-    values = {key: checks[key](value, f"{name}.{key}", limits) for key, value in raw.items()}
+    try:
+        values = {key: checks[key](value, f"{name}.{key}", limits) for key, value in raw.items()}
+    except FieldError as exc:  # an error about a request names its round when it can
+        round_ = raw.get("round")
+        if type(round_) is int and 0 <= round_ <= INT64_MAX:
+            exc.round = round_
+        raise
     return cls(**values)

@@ -63,7 +63,7 @@ from websockets.http11 import SERVER
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
-from livevln.adapters.transport.codec import printable
+from livevln.adapters.transport.codec import jpeg_size, printable
 from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
 from livevln.adapters.transport.protocol import (
     HELLO_FRAME_BYTES,
@@ -109,6 +109,11 @@ INLINE_DECODE_BYTES = 4 * 1024
 OVERSIZED_LINGER_S = 1.0
 """How long a connection whose first frame was oversized stays open, unread, for its peer to
 read the close (1009) before it is dropped."""
+
+HEAVY_FRACTION = 4
+"""A request whose JPEG claims over ``max_image_pixels / HEAVY_FRACTION`` pixels is a big one:
+at most half the workers decode big ones at once. 4 sessions sending 2048x2048 progressive
+JPEGs held all 4 workers, and a robot's 640x480 frames waited for one (p50 45 ms)."""
 
 ACCEPT_BATCH = 16
 """wss://: connections accepted per wake-up of the listening socket."""
@@ -292,11 +297,24 @@ class ServerConfig:
     idle_timeout_s: float | None = 300.0  # an authenticated session silent this long is closed
     rate_per_s: float = 100.0  # messages per second per session, on average...
     rate_burst: int = 200  # ...and at once; beyond: an error "rate_limited", the frame dropped
+    # A session whose frames are dropped for the rate this many times in quick succession
+    # (the allowance refills at one a second) is closed (1008): a client pipelining 24k
+    # messages a second got 203k "rate_limited" frames back.
+    max_rate_violations: int = 50
     # Bytes per second per session (bursts of two full frames): beyond, the server reads the
     # session's frames more slowly and TCP pushes back on its sender.
     rate_bytes_per_s: float = 8 * 1024 * 1024
-    # After the n-th failed authentication in a row from an address, refuse it ("backoff")
-    # for auth_backoff_s * 2**(n-1) seconds, at most auth_backoff_max_s (0: no backoff).
+    # A frame's JPEG may claim at most this many pixels in its header (refused before it is
+    # decoded: 2048x2048; a 4096x4096 progressive JPEG took 220 ms and 150 MB to decode)...
+    max_image_pixels: int = 4 * 1024 * 1024
+    # ...and a session's JPEGs this many pixels per second (bursts of two of the largest):
+    # beyond, its frames are read more slowly, so that no session takes more than its share
+    # of the decoding (a 640x480 robot at 10 Hz sends 3 Mpixel/s).
+    rate_pixels_per_s: float = 10e6
+    # After the n-th wrong token in a row from an address, its next wrong tokens are answered
+    # (bad_token) only once auth_backoff_s * 2**(n-1) seconds have passed, at most
+    # auth_backoff_max_s (0: at once). Every hello is checked: a right token is welcomed at
+    # once, whatever its address did before.
     auth_backoff_s: float = 0.5
     auth_backoff_max_s: float = 60.0
     # Batching, off by default (max_batch 1). Infer requests of different sessions whose
@@ -314,7 +332,9 @@ class ServerConfig:
                     "hello_timeout_s": self.hello_timeout_s, "max_sessions": self.max_sessions,
                     "max_connections": self.max_connections, "rate_per_s": self.rate_per_s,
                     "rate_burst": self.rate_burst, "rate_bytes_per_s": self.rate_bytes_per_s,
-                    "max_batch": self.max_batch}
+                    "max_batch": self.max_batch, "max_rate_violations": self.max_rate_violations,
+                    "max_image_pixels": self.max_image_pixels,
+                    "rate_pixels_per_s": self.rate_pixels_per_s}
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"server.{name} must be positive, got {value}")
@@ -400,6 +420,8 @@ class _Session:
     id: str
     bucket: TokenBucket  # messages
     inflow: TokenBucket  # bytes
+    pixels: TokenBucket  # JPEG pixels
+    violations: TokenBucket  # frames dropped for the rate, before the session is closed
     peer: str = "?"
     opened: float = 0.0  # monotonic
     navigator: Navigator | None = None
@@ -454,8 +476,12 @@ class NavigatorServer:
         self._pool = ThreadPoolExecutor(max_workers=config.workers,
                                         thread_name_prefix="livevln-infer")
         self._decoder = ThreadPoolExecutor(max_workers=2, thread_name_prefix="livevln-decode")
+        # Requests whose JPEG is big (over max_image_pixels / HEAVY_FRACTION) take one of
+        # half the workers: the rest stay free for the others' frames.
+        self._heavy = asyncio.Semaphore(max(1, config.workers // 2))
         self._limits = Limits(max_frame_bytes=config.max_frame_bytes,
-                              horizon=config.preset.horizon)
+                              horizon=config.preset.horizon,
+                              max_image_pixels=config.max_image_pixels)
         self._auth = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
         self._connections: Connections[_Droppable] = Connections()
         self._throttle = LogThrottle(1.0)
@@ -658,16 +684,10 @@ class NavigatorServer:
         except (TimeoutError, ChannelClosed) as exc:
             oversized = isinstance(exc, ChannelClosed) and exc.oversized
             if oversized:  # reset at once: reading the rest to its end would cost as much
-                self._auth.failed(host, time.monotonic())
                 ws.abort()
             log.info("connection from %s dropped before its hello (%s)", _peer(ws),
                      "timeout" if isinstance(exc, TimeoutError) else
                      f"a first frame over {HELLO_FRAME_BYTES} bytes" if oversized else "closed")
-            return None
-        wait = self._auth.wait_s(host, time.monotonic())
-        if wait > 0:  # the hello is answered, neither decoded nor compared
-            await self._refuse(ws, "backoff", f"too many failed authentications from {host}; "
-                                              f"retry in {wait:.1f} s", 1013, "backoff")
             return None
         try:
             if not isinstance(first, bytes):
@@ -676,10 +696,8 @@ class NavigatorServer:
             if not isinstance(hello, Hello):
                 raise RemoteProtocolError("the first message must be a hello")
         except RemoteProtocolError as exc:
-            self._auth.failed(host, time.monotonic())
             if _about_token(exc):
-                await self._refuse(ws, "bad_token", "the token is missing or wrong", 1008,
-                                   "bad token")
+                await self._wrong_token(ws, host)
             else:
                 await self._refuse(ws, "malformed", str(exc), 1002, "malformed hello")
             return None
@@ -689,13 +707,22 @@ class NavigatorServer:
                                "protocol version")
             return None
         if cfg.token and not token_matches(hello.token, cfg.token):
-            backoff = self._auth.failed(host, time.monotonic())
-            await self._refuse(ws, "bad_token", "the token is missing or wrong"
-                               + (f"; this address may retry in {backoff:.1f} s"
-                                  if backoff else ""), 1008, "bad token")
+            await self._wrong_token(ws, host)
             return None
-        self._auth.succeeded(host)
-        return hello
+        return hello  # a right token is never held back, whatever its address did before
+
+    async def _wrong_token(self, ws: Channel, host: str) -> None:
+        """Refuse a wrong (or missing, or malformed) token: at once the first time; while
+        its address backs off after earlier ones, once its backoff is over, so that a guesser
+        gets an answer every backoff at most, per connection it holds open."""
+        now = time.monotonic()
+        wait = self._auth.wait_s(host, now)
+        backoff = self._auth.failed(host, now)
+        if wait > 0:
+            await self._pause(min(wait, self.config.auth_backoff_max_s))
+        await self._refuse(ws, "bad_token", "the token is missing or wrong"
+                           + (f"; this address's next wrong token is answered after "
+                              f"{backoff:.1f} s" if backoff else ""), 1008, "bad token")
 
     async def _handler(self, conn: ServerConnection) -> None:
         """A connection of our own ``websockets`` server (counted since its socket opened)."""
@@ -738,7 +765,11 @@ class NavigatorServer:
                            bucket=TokenBucket(cfg.rate_per_s, float(cfg.rate_burst)),
                            inflow=TokenBucket(cfg.rate_bytes_per_s,
                                               max(cfg.rate_bytes_per_s,
-                                                  2.0 * cfg.max_frame_bytes)))
+                                                  2.0 * cfg.max_frame_bytes)),
+                           pixels=TokenBucket(cfg.rate_pixels_per_s,
+                                              max(cfg.rate_pixels_per_s,
+                                                  2.0 * cfg.max_image_pixels)),
+                           violations=TokenBucket(1.0, float(cfg.max_rate_violations)))
         self.stats.sessions_opened += 1
         self.stats.sessions_active += 1
         self._sessions[id(session)] = session
@@ -757,8 +788,10 @@ class NavigatorServer:
                              cfg.idle_timeout_s)
                     await ws.close(1000, "idle timeout")
                     break
-                await self._on_message(ws, session, data)
-                owed = session.inflow.take(len(data), time.monotonic())
+                pixels = await self._on_message(ws, session, data)
+                now = time.monotonic()
+                owed = max(session.inflow.take(len(data), now),
+                           session.pixels.take(pixels, now) if pixels else 0.0)
                 if owed > 0:  # read this session more slowly: TCP pushes back on its sender
                     await self._pause(owed)
         except ChannelClosed:
@@ -790,28 +823,42 @@ class NavigatorServer:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._decoder, decode, data, self._limits)
 
-    async def _on_message(self, ws: Channel, session: _Session, data: Any) -> None:
+    async def _on_message(self, ws: Channel, session: _Session, data: Any) -> int:
+        """Handle one message; the pixels of the JPEG it had decoded, if any (0 else)."""
         cfg = self.config
         received = time.monotonic()
         if not session.bucket.allow(received):
+            if not session.violations.allow(received):
+                await self._send_error(ws, "rate_limited",
+                                       f"more than {cfg.max_rate_violations} messages dropped "
+                                       f"for the rate limit ({cfg.rate_per_s:g} per second, "
+                                       f"burst {cfg.rate_burst}): closing the session",
+                                       session=session)
+                # Its frames queued unread keep the close handshake from completing: it gets
+                # the close frame, then the connection is dropped.
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(ws.close(1008, "rate limit"), OVERSIZED_LINGER_S)
+                ws.abort()
+                raise ChannelClosed(1008)
             await self._send_error(ws, "rate_limited",
                                    f"more than {cfg.rate_per_s:g} messages per second (burst "
                                    f"{cfg.rate_burst}): this one was dropped", session=session)
-            return
+            return 0
         if isinstance(data, str):
             await self._send_error(ws, "malformed", "text frames are not accepted; send msgpack",
                                    session=session)
-            return
+            return 0
         if len(data) > cfg.max_frame_bytes:
             await self._send_error(ws, "frame_too_large",
                                    f"frame of {len(data)} bytes exceeds the limit of "
                                    f"{cfg.max_frame_bytes}", session=session)
-            return
+            return 0
         try:
             message = await self._decode(data)
         except RemoteProtocolError as exc:
-            await self._send_error(ws, "malformed", str(exc), session=session)
-            return
+            await self._send_error(ws, "malformed", str(exc), getattr(exc, "round", None),
+                                   session=session)
+            return 0
         loop = asyncio.get_running_loop()
         if isinstance(message, Reset):
             session.entry = None
@@ -823,13 +870,13 @@ class NavigatorServer:
                 session.navigator = None
                 await self._send_error(ws, "bad_episode", f"cannot start the episode: {exc}",
                                        session=session)
-                return
+                return 0
             except Exception as exc:  # never a traceback to the client
                 session.navigator = None
                 log.exception("session %s: navigator factory failed", session.id)
                 await self._send_error(ws, "internal", f"navigator failed: {type(exc).__name__}",
                                        session=session)
-                return
+                return 0
             session.entry = batch_entry(session.navigator)
             episode = message.episode
             log.info("session %s: episode %s (index %s, seed %s) ready in %.1f ms", session.id,
@@ -841,20 +888,27 @@ class NavigatorServer:
             if session.navigator is None:
                 await self._send_error(ws, "no_episode", "send a reset before infer",
                                        message.round, session=session)
-                return
+                return 0
             self.stats.requests += 1
             session.requests += 1
-            reply = await self._answer(session, message, received)
+            pixels = _pixels(message)
+            if pixels > self.config.max_image_pixels // HEAVY_FRACTION:
+                async with self._heavy:  # at most half the workers on big images
+                    reply = await self._answer(session, message, received)
+            else:
+                reply = await self._answer(session, message, received)
             if isinstance(reply, Error):
                 await self._send_error(ws, reply.code, reply.message, reply.round, session)
-                return
-            with contextlib.suppress(ChannelClosed):
-                await ws.send(encode(reply))
-            self._log_timing(session, reply)  # after the reply: logging never delays it
+            else:
+                with contextlib.suppress(ChannelClosed):
+                    await ws.send(encode(reply))
+                self._log_timing(session, reply)  # after the reply: logging never delays it
+            return pixels
         else:
             await self._send_error(ws, "malformed",
                                    f"a client may not send {type(message).__name__.lower()}",
                                    session=session)
+        return 0
 
     def _log_timing(self, session: _Session, reply: Reply) -> None:
         timing = reply.timing
@@ -1189,6 +1243,18 @@ def _host(ws: Channel) -> str:
     if isinstance(address, tuple) and address:
         return str(address[0])
     return str(address)
+
+
+def _pixels(message: Infer) -> int:
+    """The pixels of the request's JPEG (checked when its frame was decoded), or 0."""
+    jpeg = message.frame.get("rgb_jpeg")
+    if not isinstance(jpeg, bytes):
+        return 0
+    try:
+        width, height = jpeg_size(jpeg)
+    except RemoteProtocolError:
+        return 0
+    return width * height
 
 
 def request_from_wire(message: Infer) -> NavRequest:
