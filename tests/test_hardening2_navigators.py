@@ -378,3 +378,21 @@ def test_the_live_status_lines_escape_what_came_from_outside() -> None:
     assert "server lost" in shown and "gone" in shown and shown.endswith("\n")
     assert "\x1b" not in shown and "\x07" not in shown and "\r" not in shown
     assert "\\x1b]0;owned\\x07" in shown and "\\x0dforged" in shown
+
+
+def test_a_reason_from_the_server_is_printed_as_text_not_as_markup(
+        hostile: Callable[..., Hostile], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """rich would turn a server's [link=...] into a clickable link and [bold] into style."""
+    pytest.importorskip("mujoco")
+    from livevln.cli.main import main
+
+    markup = "[bold red]BIG[/bold red] [link=https://evil.example]click[/link]"
+    server = hostile("text", markup)
+    code = main(["run", "--server", f"navida+openai://127.0.0.1:{server.port}/v1",
+                 "--robot", "sim", "--runtimes", "livevln", "--episodes", "1",
+                 "--time-scale", "0.05", "--quiet", "--out", str(tmp_path / "run")])
+    out = capsys.readouterr().out
+    assert code == 1
+    ended = [line for line in out.splitlines() if "ended in error" in line]
+    assert len(ended) == 1 and markup in ended[0], out[-2000:]

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 from livevln import __version__
 from livevln.cli.console import make_console
 from livevln.core.errors import ConfigError
+from livevln.core.text import printable
 
 if TYPE_CHECKING:
     from livevln.adapters.transport.ray_serve import ScaleOut
@@ -188,7 +189,10 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
     with _said(doc, out):
         render_tables(tables_for(doc), fmt, make_console())
         for e in failed:
-            console.print(f"[red]episode {e['episode_id']} ended in error: {e['reason']}[/red]")
+            # The reason may be a server's or a robot's words: no markup, no control characters.
+            reason = printable(str(e["reason"]))
+            console.print(f"episode {e['episode_id']} ended in error: {reason}", style="red",
+                          markup=False)
         console.print(f"results and JSONL event logs in {out}/")
     return _exit_code(doc, 1 if failed else 0)
 
@@ -261,9 +265,9 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
         render_tables(tables_for(doc), fmt, make_console())
         for e in bad:
             print(f"livevln run: episode {e['episode'] + 1} ({e['instruction'][:40]!r}) ended "
-                  f"in error: {episode_error(e)}", file=sys.stderr)
+                  f"in error: {printable(episode_error(e))}", file=sys.stderr)
         for fault in doc.get("faults", []):
-            print(f"livevln run: {fault}", file=sys.stderr)
+            print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
     return _exit_code(doc, 1 if bad or doc.get("faults") else 0)
 
