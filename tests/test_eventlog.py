@@ -11,6 +11,7 @@ from livevln.adapters.navigators.route import RouteNavigator
 from livevln.adapters.robots.route import RouteRobot
 from livevln.adapters.timemodel import load_profile
 from livevln.core import Runtime, make_config
+from livevln.core.errors import ConfigError
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
 from livevln.core.variants import PRESETS, VARIANTS
@@ -61,3 +62,13 @@ def test_a_log_cut_anywhere_holds_only_final_lines(variant: str, tmp_path: Path)
         assert rebuilt.n_miss <= record.n_miss and rebuilt.n_halt <= record.n_halt
         # Units rebuild as a prefix of what ran.
         assert [u.seq for u in rebuilt.units] == list(range(len(rebuilt.units)))
+
+
+def test_the_log_is_never_written_through_a_link(tmp_path: Path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("someone's file")
+    link = tmp_path / "ep0.jsonl"
+    link.symlink_to(victim)
+    with pytest.raises(ConfigError, match="is a symbolic link"):
+        EventLog(link, {"runtime": "livevln"})
+    assert victim.read_text() == "someone's file"

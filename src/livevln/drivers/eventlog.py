@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from livevln.core.errors import ConfigError
 from livevln.core.events import End as EndCommand
 from livevln.core.events import Execute, Halt, Outcome, Role, Sense
 from livevln.core.records import EpisodeRecord, RoundRecord, UnitRecord
@@ -33,7 +36,14 @@ class EventLog:
     def __init__(self, path: Path, meta: dict[str, Any] | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self._fh: IO[str] = path.open("a", encoding="utf-8")
+        try:  # never through a link put in the log's place (its target is someone's file)
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o666)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise ConfigError(f"{path} is a symbolic link: the event log is not written "
+                                  "through one") from exc
+            raise
+        self._fh: IO[str] = os.fdopen(fd, "a", encoding="utf-8")
         self._written: set[int] = set()  # rounds written
         self._rounds_done = 0
         self._units_written = 0
