@@ -15,6 +15,7 @@ import contextlib
 import gc
 import io
 import shutil
+import signal
 import socket
 import subprocess
 import threading
@@ -23,6 +24,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
@@ -41,7 +43,9 @@ from livevln.adapters.transport.protocol import (
     encode,
 )
 from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
+from livevln.cli.deploy import start_server_process
 from livevln.core.variants import PRESETS
+from livevln.ports.navigator import NavRequest, Observation
 
 PRESET = PRESETS["navida"]
 TOKEN = "tok"
@@ -266,3 +270,74 @@ def test_the_client_retries_a_busy_server_within_its_deadline() -> None:
             hog.connect()
             RemoteNavigator(RemoteConfig(server.url, token=TOKEN,
                                          connect_timeout_s=0.5)).connect()
+
+
+# ---- item 8: reconnects and mismatches ----------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+REQUEST = NavRequest(0, Observation(0, 0.0, {"pose": [0.0, 0.0, 0.0]}, 0))
+
+
+def test_the_welcome_announces_the_time_scale_and_a_client_at_another_refuses_it() -> None:
+    """The probe: serve, the robot and run at different --time-scale values, and nothing
+    noticed (the tables came out silently wrong)."""
+    with _server(time_scale=0.1) as server:
+        with pytest.raises(ServerError, match=r"--time-scale 0\.1 and this client runs at "
+                                              r"--time-scale 0\.2"):
+            RemoteNavigator(RemoteConfig(server.url, token=TOKEN, time_scale=0.2)).connect()
+        same = RemoteNavigator(RemoteConfig(server.url, token=TOKEN, time_scale=0.1))
+        assert same.connect().time_scale == 0.1
+        same.close()
+        # A client of protocol 1 gets a welcome of protocol 1: without the field it would
+        # refuse as unknown.
+        ws = _connect(server.url)
+        ws.send(msgpack.packb({"type": "hello", "protocol_version": 1, "token": TOKEN,
+                               "client": "v1"}, use_bin_type=True))
+        raw = msgpack.unpackb(ws.recv(timeout=10), raw=False)
+        ws.close()
+        assert raw["type"] == "welcome" and raw["protocol_version"] == 1
+        assert "time_scale" not in raw
+
+
+def test_a_server_back_within_the_reconnect_window_answers_the_round_late_not_failed() -> None:
+    """The probe: a server restarting took 8 s to load its model, and the episode had ended
+    after 3 failed rounds. Within reconnect_s the call waits, reconnects, asks its round again
+    and gets its reply; past the window the calls fail, the next ones at once."""
+    port = _free_port()
+    first = _server(port=port)
+    first.__enter__()
+    nav = RemoteNavigator(RemoteConfig(f"ws://127.0.0.1:{port}", token=TOKEN,
+                                       reconnect_s=20.0))
+    nav.start_episode(Reset())
+    assert nav.infer(REQUEST).readable
+    first.__exit__(None, None, None)  # the server stops (its sessions closed)...
+    answers: list[Any] = []
+    caller = threading.Thread(target=lambda: answers.append(nav.infer(REQUEST)))
+    started = time.perf_counter()
+    caller.start()
+    time.sleep(1.5)  # ...and takes 1.5 s to come back (loading its model)
+    with _server(port=port):
+        caller.join(timeout=30)
+        waited = time.perf_counter() - started
+        assert answers and answers[0].readable and answers[0].units, answers
+        assert waited > 1.4 and nav.reconnects == 1 and nav.connection == "back"
+        assert not [f for f in nav.failures if not f.startswith("reconnect:")], nav.failures
+    short = RemoteNavigator(RemoteConfig(f"ws://127.0.0.1:{port}", token=TOKEN,
+                                         reconnect_s=1.0))
+    with _server(port=port):
+        short.start_episode(Reset())
+    started = time.perf_counter()
+    gone = short.infer(REQUEST)  # the server is gone for good: the window runs out
+    window = time.perf_counter() - started
+    assert not gone.readable and "lost for more than 1 s" in gone.text and window > 0.3
+    started = time.perf_counter()
+    again = short.infer(REQUEST)
+    assert not again.readable and time.perf_counter() - started < window
+    nav.close()
+    short.close()

@@ -72,7 +72,7 @@ def test_healthz_and_handshake(server: ServerThread) -> None:
     ws, welcome = _session(server.url)
     assert isinstance(welcome, Welcome)
     assert (welcome.navigator, welcome.grammar, welcome.horizon) == ("oracle", "navida", 3)
-    assert welcome.max_frame_bytes == 64 * 1024 and welcome.protocol_version == 1
+    assert welcome.max_frame_bytes == 64 * 1024 and welcome.protocol_version == 2
     ws.send(encode(RESET))
     assert isinstance(decode(ws.recv(timeout=10)), Ready)
     ws.send(encode(INFER))

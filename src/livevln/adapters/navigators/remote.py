@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import re
 import ssl
 import threading
@@ -24,6 +25,7 @@ from websockets.sync.client import ClientConnection, connect
 from livevln.adapters.transport.protocol import (
     DEFAULT_LIMITS,
     MAX_FRAME_BYTES,
+    PROTOCOL_VERSION,
     Error,
     Hello,
     Infer,
@@ -64,12 +66,15 @@ def loss_reason(exc: BaseException) -> str:
 class ServerError(LiveVLNError):
     """The server refused us (bad token, wrong protocol, bad episode, busy, backoff) or the
     TLS handshake failed; the message says what to fix, in one line. ``retry_s``: for a
-    refusal that passes (``busy``, ``backoff``), when to try again; None for one that does
-    not."""
+    refusal that passes (``busy``, ``backoff``), when to try again; ``permanent``: the server
+    answered a refusal that trying again cannot change (a token, a version, an episode, a
+    time scale)."""
 
-    def __init__(self, message: str, retry_s: float | None = None) -> None:
+    def __init__(self, message: str, retry_s: float | None = None,
+                 permanent: bool = False) -> None:
         super().__init__(message)
         self.retry_s = retry_s
+        self.permanent = permanent
 
 
 TRANSIENT = ("busy", "backoff")
@@ -90,9 +95,21 @@ class RemoteConfig:
     # wss:// only: verify the server against this CA bundle (PEM) instead of the system's
     # trust store (a self-signed server certificate is its own CA).
     ca_file: str | Path | None = None
+    # Once the server is lost (its connection closed, refused), calls keep reconnecting for
+    # this long and then ask their round again on the new connection: the round is late, not
+    # failed, and the robot waits halted (a server restarting, its model reloading). Past it
+    # a call fails at once. 0: each call reconnects within its own deadline, or fails.
+    reconnect_s: float = 0.0
+    # The client's time scale: a server that announces another one (welcome.time_scale,
+    # serve --profile --time-scale) is refused. None: not checked.
+    time_scale: float | None = None
 
     def __post_init__(self) -> None:
         require_finite(self, "remote")
+        if self.reconnect_s < 0:
+            raise ConfigError(f"remote.reconnect_s must be >= 0, got {self.reconnect_s}")
+        if self.time_scale is not None and not self.time_scale > 0:
+            raise ConfigError(f"remote.time_scale must be positive, got {self.time_scale}")
         if self.ca_file is not None and not self.url.startswith("wss://"):
             raise ConfigError(f"remote.ca_file is for wss:// servers; {self.url!r} is not one "
                               "(use wss://host:port with a server that has a certificate)")
@@ -152,6 +169,7 @@ class RemoteNavigator:
         self._lock = threading.RLock()  # one call on the socket at a time
         self._ssl = client_ssl_context(config)  # built once: a bad ca_file fails here
         self._limits = DEFAULT_LIMITS  # sized from the server's welcome once it comes
+        self._refused = ""  # why the last reconnect was refused for good, if it was
 
     # ---- connection ----------------------------------------------------------------------
 
@@ -206,11 +224,21 @@ class RemoteNavigator:
             if answer.code in TRANSIENT:
                 said = _RETRY_IN.search(answer.message)
                 retry = max(self.config.backoff_s, float(said.group(1)) if said else 0.0)
-            raise ServerError(f"server refused the session: {answer.code}: {answer.message}",
-                              retry)
+            hint = (f" (this client speaks protocol {PROTOCOL_VERSION}: upgrade livevln on the "
+                    "server)" if answer.code == "version" else "")
+            raise ServerError(f"server refused the session: {answer.code}: {answer.message}"
+                              f"{hint}", retry, permanent=retry is None)
         if not isinstance(answer, Welcome):
             ws.close()
             raise ServerError(f"expected welcome, got {type(answer).__name__}")
+        mine, theirs = self.config.time_scale, answer.time_scale
+        if mine is not None and theirs is not None and not math.isclose(mine, theirs,
+                                                                        rel_tol=1e-9):
+            ws.close()
+            raise ServerError(f"{self.config.url} simulates model time at --time-scale "
+                              f"{theirs:g} and this client runs at --time-scale {mine:g}: "
+                              "give serve, the robot and run the same --time-scale",
+                              permanent=True)
         self._ws, self.welcome = ws, answer
         self._limits = Limits(max_frame_bytes=max(answer.max_frame_bytes, MAX_FRAME_BYTES),
                               horizon=answer.horizon)
@@ -244,13 +272,38 @@ class RemoteNavigator:
             self._ws = None
 
     def start_episode(self, reset: Reset) -> None:
-        """Tell the server which episode comes next (kept, and replayed after a reconnect)."""
+        """Tell the server which episode comes next (kept, and replayed after a reconnect);
+        a server lost within ``reconnect_s`` is waited for."""
         with self._lock:
             self._reset = reset
             self._drop_if_closed()
+            if self._ws is None and self._window_end() > time.monotonic():
+                if not self._ensure(self._window_end()):  # the reset is replayed there
+                    raise ServerError(self._gone_why())
+                return
             if self._ws is None:
-                self.connect()
+                try:
+                    self.connect()
+                except OSError as exc:
+                    if self.connection != "lost":
+                        raise
+                    raise ServerError(f"{self._gone_why()}: {exc.strerror or exc}") from None
             self._send_reset()
+
+    def _window_end(self) -> float:
+        """Until when a lost server is waited for (0: it is not lost, or there is no
+        reconnect window)."""
+        if self.connection != "lost" or self.config.reconnect_s <= 0:
+            return 0.0
+        return self._lost_at + self.config.reconnect_s
+
+    def _gone_why(self) -> str:
+        if self._refused:
+            return self._refused
+        if self.config.reconnect_s > 0:
+            return (f"server {self.config.url} lost for more than {self.config.reconnect_s:g} "
+                    "s (the reconnect window)")
+        return "server unreachable"
 
     def _send_reset(self, deadline: float | None = None) -> None:
         """Replay the episode's reset and wait for ready, by ``deadline`` when given (a
@@ -264,16 +317,19 @@ class RemoteNavigator:
             if isinstance(answer, Ready):
                 return
             if isinstance(answer, Error):
-                raise ServerError(f"server refused the episode: {answer.code}: {answer.message}")
+                raise ServerError(f"server refused the episode: {answer.code}: {answer.message}",
+                                  permanent=True)
 
-    def _ensure(self, deadline: float) -> bool:
-        """Reconnect (replaying the episode's reset) with exponential backoff until the
-        call's deadline; False when the server stayed unreachable."""
+    def _ensure(self, deadline: float, once: bool = False) -> bool:
+        """Reconnect (replaying the episode's reset) with exponential backoff until
+        ``deadline`` (``once``: one attempt, if its backoff is over); False when the server
+        stayed unreachable, or refused us for good (``_refused`` says why)."""
         self._drop_if_closed()
+        self._refused = ""
         while self._ws is None:
             now = time.monotonic()
             if now < self._next_attempt:
-                if self._next_attempt >= deadline:
+                if once or self._next_attempt >= deadline:
                     return False
                 time.sleep(self._next_attempt - now)
             try:  # within the call's deadline: a reconnect must not outlast the call
@@ -288,10 +344,13 @@ class RemoteNavigator:
                 self.close()
                 self.failures.append(f"reconnect: {type(exc).__name__}: {exc}")
                 self._lost(exc)
+                if getattr(exc, "permanent", False):  # a token, a version, a time scale
+                    self._refused = str(exc)
+                    return False
                 self._next_attempt = time.monotonic() + max(
                     self._backoff, getattr(exc, "retry_s", None) or 0.0)
                 self._backoff = min(self.config.backoff_max_s, self._backoff * 2)
-                if time.monotonic() >= deadline:
+                if once or time.monotonic() >= deadline:
                     return False
         return True
 
@@ -312,16 +371,35 @@ class RemoteNavigator:
     def _infer(self, request: NavRequest) -> NavReply:
         started = time.monotonic()
         deadline = started + self.config.request_timeout_s
-        if not self._ensure(deadline):
-            return self._failed(request, "server unreachable")
-        assert self._ws is not None
         message = Infer(round=request.round, t=request.observation.t,
                         frame=frame_to_wire(request.observation.frame),
                         pending=units_to_wire(request.pending), progress=request.progress,
                         steps_since_last=request.observation.steps_since_last,
                         instruction=request.instruction)
+        data = encode(message)
+        while True:
+            window = self._window_end()
+            if self._ws is None and window > 0:  # lost: wait for it within the window
+                past = time.monotonic() >= window
+                if not self._ensure(deadline if past else window, once=past):
+                    return self._failed(request, self._gone_why())
+                deadline = max(deadline, time.monotonic() + self.config.request_timeout_s)
+            elif not self._ensure(deadline):
+                if not self._refused and self._window_end() > time.monotonic():
+                    continue  # lost just now: waited for within the window
+                return self._failed(request, self._refused or "server unreachable")
+            reply = self._ask(request, data, started, deadline)
+            if reply is not None:
+                return reply
+            # The connection was lost within the reconnect window: the round is asked again
+            # once the server is back (its reply is late, not failed).
+
+    def _ask(self, request: NavRequest, data: bytes, started: float, deadline: float
+             ) -> NavReply | None:
+        """Send the request on the open connection and wait for its reply; None when the
+        connection was lost and the reconnect window lets the round be asked again."""
+        assert self._ws is not None
         try:
-            data = encode(message)
             sent = time.monotonic()  # before the send: the server may answer before it returns
             self._ws.send(data)
             while True:
@@ -349,6 +427,8 @@ class RemoteNavigator:
         except (ConnectionClosed, OSError) as exc:
             self.close()
             self._lost(exc)
+            if self._window_end() > time.monotonic():
+                return None
             return self._failed(request, f"connection lost: {type(exc).__name__}")
         except RemoteProtocolError as exc:
             return self._failed(request, f"bad reply: {exc}")

@@ -1,9 +1,15 @@
-"""Wire messages of the livevln protocol (version 1) and the table that encodes and decodes them.
+"""Wire messages of the livevln protocol (version 2) and the table that encodes and decodes them.
 
 Every field of every message is checked when a frame is decoded (:data:`SCHEMA`): its type, its
 range and its length, sized from the frame limit and the navigator's horizon (:class:`Limits`).
 A frame that breaks the contract is a :class:`FieldError` naming the field (``infer.pending``,
 ``reset.seed``) before any of its values reaches a navigator, a profile or an allocation.
+
+Versions: a decoder refuses unknown fields, so a field is added only with a new version
+(:data:`ADDED_IN`), and a peer sends it only to a peer of that version or later. The client
+says its version in its hello; the server speaks every version in :data:`SUPPORTED_VERSIONS`
+and answers each client in the client's own (``encode(message, version)`` leaves out the
+fields the client's version does not know). Version 2 added ``welcome.time_scale``.
 """
 
 from __future__ import annotations
@@ -19,7 +25,8 @@ from livevln.adapters.transport.codec import FieldError as FieldError  # re-expo
 from livevln.core.errors import RemoteProtocolError
 from livevln.core.units import MAX_STEPS, ActionUnit, Kind
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)  # what a server answers; a client speaks PROTOCOL_VERSION
 MAX_FRAME_BYTES = 4 * 1024 * 1024
 HELLO_FRAME_BYTES = 64 * 1024  # the first frame's limit: a hello is a few dozen bytes
 
@@ -117,6 +124,9 @@ class Welcome:
     max_frame_bytes: int
     supports_prefix: bool = True
     inputs: list[str] = field(default_factory=lambda: ["pose"])  # what a frame must carry
+    # Version 2: the wall seconds per profile second of the server's simulated model time
+    # (serve --profile --time-scale); None (left out) when it simulates none.
+    time_scale: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +161,10 @@ TYPES: dict[str, type] = {
     "welcome": Welcome, "ready": Ready, "reply": Reply, "error": Error,
 }
 NAMES = {cls: name for name, cls in TYPES.items()}
+
+ADDED_IN: dict[tuple[type, str], int] = {(Welcome, "time_scale"): 2}
+"""Fields added after version 1, and the version that added them: left out for a peer of an
+older version, and left out when None (a decoder of their version takes them as None)."""
 
 
 # ---- field checks --------------------------------------------------------------------------
@@ -324,7 +338,7 @@ SCHEMA: dict[type, dict[str, Check]] = {
     Welcome: {"protocol_version": _VERSION, "session": _NAME, "navigator": _NAME,
               "grammar": _NAME, "horizon": _int(1, 1_024),
               "max_frame_bytes": _int(1, 2**31 - 1), "supports_prefix": _bool,
-              "inputs": _names},
+              "inputs": _names, "time_scale": _optional(_float(1e-9, 1e9))},
     Ready: {"session": _NAME},
     Reply: {"round": _ROUND, "units": _units, "readable": _bool,
             "text": _str(MAX_REPLY_TEXT_CHARS), "timing": _timing},
@@ -344,11 +358,18 @@ def _names_of(keys: set[Any]) -> str:
 # ---- encoding and decoding -----------------------------------------------------------------
 
 
-def encode(message: Any) -> bytes:
-    name = NAMES.get(type(message))
+def encode(message: Any, version: int = PROTOCOL_VERSION) -> bytes:
+    """One message as a frame for a peer of protocol ``version`` (fields added later, or
+    None, left out: ADDED_IN)."""
+    cls = type(message)
+    name = NAMES.get(cls)
     if name is None:
-        raise TypeError(f"not a protocol message: {type(message).__name__}")
-    return pack({"type": name, **dataclasses.asdict(message)})
+        raise TypeError(f"not a protocol message: {cls.__name__}")
+    fields = dataclasses.asdict(message)
+    for (owner, key), added in ADDED_IN.items():
+        if owner is cls and (version < added or fields[key] is None):
+            del fields[key]
+    return pack({"type": name, **fields})
 
 
 def decode(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:

@@ -70,7 +70,7 @@ from livevln.adapters.transport.protocol import (
     HELLO_LIMITS,
     MAX_FRAME_BYTES,
     MAX_TEXT_CHARS,
-    PROTOCOL_VERSION,
+    SUPPORTED_VERSIONS,
     Error,
     FieldError,
     Hello,
@@ -282,6 +282,9 @@ class ServerConfig:
     # Simulated model time: built per episode from its reset, then (request, n_units) ->
     # the seconds a reply should take in all (the navigator's own time is subtracted).
     delay: Callable[[Reset], Callable[[Infer, int], float]] | None = None
+    # The time scale of that simulated time (serve --profile --time-scale), announced in the
+    # welcome (protocol 2) so that a client at another scale refuses it; None: none announced.
+    time_scale: float | None = None
     # Per-request timing is logged at DEBUG (10 requests/s per robot); each session's
     # requests are summed up at INFO at most this often (None: only when it closes).
     summary_every_s: float | None = 60.0
@@ -348,6 +351,9 @@ class ServerConfig:
         if self.batch_window_s > 0 and self.max_batch == 1:
             raise ConfigError(f"server.batch_window_s ({self.batch_window_s:g} s) needs "
                               "server.max_batch > 1: with 1 there is no batching to wait for")
+        if self.time_scale is not None and not self.time_scale > 0:
+            raise ConfigError(f"server.time_scale must be positive or None, got "
+                              f"{self.time_scale}")
         if self.idle_timeout_s is not None and not self.idle_timeout_s > 0:
             raise ConfigError(f"server.idle_timeout_s must be positive or None, got "
                               f"{self.idle_timeout_s}")
@@ -701,8 +707,9 @@ class NavigatorServer:
             else:
                 await self._refuse(ws, "malformed", str(exc), 1002, "malformed hello")
             return None
-        if hello.protocol_version != PROTOCOL_VERSION:
-            await self._refuse(ws, "version", f"server speaks protocol {PROTOCOL_VERSION}, "
+        if hello.protocol_version not in SUPPORTED_VERSIONS:
+            await self._refuse(ws, "version", "server speaks protocol "
+                                              f"{', '.join(map(str, SUPPORTED_VERSIONS))}, "
                                               f"client {hello.protocol_version}", 1002,
                                "protocol version")
             return None
@@ -776,9 +783,10 @@ class NavigatorServer:
         log.info("session %s opened from %s (client %s, navigator %s)", session.id,
                  session.peer, printable(hello.client), cfg.name)
         try:
-            await ws.send(encode(Welcome(PROTOCOL_VERSION, session.id, cfg.name, cfg.preset.name,
+            version = hello.protocol_version  # the client's: answered in its own
+            await ws.send(encode(Welcome(version, session.id, cfg.name, cfg.preset.name,
                                          cfg.preset.horizon, cfg.max_frame_bytes, True,
-                                         list(cfg.inputs))))
+                                         list(cfg.inputs), cfg.time_scale), version))
             while True:
                 try:
                     async with asyncio.timeout(cfg.idle_timeout_s):
