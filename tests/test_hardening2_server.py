@@ -341,3 +341,21 @@ def test_a_server_back_within_the_reconnect_window_answers_the_round_late_not_fa
     assert not again.readable and time.perf_counter() - started < window
     nav.close()
     short.close()
+
+
+def test_sighup_stops_serve_cleanly() -> None:
+    """Item 3: SIGHUP (a closed terminal, a service manager) killed serve at once, its
+    sessions dropped without a close."""
+    proc, port = start_server_process("navida-g1", 0.1, token=TOKEN, navigator="null")
+    try:
+        ws = _session(f"ws://127.0.0.1:{port}")
+        proc.send_signal(signal.SIGHUP)
+        _, err = proc.communicate(timeout=15)
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and b"stopped" in err, err.decode()[-500:]
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001

@@ -268,12 +268,12 @@ def _bound(options: ScaleOut) -> tuple[str, int]:
 
 def serve_on_ray(spec: ReplicaSpec, options: ScaleOut) -> int:
     """``livevln serve --ray-serve``: deploy, say where and how long it took, serve until
-    SIGINT or SIGTERM, then delete the application (and stop a Ray started here)."""
+    SIGINT, SIGTERM or SIGHUP, then delete the application (and stop a Ray started here)."""
     stop = threading.Event()
     previous: dict[int, Any] = {}
 
     def catch_signals() -> None:  # after ray.init, whose SIGTERM handler aborts the driver
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
 
     try:

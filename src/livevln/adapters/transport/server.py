@@ -1126,8 +1126,8 @@ class NavigatorServer:
         self._stop = asyncio.Event()
         self._halt.clear()
         loop = asyncio.get_running_loop()
-        if install_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
+        if install_signals:  # SIGHUP too: a closed terminal stops the server as cleanly
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
                 with contextlib.suppress(NotImplementedError, RuntimeError):
                     loop.add_signal_handler(sig, self.stop)
         previous = loop.get_exception_handler()
