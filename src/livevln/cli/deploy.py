@@ -79,6 +79,9 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                           token=token, max_frame_bytes=max_frame_bytes,
                                           tls_cert=cert, tls_key=key,
                                           workers=workers, delay=delay,
+                                          # announced in the welcome: a run at another
+                                          # scale refuses the server
+                                          time_scale=None if delay is None else time_scale,
                                           inputs=INPUTS[navigator],
                                           batch_window_s=batch_window_s,
                                           max_batch=max_batch))
@@ -163,7 +166,8 @@ def start_server_process(profile: str, time_scale: float, port: int | None = Non
 def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, episodes: int,
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
-        fmt: str = "table", quiet: bool = False, ca: Path | None = None) -> int:
+        fmt: str = "table", quiet: bool = False, ca: Path | None = None,
+        reconnect_s: float = 0.0) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.deploy import RunConfig, run_realtime
@@ -180,7 +184,8 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         config = RunConfig(server=server, runtimes=runtimes, profile=profile, episodes=chosen,
                            seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                            robot_url=robot_url, step_limit=step_limit,
-                           motion=parse_mode(motion), observer=live, ca_file=ca)
+                           motion=parse_mode(motion), observer=live, ca_file=ca,
+                           reconnect_s=reconnect_s)
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
@@ -240,7 +245,7 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
               step_limit: int = 500, motion: str = "discrete", fmt: str = "table",
-              quiet: bool = False, ca: Path | None = None) -> int:
+              quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.experiments.field import FieldConfig, failed
@@ -256,7 +261,7 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
                              robot=robot, robot_url=robot_url, ros2=ros2, seed=seed,
                              time_scale=time_scale, token=token, out=out,
                              step_limit=step_limit, motion=parse_mode(motion), observer=live,
-                             ca_file=ca)
+                             ca_file=ca, reconnect_s=reconnect_s)
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})

@@ -695,7 +695,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-scale", type=_time_scale, default=1.0,
                      help="wall seconds per profile second: below 1 runs faster than real "
                           "time, for simulated robots and tests; at most 100 (default: 1, real "
-                          "speed)")
+                          "speed); a `livevln serve --profile` at another scale is refused")
+    run.add_argument("--reconnect-s", type=_seconds, default=30.0, metavar="S",
+                     help="ws:// and wss://: a lost server is waited for this long, the robot "
+                          "halted and its rounds late, not failed (a server restarting, its "
+                          "model reloading); past it the episode ends in error (default: 30)")
     _token_options(run, "the token the server requires, if any (navida+openai: the API key, "
                         "sent as 'Authorization: Bearer')")
     run.add_argument("--ca", type=Path, default=None, metavar="PEM",
@@ -1127,7 +1131,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
-                          quiet=args.quiet, ca=args.ca)
+                          quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s)
     from livevln.experiments.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -1144,7 +1148,8 @@ def _run(args: argparse.Namespace, command: str) -> int:
     return deploy.run_field(args.server, args.runtimes, args.profile, instructions,
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             _token(args), args.out, command, args.step_limit, args.motion,
-                            fmt=args.fmt, quiet=args.quiet, ca=args.ca)
+                            fmt=args.fmt, quiet=args.quiet, ca=args.ca,
+                            reconnect_s=args.reconnect_s)
 
 
 def _redacted(argv: Sequence[str]) -> str:

@@ -50,8 +50,10 @@ def episode_label(runtime: str, index: int, total: int) -> str:
 
 def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0,
                    on_connection: Callable[[str, str], None] | None = None,
-                   ca_file: Path | None = None) -> ClientNavigator:
-    """``ws://`` (or ``wss://``) is a livevln server; ``streamvln+http://`` and
+                   ca_file: Path | None = None, reconnect_s: float = 0.0,
+                   time_scale: float | None = None) -> ClientNavigator:
+    """``ws://`` (or ``wss://``) is a livevln server (``reconnect_s``, ``time_scale``:
+    RemoteConfig's); ``streamvln+http://`` and
     ``livevln-demo+http://`` are proxies to those projects' own servers (skip mode: they know
     nothing of prefixes); ``navida+openai://`` is an OpenAI-compatible chat server (vLLM), the
     token its API key. A livevln server or a chat server is connected to at once (raises when
@@ -68,7 +70,8 @@ def open_navigator(server: str, token: str = "", request_timeout_s: float = 5.0,
                           "navida+openai://host:port/v1")
     remote = RemoteNavigator(RemoteConfig(server, token=token,
                                           request_timeout_s=request_timeout_s,
-                                          ca_file=ca_file),
+                                          ca_file=ca_file, reconnect_s=reconnect_s,
+                                          time_scale=time_scale),
                              on_connection=on_connection)
     try:
         remote.connect()

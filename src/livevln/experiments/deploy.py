@@ -65,6 +65,7 @@ class RunConfig:
     step_limit: int = 500
     observer: Observer | None = None  # follows the run (the CLI's live status)
     ca_file: Path | None = None  # wss://: the CA to verify the server against
+    reconnect_s: float = 0.0  # a lost livevln server is waited for this long (RemoteConfig)
     motion: MotionMode = MotionMode.DISCRETE  # continuous: the sim robot as a velocity base
 
     def __post_init__(self) -> None:
@@ -185,7 +186,7 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
     kept (``"interrupted"`` in the document and the episode cut: the signal's name)."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
                                config.observer.connection if config.observer else None,
-                               config.ca_file)
+                               config.ca_file, config.reconnect_s, config.time_scale)
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     carried: Carried = {}  # the latency models of the runtimes that keep theirs

@@ -69,6 +69,7 @@ class FieldConfig:
     step_limit: int = 500
     observer: Observer | None = None  # follows the run (the CLI's live status)
     ca_file: Path | None = None  # wss://: the CA to verify the server against
+    reconnect_s: float = 0.0  # a lost livevln server is waited for this long (RemoteConfig)
     motion: MotionMode = MotionMode.DISCRETE
 
     def __post_init__(self) -> None:
@@ -217,7 +218,7 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     the document: the signal's name)."""
     navigator = open_navigator(config.server, config.token, config.request_timeout_s,
                                config.observer.connection if config.observer else None,
-                               config.ca_file)
+                               config.ca_file, config.reconnect_s, config.time_scale)
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     faults: list[str] = []
     interrupted: str | None = None
