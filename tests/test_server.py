@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -121,10 +122,10 @@ def test_infer_before_reset_and_a_bad_episode(server: ServerThread) -> None:
 
 
 def _run(url: str, out: Path, runtime: str = "livevln", timeout_s: float = 5.0,
-         scale: float = 0.1) -> dict:
+         scale: float = 0.1, reconnect_s: float = 0.0) -> dict:
     config = RunConfig(server=url, runtimes=(runtime,), profile=load_profile("navida-g1"),
                        episodes=(EPISODE,), time_scale=scale, out=out,
-                       request_timeout_s=timeout_s)
+                       request_timeout_s=timeout_s, reconnect_s=reconnect_s)
     return run_realtime(config)
 
 
@@ -164,6 +165,79 @@ def test_server_killed_and_restarted_mid_episode(tmp_path: Path) -> None:
     assert check_logs(tmp_path, result["doc"]) == {
         "round_lines": len(entry["rounds"]), "stale_round_lines": 0, "episodes": 1,
         "metrics_equal": 1}
+
+
+def _commands(out: Path) -> list[dict]:
+    log = (out / "logs" / "navida-g1_livevln_ep0.jsonl").read_text().splitlines()
+    return [json.loads(x) for x in log if '"line": "command"' in x]
+
+
+def test_a_server_back_within_the_reconnect_window_the_robot_halted_meanwhile(
+        tmp_path: Path) -> None:
+    """Issue 23, item 8: a server restarting took 8 s to load its model, and the episode had
+    ended in error after 3 failed rounds. Here it is gone for 4 s against a 1 s request
+    deadline (3 rounds would have failed): the episode waits, halted, and resumes."""
+    proc, port = start_server_process("navida-g1", 0.1)
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(doc=_run(
+        f"ws://127.0.0.1:{port}", tmp_path, timeout_s=1.0, reconnect_s=20.0)))
+    thread.start()
+    time.sleep(1.2)
+    proc.kill()
+    proc.wait()
+    time.sleep(4.0)  # the new server loads its model
+    proc2, _ = start_server_process("navida-g1", 0.1, port=port)
+    try:
+        thread.join(timeout=120)
+    finally:
+        proc2.terminate()
+        proc2.wait(timeout=10)
+    entry = result["doc"]["runtimes"]["livevln"]["episodes"][0]
+    assert entry["outcome"] == "stopped" and entry["reconnects"] == 1, entry["reason"]
+    assert not [r for r in entry["rounds"] if r["failed"]]  # late, never failed
+    commands = _commands(tmp_path)
+    halted = [(c, after) for c, after in itertools.pairwise(commands)
+              if c["command"] == "Halt"]
+    # The robot stood halted through the outage (4 s of wall time: 40 profile seconds),
+    # nothing executed until the server was back.
+    assert any(after["t"] - c["t"] > 30.0 for c, after in halted), halted
+
+
+def test_run_refuses_a_server_at_another_time_scale_in_one_line(tmp_path: Path) -> None:
+    proc, port = start_server_process("navida-g1", 0.1)
+    try:
+        client = subprocess.run(
+            [sys.executable, "-m", "livevln.cli.main", "run", "--server",
+             f"ws://127.0.0.1:{port}", "--episodes", "1", "--time-scale", "0.2", "--out",
+             str(tmp_path)], capture_output=True, text=True, timeout=60)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    lines = client.stderr.strip().splitlines()
+    assert client.returncode == 2 and len(lines) == 1, client.stderr
+    assert "--time-scale 0.1 and this client runs at --time-scale 0.2" in lines[0]
+
+
+def test_run_past_the_reconnect_window_exits_1_in_one_line(tmp_path: Path) -> None:
+    proc, port = start_server_process("navida-g1", 0.1)
+    try:
+        client = subprocess.Popen(
+            [sys.executable, "-m", "livevln.cli.main", "run", "--server",
+             f"ws://127.0.0.1:{port}", "--episodes", "1", "--time-scale", "0.1",
+             "--reconnect-s", "1", "--quiet", "--out", str(tmp_path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        log = tmp_path / "logs" / "navida-g1_livevln_ep0.jsonl"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 2000):
+            time.sleep(0.1)
+    finally:
+        proc.kill()
+        proc.wait()
+    _, err = client.communicate(timeout=60)
+    said = err.strip().splitlines()  # --quiet: the episode's end alone
+    assert client.returncode == 1 and len(said) == 1, err
+    assert "lost for more than 1 s (the reconnect window)" in said[0]
+    assert _commands(tmp_path)[-2]["command"] == "Halt"
 
 
 def test_server_gone_for_good_halts_and_ends_in_error(tmp_path: Path) -> None:
