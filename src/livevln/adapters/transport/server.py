@@ -236,7 +236,7 @@ class _PreTls:
     or when shed); once the handshake is done its WebSocket channel stands in for it."""
 
     __slots__ = ("_gone", "_loop", "channel", "deadline", "dropped", "opened", "sock", "task",
-                 "timer")
+                 "timer", "waits")
 
     def __init__(self, sock: socket.socket, deadline: float, loop: asyncio.AbstractEventLoop,
                  gone: Callable[[_PreTls], None]) -> None:
@@ -246,6 +246,7 @@ class _PreTls:
         self.channel: WebsocketsChannel | None = None
         self.task: asyncio.Task[None] | None = None  # the TLS handshake, once a byte came
         self.timer: asyncio.TimerHandle | None = None
+        self.waits = 0  # wake-ups spent waiting for its whole first TLS record
         self.dropped = False
         self._loop = loop
         self._gone = gone
@@ -1294,6 +1295,25 @@ def _listen(host: str, port: int, backlog: int) -> tuple[socket.socket, ...]:
     return tuple(sockets)
 
 
+TLS_RECORD_HEADER = 5
+TLS_RECORD_WAITS = 4
+"""A wss:// socket's first TLS record (its ClientHello) is waited for whole, without a TLS
+layer, over at most this many wake-ups (the kernel's SO_RCVLOWAT holds them back until the
+record's bytes are there; where it does not, the TLS layer takes over after that many)."""
+
+
+def _first_record(head: bytes) -> int:
+    """The bytes of the first TLS record the peer sends, header included, as far as its
+    first bytes tell: the whole record of a handshake (a ClientHello) of sane length, else
+    just what came (the TLS layer refuses what is not TLS)."""
+    if not head or head[0] != 0x16:  # not a handshake record: nothing to wait for
+        return len(head)
+    if len(head) < TLS_RECORD_HEADER:
+        return TLS_RECORD_HEADER
+    length = int.from_bytes(head[3:5], "big")
+    return TLS_RECORD_HEADER + length if length <= 16_384 + 2_048 else len(head)
+
+
 class _Handshaking(asyncio.Protocol):
     """The protocol of a wss:// connection while its TLS handshake runs: the WebSocket
     connection (websockets' objects, futures) is built only once the handshake is done, and
@@ -1387,18 +1407,34 @@ class _TlsListener:
         return out
 
     def _readable(self, pending: _PreTls, waited: bool = True) -> None:
+        sock = pending.sock
         if waited:
-            self._loop.remove_reader(pending.sock.fileno())
+            self._loop.remove_reader(sock.fileno())
+        need = 0
         try:
-            first = pending.sock.recv(1, socket.MSG_PEEK)
+            head = sock.recv(TLS_RECORD_HEADER, socket.MSG_PEEK)
+            need = _first_record(head)
+            if need > TLS_RECORD_HEADER and pending.waits < TLS_RECORD_WAITS:
+                head = sock.recv(need, socket.MSG_PEEK)
         except (BlockingIOError, InterruptedError):
-            self._loop.add_reader(pending.sock.fileno(), self._readable, pending)
+            self._loop.add_reader(sock.fileno(), self._readable, pending)
             return
         except OSError:
-            first = b""
-        if not first:  # closed (or reset) before its first byte: no TLS layer for it
+            head = b""
+        if not head:  # closed (or reset) before its first byte: no TLS layer for it
             pending.abort()
             return
+        if len(head) < need and pending.waits < TLS_RECORD_WAITS:
+            # Its first TLS record is not all there (a ClientHello is one record): wait for
+            # the rest without a TLS layer; the kernel wakes us once that many bytes came.
+            pending.waits += 1
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, need)
+            self._loop.add_reader(sock.fileno(), self._readable, pending)
+            return
+        if pending.waits:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, 1)
         task = self._loop.create_task(self._handshake(pending))
         pending.task = task
         self._tasks.add(task)
