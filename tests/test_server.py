@@ -240,6 +240,32 @@ def test_run_past_the_reconnect_window_exits_1_in_one_line(tmp_path: Path) -> No
     assert _commands(tmp_path)[-2]["command"] == "Halt"
 
 
+def test_a_run_of_episodes_past_the_reconnect_window_stops_there_exit_1(tmp_path: Path
+                                                                      ) -> None:
+    """The next episode cannot start on a server gone for good: the run ends with what it
+    measured and says why (it exited 2 with a traceback's last line, nothing written)."""
+    proc, port = start_server_process("navida-g1", 0.1)
+    try:
+        client = subprocess.Popen(
+            [sys.executable, "-m", "livevln.cli.main", "run", "--server",
+             f"ws://127.0.0.1:{port}", "--episodes", "2", "--time-scale", "0.1",
+             "--reconnect-s", "1", "--quiet", "--out", str(tmp_path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        log = tmp_path / "logs" / "navida-g1_livevln_ep0.jsonl"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 2000):
+            time.sleep(0.1)
+    finally:
+        proc.kill()
+        proc.wait()
+    _, err = client.communicate(timeout=60)
+    assert client.returncode == 1, err
+    assert "livevln episode 2 did not start: the server" in err, err
+    doc = json.loads((tmp_path / "navida-g1.json").read_text())
+    assert [e["outcome"] for e in doc["runtimes"]["livevln"]["episodes"]] == ["error"]
+    assert doc["faults"] and (tmp_path / "tables.md").is_file()
+
+
 def test_server_gone_for_good_halts_and_ends_in_error(tmp_path: Path) -> None:
     proc, port = start_server_process("navida-g1", 0.1)
     result: dict = {}

@@ -198,8 +198,10 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
             reason = printable(str(e["reason"]))
             console.print(f"episode {e['episode_id']} ended in error: {reason}", style="red",
                           markup=False)
+        for fault in doc.get("faults", []):
+            print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
-    return _exit_code(doc, 1 if failed else 0)
+    return _exit_code(doc, 1 if failed or doc.get("faults") else 0)
 
 
 @contextlib.contextmanager

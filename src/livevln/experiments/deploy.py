@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from websockets.exceptions import ConnectionClosed
+
 from livevln.adapters.navigators.remote import RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
 from livevln.adapters.robots.sim import SimRobot
@@ -16,7 +18,7 @@ from livevln.adapters.robots.velocity_sim import SimVelocityRobot
 from livevln.adapters.robots.velocity_units import VelocityUnitRobot, velocity_limits
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
-from livevln.core.errors import ConfigError
+from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.drivers.realtime import interrupt_signal
@@ -100,6 +102,11 @@ def check_logs(out: Path, doc: dict[str, Any]) -> dict[str, int]:
     return counts
 
 
+class NotStarted(Exception):
+    """An episode the server did not start (gone past the reconnect window, or refusing):
+    the run ends there, with what it measured, as a fault."""
+
+
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
                          navigator: ClientNavigator, cache: WorldCache,
                          carried: Carried | None = None) -> dict[str, Any]:
@@ -109,9 +116,13 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
     true_field, _, _ = cache.fields(episode, noise_seed)
     world.reseed(noise_seed)
     if isinstance(navigator, RemoteNavigator):
-        navigator.start_episode(Reset(instruction=episode.instruction,
-                                      episode=to_vlnce([episode])["episodes"][0],
-                                      seed=config.seed, index=index))
+        try:
+            navigator.start_episode(Reset(instruction=episode.instruction,
+                                          episode=to_vlnce([episode])["episodes"][0],
+                                          seed=config.seed, index=index))
+        except (LiveVLNError, OSError, ConnectionClosed) as exc:  # the server is gone
+            raise NotStarted(f"{runtime_name} episode {index + 1} did not start: the server: "
+                             f"{type(exc).__name__}: {exc}") from exc
     forcing = supports_prefix(navigator)
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
                               forcing, carried)
@@ -191,12 +202,15 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     carried: Carried = {}  # the latency models of the runtimes that keep theirs
     interrupted: str | None = None
+    faults: list[str] = []
     try:
         for name in config.runtimes:
             for index, episode in enumerate(config.episodes):
                 entries[name].append(run_realtime_episode(config, name, index, episode,
                                                           navigator, cache, carried))
                 raise_if_interrupted(entries[name][-1])
+    except NotStarted as exc:
+        faults.append(str(exc))
     except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
         interrupted = interrupt_signal(exc).name
     finally:
@@ -213,5 +227,7 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
     doc = summarize(config.profile, settings, ran)
     if interrupted is not None:
         doc["interrupted"] = interrupted
+    if faults:
+        doc["faults"] = faults
     write_text(run_folder(config.out, "--out") / f"{config.profile.name}.json", json.dumps(doc))
     return doc
