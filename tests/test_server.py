@@ -218,12 +218,14 @@ def test_run_refuses_a_server_at_another_time_scale_in_one_line(tmp_path: Path) 
     assert "--time-scale 0.1 and this client runs at --time-scale 0.2" in lines[0]
 
 
-def test_run_past_the_reconnect_window_exits_1_in_one_line(tmp_path: Path) -> None:
+def _run_then_kill_the_server(tmp_path: Path, episodes: int) -> tuple[int, str]:
+    """``livevln run`` with a 1 s reconnect window; its server SIGKILLed once the first
+    episode is under way. The client's exit status and stderr, once it ended."""
     proc, port = start_server_process("navida-g1", 0.1)
     try:
         client = subprocess.Popen(
             [sys.executable, "-m", "livevln.cli.main", "run", "--server",
-             f"ws://127.0.0.1:{port}", "--episodes", "1", "--time-scale", "0.1",
+             f"ws://127.0.0.1:{port}", "--episodes", str(episodes), "--time-scale", "0.1",
              "--reconnect-s", "1", "--quiet", "--out", str(tmp_path)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         log = tmp_path / "logs" / "navida-g1_livevln_ep0.jsonl"
@@ -234,8 +236,13 @@ def test_run_past_the_reconnect_window_exits_1_in_one_line(tmp_path: Path) -> No
         proc.kill()
         proc.wait()
     _, err = client.communicate(timeout=60)
+    return client.returncode, err
+
+
+def test_run_past_the_reconnect_window_exits_1_in_one_line(tmp_path: Path) -> None:
+    code, err = _run_then_kill_the_server(tmp_path, episodes=1)
     said = err.strip().splitlines()  # --quiet: the episode's end alone
-    assert client.returncode == 1 and len(said) == 1, err
+    assert code == 1 and len(said) == 1, err
     assert "lost for more than 1 s (the reconnect window)" in said[0]
     assert _commands(tmp_path)[-2]["command"] == "Halt"
 
@@ -244,22 +251,8 @@ def test_a_run_of_episodes_past_the_reconnect_window_stops_there_exit_1(tmp_path
                                                                       ) -> None:
     """The next episode cannot start on a server gone for good: the run ends with what it
     measured and says why (it exited 2 with a traceback's last line, nothing written)."""
-    proc, port = start_server_process("navida-g1", 0.1)
-    try:
-        client = subprocess.Popen(
-            [sys.executable, "-m", "livevln.cli.main", "run", "--server",
-             f"ws://127.0.0.1:{port}", "--episodes", "2", "--time-scale", "0.1",
-             "--reconnect-s", "1", "--quiet", "--out", str(tmp_path)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        log = tmp_path / "logs" / "navida-g1_livevln_ep0.jsonl"
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 2000):
-            time.sleep(0.1)
-    finally:
-        proc.kill()
-        proc.wait()
-    _, err = client.communicate(timeout=60)
-    assert client.returncode == 1, err
+    code, err = _run_then_kill_the_server(tmp_path, episodes=2)
+    assert code == 1, err
     assert "livevln episode 2 did not start: the server" in err, err
     doc = json.loads((tmp_path / "navida-g1.json").read_text())
     assert [e["outcome"] for e in doc["runtimes"]["livevln"]["episodes"]] == ["error"]
