@@ -1,6 +1,7 @@
 """Shared test helpers: a runtime of a variant with StreamVLN-like unit durations, a check
 that an event log's lines are the core's final records, a local Ray instance, and for tests
-with child processes a poll with a deadline, a child's lines and a guard against hangs."""
+with child processes a poll with a deadline, a child's lines, a guard against hangs, DDS on
+loopback and a null navigator server."""
 
 from __future__ import annotations
 
@@ -123,3 +124,29 @@ def hang_guard(seconds: int) -> Iterator[None]:
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
+
+
+def loopback_dds() -> Iterator[None]:
+    """For a module fixture (``yield from loopback_dds()``): Cyclone DDS on 127.0.0.1 only
+    (unicast discovery), in this process and the nodes it starts; no ROS_DOMAIN_ID leaks in."""
+    import pytest
+
+    from livevln.adapters.robots.ros2 import loopback_dds_config
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CYCLONEDDS_URI", loopback_dds_config())
+        mp.delenv("ROS_DOMAIN_ID", raising=False)
+        yield
+
+
+def null_server(time_scale: float) -> Iterator[str]:
+    """For a module fixture (``yield from null_server(SCALE)``): ``livevln serve --navigator
+    null`` on navida-g1 in its own process, its ws:// URL, stopped afterwards."""
+    from livevln.cli.deploy import start_server_process
+
+    proc, port = start_server_process("navida-g1", time_scale, navigator="null")
+    try:
+        yield f"ws://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)

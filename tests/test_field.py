@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from helpers import null_server
 
 from livevln.cli.deploy import start_server_process
 
@@ -37,12 +38,7 @@ sys.exit(code)
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    proc, port = start_server_process("navida-g1", SCALE, navigator="null")
-    try:
-        yield f"ws://127.0.0.1:{port}"
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    yield from null_server(SCALE)
 
 
 def _motion_api(*options: str) -> tuple[subprocess.Popen[str], str]:

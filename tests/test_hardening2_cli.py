@@ -11,8 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
-from livevln.cli.deploy import start_server_process
+from helpers import null_server
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -21,12 +20,7 @@ SCALE = 0.2  # wall seconds per robot second
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    proc, port = start_server_process("navida-g1", SCALE, navigator="null")
-    try:
-        yield f"ws://127.0.0.1:{port}"
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    yield from null_server(SCALE)
 
 
 def _cli(*argv: str, timeout: float = 120.0, python: str = PY) -> subprocess.CompletedProcess[str]:

@@ -21,14 +21,13 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar, get_args, get_origin, get_type_hints
 
 import pytest
-from helpers import hang_guard, poll
+from helpers import hang_guard, loopback_dds, poll
 
 from livevln.adapters.robots.ros2 import (
     ROBOT_EXTRA_HINT,
     Ros2Config,
     Ros2VelocityRobot,
     domain_id_from_env,
-    loopback_dds_config,
 )
 from livevln.core.errors import ConfigError, RobotError
 from livevln.ports.velocity import VelocityLimits, VelocityRobot
@@ -57,10 +56,7 @@ def _guard() -> Iterator[None]:
 @pytest.fixture(scope="module", autouse=True)
 def _loopback() -> Iterator[None]:
     """DDS on 127.0.0.1 only, in this process and the nodes it starts (unicast discovery)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("CYCLONEDDS_URI", loopback_dds_config())
-        mp.delenv("ROS_DOMAIN_ID", raising=False)
-        yield
+    yield from loopback_dds()
 
 
 # ---- configuration and packaging (no DDS) ------------------------------------------------------

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import hang_guard, poll, stream_lines
+from helpers import hang_guard, loopback_dds, null_server, poll, stream_lines
 
 from livevln.adapters.robots.ros2 import loopback_dds_config
 from livevln.core.errors import ConfigError, RobotError
@@ -81,10 +81,7 @@ def _guard() -> Iterator[None]:
 @pytest.fixture(scope="module", autouse=True)
 def _loopback() -> Iterator[None]:
     """Cyclone DDS on 127.0.0.1 in this process too (the fake bases)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("CYCLONEDDS_URI", loopback_dds_config())
-        mp.delenv("ROS_DOMAIN_ID", raising=False)
-        yield
+    yield from loopback_dds()
 
 
 # ---- configuration, and rclpy imported only when used ------------------------------------------
@@ -522,12 +519,7 @@ class RclpyRobot:
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    from livevln.cli.deploy import start_server_process
-
-    proc, port = start_server_process("navida-g1", SCALE, navigator="null")
-    yield f"ws://127.0.0.1:{port}"
-    proc.terminate()
-    proc.wait(timeout=20)
+    yield from null_server(SCALE)
 
 
 def _client(backend: str) -> tuple[Path, list[str]]:
