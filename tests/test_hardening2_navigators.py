@@ -44,6 +44,7 @@ class Hostile:
     - ``chunked``: ``Transfer-Encoding: chunked``, a one-byte chunk every ``GAP_S``, never the
       last one;
     - ``keepalive``: an event stream (``text/event-stream``) of SSE comments only;
+    - ``silent``: nothing at all (a stalled server);
     - ``huge``: a ``Content-Length`` of ``size`` bytes (the start of an answer, then
       spaces), sent as fast as the client reads;
     - ``text``: a whole chat answer whose content is ``answer`` (a string);
@@ -95,6 +96,9 @@ class Hostile:
         handler.wfile.flush()
 
     def attack(self, handler: BaseHTTPRequestHandler) -> None:
+        if self.mode == "silent":
+            self.stop.wait()
+            return
         if self.mode == "trickle":
             body = json.dumps(self.answer).encode()
             whole = (f"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
@@ -203,6 +207,21 @@ def test_a_chat_call_ends_at_its_deadline_however_the_server_keeps_sending(
     assert server.first_byte is not None  # the server was sending
     assert not reply.readable and f"no whole answer within {DEADLINE_S:g} s" in reply.text
     assert took >= DEADLINE_S  # the deadline, not something sooner, ended it
+    assert reply.fatal and "kept sending" in reply.text  # asking again would fare no better
+
+
+@pytest.mark.parametrize("adapter", ["chat", "streamvln", "livevln-demo"])
+def test_a_server_that_sends_nothing_by_the_deadline_is_a_miss_not_fatal(
+        hostile: Callable[..., Hostile], adapter: str) -> None:
+    """A stall (a model busy, a network blip) may pass: its round is asked again."""
+    server = hostile("silent")
+    nav = {"chat": lambda: chat(server),
+           "streamvln": lambda: StreamVLNProxy(ProxyConfig(server.url(), DEADLINE_S)),
+           "livevln-demo": lambda: LiveVLNDemoProxy(ProxyConfig(server.url(), DEADLINE_S))
+           }[adapter]()
+    reply, took = bounded(lambda: nav.infer(request()), within_s=10 * DEADLINE_S)
+    assert not reply.readable and f"no whole answer within {DEADLINE_S:g} s" in reply.text
+    assert took >= DEADLINE_S and not reply.fatal and "kept sending" not in reply.text
 
 
 @pytest.mark.parametrize("mode", ["trickle", "chunked"])
@@ -214,7 +233,7 @@ def test_a_proxy_call_ends_at_its_deadline(hostile: Callable[..., Hostile], mode
     nav = StreamVLNProxy(config) if proxy == "streamvln" else LiveVLNDemoProxy(config)
     reply, took = bounded(lambda: nav.infer(request()), within_s=10 * DEADLINE_S)
     assert not reply.readable and f"no whole answer within {DEADLINE_S:g} s" in reply.text
-    assert took >= DEADLINE_S
+    assert took >= DEADLINE_S and reply.fatal
 
 
 class CameraRobot(RouteRobot):
@@ -222,18 +241,59 @@ class CameraRobot(RouteRobot):
         return {"rgb": RGB, "position": super().sense(in_progress)}
 
 
+def _episode(nav: Any) -> tuple[Any, float]:
+    runtime = Runtime(make_config("livevln", "navida", time_limit_s=15.0))
+    driver = RealtimeDriver(runtime, nav, CameraRobot(), join_timeout_s=1.0)
+    started = time.monotonic()
+    record = driver.run()
+    return record, time.monotonic() - started
+
+
 @pytest.mark.parametrize("adapter", ["chat", "streamvln"])
-def test_an_episode_whose_navigator_stops_answering_ends_in_error_not_at_the_time_limit(
+def test_an_episode_whose_navigator_stops_answering_ends_in_error_after_one_deadline(
         hostile: Callable[..., Hostile], adapter: str) -> None:
     server = hostile("trickle", ANSWER if adapter == "chat" else {"action": [1, 1, 1, 1]})
     nav = chat(server, 0.3) if adapter == "chat" else StreamVLNProxy(
         ProxyConfig(server.url(), 0.3))
-    runtime = Runtime(make_config("livevln", "navida", time_limit_s=15.0))
-    driver = RealtimeDriver(runtime, nav, CameraRobot(), join_timeout_s=1.0)
-    record = driver.run()
+    record, took = _episode(nav)
     assert record.outcome is Outcome.ERROR, (record.outcome, record.reason)
-    assert "rounds in a row failed" in record.reason and "no whole answer" in record.reason
-    assert record.units == []  # the robot never moved
+    assert record.reason.startswith("the navigator stopped answering: ")
+    assert "no whole answer" in record.reason and "kept sending" in record.reason
+    assert len(record.rounds) == 1 and record.units == []  # asked once; the robot never moved
+    assert took < 0.3 + 5.0  # one deadline, then the episode's end (a loaded machine's)
+
+
+def test_an_episode_whose_navigator_stalls_asks_again_before_it_ends(
+        hostile: Callable[..., Hostile]) -> None:
+    record, _ = _episode(chat(hostile("silent"), 0.3))
+    assert record.outcome is Outcome.ERROR, (record.outcome, record.reason)
+    assert record.reason.startswith("3 rounds in a row failed: ")
+    assert "chat server unreachable: no whole answer" in record.reason
+    assert len(record.rounds) == 3 and record.units == []
+
+
+def test_a_fatal_reply_reaches_the_robot_through_the_server(
+        hostile: Callable[..., Hostile]) -> None:
+    """``serve`` over a chat navigator whose server trickles: the client's reply is fatal too
+    (protocol 2's ``reply.fatal``), so the robot's episode ends after one round as well."""
+    from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
+    from livevln.adapters.transport.protocol import Reset
+    from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
+    from livevln.core.variants import PRESETS
+
+    server = hostile("trickle", ANSWER)
+    config = ServerConfig("chat", PRESETS["navida"], lambda reset: chat(server, 0.3), port=0,
+                          inputs=("rgb",))
+    with ServerThread(NavigatorServer(config)) as running:
+        remote = RemoteNavigator(RemoteConfig(running.url, request_timeout_s=5.0))
+        try:
+            remote.connect()
+            remote.start_episode(Reset(instruction="go to the kitchen"))
+            reply, took = bounded(lambda: remote.infer(request()), within_s=5.0)
+        finally:
+            remote.close()
+    assert not reply.readable and reply.fatal and "kept sending" in reply.text
+    assert took < 5.0  # the server's deadline (0.3 s) ended it, not the client's
 
 
 # ---- 5. bounded reads ---------------------------------------------------------------------

@@ -68,10 +68,14 @@ class ReplyStreamed:
 
 @dataclass(frozen=True, slots=True)
 class ReplyFailed:
-    """``round`` will get no usable reply (unreadable answer, server error, deadline passed)."""
+    """``round`` will get no usable reply (unreadable answer, server error, deadline passed).
+    ``fatal``: the navigator will not answer this episode (it kept sending for a whole call's
+    deadline without finishing an answer): the episode ends in error at once instead of
+    asking again."""
 
     round: int
     reason: str
+    fatal: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -642,6 +642,10 @@ class Runtime:
     def _on_failed(self, event: ReplyFailed, now: float) -> None:
         flight = self._inflight
         self._retired.pop(event.round, None)
+        if event.fatal and event.round in {f.round for f in (flight, self._hedged) if f}:
+            self._rounds[event.round].failed = event.reason
+            self._end(Outcome.ERROR, f"the navigator stopped answering: {event.reason}", now)
+            return
         if self._hedged is not None and self._hedged.round == event.round:
             self._rounds[event.round].failed = f"{event.reason} (hedged: the hedge goes on)"
             self._hedged = None

@@ -19,7 +19,8 @@ TIE_S = 1e-9
 
 
 def reply_event(reply: NavReply, time_scale: float = 1.0) -> ReplyReceived | ReplyFailed:
-    """A usable reply is received; an unreadable or empty one is a failed round (a miss).
+    """A usable reply is received; an unreadable or empty one is a failed round (a miss),
+    fatal when the navigator said so.
     The server's ``queue_s`` and ``itl_s`` are in wall seconds: divided by ``time_scale``,
     profile seconds, the core's."""
     if reply.readable and reply.units:
@@ -29,7 +30,8 @@ def reply_event(reply: NavReply, time_scale: float = 1.0) -> ReplyReceived | Rep
                              None if queue_s is None else queue_s / time_scale,
                              None if itl_s is None else itl_s / time_scale)
     why = "unreadable answer" if not reply.readable else "empty answer"
-    return ReplyFailed(reply.round, f"{why}: {reply.text}" if reply.text else why)
+    return ReplyFailed(reply.round, f"{why}: {reply.text}" if reply.text else why,
+                       fatal=reply.fatal)
 
 
 def report_number(value: object) -> float | None:

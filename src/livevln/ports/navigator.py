@@ -36,13 +36,17 @@ class NavRequest:
 
 @dataclass(frozen=True, slots=True)
 class NavReply:
-    """The units after the pending prefix; ``readable`` is False when the answer was garbage."""
+    """The units after the pending prefix; ``readable`` is False when the answer was garbage.
+    ``fatal``: asking again is pointless this episode (the server kept sending for the whole
+    call's deadline and never finished an answer: a trickle, an endless body, keep-alives only);
+    the episode ends in error at once."""
 
     round: int
     units: tuple[ActionUnit, ...]
     readable: bool = True
     text: str = ""
     timing: dict[str, float] = field(default_factory=dict)
+    fatal: bool = False
 
 
 def supports_prefix(navigator: object) -> bool:

@@ -39,7 +39,7 @@ from typing import Any
 from livevln.adapters.grammars import grammar
 from livevln.adapters.navigators.hf_qwen import PROMPT, after_prefix, evenly_spaced
 from livevln.adapters.navigators.remote import ServerError
-from livevln.adapters.robots.deadline_http import deadline_response
+from livevln.adapters.robots.deadline_http import deadline_response, kept_sending
 from livevln.core.errors import ConfigError
 from livevln.core.text import printable
 from livevln.core.units import ActionUnit
@@ -431,6 +431,9 @@ class ChatNavigator:
                 status, raw, streamed = self._call_stream(
                     body, self._settler(request, prefix, on_units), deadline)
         except OSError as exc:
+            if kept_sending(exc):
+                return self._failed(request, "chat server kept sending without finishing an "
+                                    f"answer: {self._unreachable(exc)}", fatal=True)
             return self._failed(request, f"chat server unreachable: {self._unreachable(exc)}")
         except http.client.HTTPException as exc:
             return self._failed(request, f"bad chat answer: {type(exc).__name__}: "
@@ -473,9 +476,9 @@ class ChatNavigator:
             return self._failed(request, f"no readable action{where}: {shown}", timing)
         return NavReply(request.round, units, True, text, timing)
 
-    def _failed(self, request: NavRequest, why: str, timing: dict[str, float] | None = None
-                ) -> NavReply:
-        return NavReply(request.round, (), False, why, timing or {})
+    def _failed(self, request: NavRequest, why: str, timing: dict[str, float] | None = None,
+                fatal: bool = False) -> NavReply:
+        return NavReply(request.round, (), False, why, timing or {}, fatal)
 
 
 def _event_stream(reply: Any, on_text: Callable[[str], None]) -> tuple[str, dict[str, float]]:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from livevln.adapters.grammars import grammar
-from livevln.adapters.robots.deadline_http import deadline_request
+from livevln.adapters.robots.deadline_http import deadline_request, kept_sending
 from livevln.core.errors import ConfigError
 from livevln.core.text import printable
 from livevln.core.units import STOP, ActionUnit, Kind
@@ -110,25 +110,28 @@ def _frame_rgb(request: NavRequest) -> Any:
     return frame.get("rgb") if isinstance(frame, dict) else None
 
 
-def _late(config: ProxyConfig, who: str) -> str:
-    return (f"{who} server unreachable: no whole answer within {config.timeout_s:g} s (the "
+def _late(config: ProxyConfig, who: str, sending: bool = False) -> str:
+    said = "it kept sending without finishing an answer" if sending else "unreachable"
+    return (f"{who} server {said}: no whole answer within {config.timeout_s:g} s (the "
             "deadline of one call: connect, send, every byte)")
 
 
-def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str, deadline: float
-         ) -> tuple[bytes | None, str]:
-    """POST to an upstream server: (body, "") on 200, else (None, why) for a miss."""
+def _ask(config: ProxyConfig, path: str, body: bytes, ctype: str, who: str, deadline: float,
+         round_: int) -> bytes | NavReply:
+    """POST to an upstream server: the body on 200, else the failed reply (a miss; fatal when
+    the server kept sending past the deadline without finishing its answer)."""
     try:
         status, raw = _post(config, path, body, ctype, deadline)
-    except TimeoutError:
-        return None, _late(config, who)
+    except TimeoutError as exc:
+        sending = kept_sending(exc)
+        return _reply(round_, (), False, _late(config, who, sending), fatal=sending)
     except ReplyTooLarge as exc:
-        return None, f"bad {who} answer: {exc}"
+        return _reply(round_, (), False, f"bad {who} answer: {exc}")
     except (OSError, http.client.HTTPException) as exc:
-        return None, f"{who} server unreachable: {type(exc).__name__}: {exc}"
+        return _reply(round_, (), False, f"{who} server unreachable: {type(exc).__name__}: {exc}")
     if status != 200:
-        return None, f"{who} server HTTP {status}"
-    return raw, ""
+        return _reply(round_, (), False, f"{who} server HTTP {status}")
+    return raw
 
 
 def _json(raw: bytes) -> Any:
@@ -139,10 +142,10 @@ def _json(raw: bytes) -> Any:
         raise ValueError("JSON nested too deep") from None
 
 
-def _reply(round_: int, units: tuple[ActionUnit, ...], readable: bool, text: str
-           ) -> NavReply:
+def _reply(round_: int, units: tuple[ActionUnit, ...], readable: bool, text: str,
+           fatal: bool = False) -> NavReply:
     """A proxy's reply, its text printable (a server's words, shown in reasons and logs)."""
-    return NavReply(round_, units, readable, printable(text))
+    return NavReply(round_, units, readable, printable(text), fatal=fatal)
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,9 +183,9 @@ class StreamVLNProxy:
             return NavReply(request.round, (), False, "no RGB frame to send")
         body, ctype = multipart([("json", json.dumps({"reset": self._first}))],
                                 [("image", "frame.jpg", _encode(rgb, "JPEG"), "image/jpeg")])
-        raw, why = _ask(self.config, "/eval_vln", body, ctype, "streamvln", deadline)
-        if raw is None:
-            return _reply(request.round, (), False, why)
+        raw = _ask(self.config, "/eval_vln", body, ctype, "streamvln", deadline, request.round)
+        if isinstance(raw, NavReply):
+            return raw
         self.calls += 1
         self._first = False
         try:
@@ -237,9 +240,9 @@ class LiveVLNDemoProxy:
                  for i, data in enumerate(self._history[-self.history_limit:])]
         files.append(("image", "image.png", png, "image/png"))
         body, ctype = multipart([("goal", json.dumps(request.instruction))], files)
-        raw, why = _ask(self.config, "/get_action", body, ctype, "livevln", deadline)
-        if raw is None:
-            return _reply(request.round, (), False, why)
+        raw = _ask(self.config, "/get_action", body, ctype, "livevln", deadline, request.round)
+        if isinstance(raw, NavReply):
+            return raw
         self.calls += 1
         self._history = [png]
         try:

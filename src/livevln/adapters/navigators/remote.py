@@ -415,7 +415,7 @@ class RemoteNavigator:
                     timing["client_s"] = received - started
                     timing["transport_s"] = (received - sent) - timing.get("server_s", 0.0)
                     return NavReply(request.round, units_from_wire(answer.units),
-                                    answer.readable, answer.text, timing)
+                                    answer.readable, answer.text, timing, answer.fatal)
                 if isinstance(answer, Error) and answer.round in (None, request.round):
                     return self._failed(request, f"server error {answer.code}: {answer.message}")
                 # A reply for an older round arrived late: never applied to this one.

@@ -22,6 +22,16 @@ if TYPE_CHECKING:
     from _typeshed import WriteableBuffer
 
 
+class DeadlinePassed(TimeoutError):
+    """The call's deadline passed. ``sending``: bytes of the answer were still coming (the
+    server answered, and did not finish within the deadline: a trickle, an endless body, an
+    event stream of keep-alives), as opposed to a server that sent nothing at all."""
+
+    def __init__(self, sending: bool = False) -> None:
+        super().__init__("deadline passed")
+        self.sending = sending
+
+
 def deadline_request(host: str, port: int, method: str, path: str, body: bytes | None,
                      headers: Mapping[str, str], deadline: float, max_bytes: int,
                      tls: ssl.SSLContext | None = None) -> tuple[int, bytes]:
@@ -30,8 +40,8 @@ def deadline_request(host: str, port: int, method: str, path: str, body: bytes |
 
     ``deadline`` is a ``time.monotonic()`` instant: an answer trickled a byte at a time still
     ends there (urllib's timeout is per read, so a server sending a byte a second never times
-    out). Raises ``TimeoutError`` past the deadline, ``OSError`` or ``http.client.HTTPException``
-    when the request fails.
+    out). Raises ``DeadlinePassed`` (a ``TimeoutError``) past the deadline, ``OSError`` or
+    ``http.client.HTTPException`` when the request fails.
     """
     with deadline_response(host, port, method, path, body, headers, deadline, tls) as reply:
         raw = reply.read(max_bytes)
@@ -54,14 +64,23 @@ def deadline_response(host: str, port: int, method: str, path: str, body: bytes 
     try:
         conn.request(method, path, body=body, headers=dict(headers))
         yield conn.getresponse()
+    except TimeoutError as exc:  # the reads' timeouts included: was the server sending?
+        if isinstance(exc, DeadlinePassed):
+            raise DeadlinePassed(conn.received > 0) from None
+        raise DeadlinePassed(conn.received > 0) from exc
     finally:
         conn.release()
+
+
+def kept_sending(exc: BaseException) -> bool:
+    """Whether ``exc`` is a deadline that passed while the server was still sending."""
+    return isinstance(exc, DeadlinePassed) and exc.sending
 
 
 def _remaining(deadline: float) -> float:
     left = deadline - time.monotonic()
     if left <= 0:
-        raise TimeoutError("deadline passed")
+        raise DeadlinePassed()
     return left
 
 
@@ -72,13 +91,16 @@ class _DeadlineReader(io.RawIOBase):
         super().__init__()
         self._sock = sock
         self._deadline = deadline
+        self.received = 0  # bytes of the answer read so far
 
     def readable(self) -> bool:
         return True
 
     def readinto(self, buffer: WriteableBuffer) -> int:
         self._sock.settimeout(_remaining(self._deadline))
-        return self._sock.recv_into(buffer)
+        n = self._sock.recv_into(buffer)
+        self.received += n
+        return n
 
 
 class _DeadlineSocket:
@@ -87,13 +109,15 @@ class _DeadlineSocket:
     def __init__(self, sock: socket.socket, deadline: float) -> None:
         self._sock = sock
         self._deadline = deadline
+        self.reader: _DeadlineReader | None = None
 
     def sendall(self, data: bytes) -> None:
         self._sock.settimeout(_remaining(self._deadline))  # a total for sendall since 3.5
         self._sock.sendall(data)
 
     def makefile(self, mode: str = "rb") -> io.BufferedReader:
-        return io.BufferedReader(_DeadlineReader(self._sock, self._deadline))
+        self.reader = _DeadlineReader(self._sock, self._deadline)
+        return io.BufferedReader(self.reader)
 
     def close(self) -> None:
         # http.client closes the connection as soon as it has the headers of an answer that
@@ -111,6 +135,13 @@ class _DeadlineConnection(http.client.HTTPConnection):
         self._deadline = deadline
         self._tls = tls
         self._raw: socket.socket | None = None
+        self._socket: _DeadlineSocket | None = None
+
+    @property
+    def received(self) -> int:
+        """Bytes of the answer read so far."""
+        reader = None if self._socket is None else self._socket.reader
+        return 0 if reader is None else reader.received
 
     def connect(self) -> None:
         self.timeout = _remaining(self._deadline)
@@ -120,7 +151,8 @@ class _DeadlineConnection(http.client.HTTPConnection):
             raw.settimeout(_remaining(self._deadline))
             raw = self._tls.wrap_socket(raw, server_hostname=self.host)
         self._raw = raw
-        self.sock = _DeadlineSocket(raw, self._deadline)
+        self._socket = _DeadlineSocket(raw, self._deadline)
+        self.sock = self._socket
 
     def release(self) -> None:
         self.close()

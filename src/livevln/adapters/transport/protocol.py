@@ -9,7 +9,8 @@ Versions: a decoder refuses unknown fields, so a field is added only with a new 
 (:data:`ADDED_IN`), and a peer sends it only to a peer of that version or later. The client
 says its version in its hello; the server speaks every version in :data:`SUPPORTED_VERSIONS`
 and answers each client in the client's own (``encode(message, version)`` leaves out the
-fields the client's version does not know). Version 2 added ``welcome.time_scale``.
+fields the client's version does not know). Version 2 added ``welcome.time_scale`` and
+``reply.fatal``.
 """
 
 from __future__ import annotations
@@ -143,6 +144,7 @@ class Reply:
     readable: bool = True
     text: str = ""
     timing: dict[str, float] = field(default_factory=dict)
+    fatal: bool = False  # the navigator will not answer this episode (NavReply.fatal)
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +164,7 @@ TYPES: dict[str, type] = {
 }
 NAMES = {cls: name for name, cls in TYPES.items()}
 
-ADDED_IN: dict[tuple[type, str], int] = {(Welcome, "time_scale"): 2}
+ADDED_IN: dict[tuple[type, str], int] = {(Welcome, "time_scale"): 2, (Reply, "fatal"): 2}
 """Fields added after version 1, and the version that added them: left out for a peer of an
 older version, and left out when None (a decoder of their version takes them as None)."""
 
@@ -341,7 +343,7 @@ SCHEMA: dict[type, dict[str, Check]] = {
               "inputs": _names, "time_scale": _optional(_float(1e-9, 1e9))},
     Ready: {"session": _NAME},
     Reply: {"round": _ROUND, "units": _units, "readable": _bool,
-            "text": _str(MAX_REPLY_TEXT_CHARS), "timing": _timing},
+            "text": _str(MAX_REPLY_TEXT_CHARS), "timing": _timing, "fatal": _bool},
     Error: {"code": _NAME, "message": _str(MAX_TEXT_CHARS), "round": _optional(_ROUND)},
 }
 """Every field of every message and its check: one table for the whole protocol."""

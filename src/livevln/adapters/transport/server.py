@@ -1117,7 +1117,7 @@ class NavigatorServer:
                "server_s": done - received}
         timing = {"batch": float(batch), **nav_reply.timing, **own}
         return Reply(message.round, units_to_wire(nav_reply.units), nav_reply.readable,
-                     nav_reply.text, timing)
+                     nav_reply.text, timing, nav_reply.fatal)
 
     # ---- running -------------------------------------------------------------------------
 
