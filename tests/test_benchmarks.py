@@ -21,7 +21,7 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 HELPERS = {"procstat"}  # modules the scripts import, not scripts
 SCRIPTS = ("batching", "calibration", "deploy_overhead", "fuzz_wire", "hostile_clients",
-           "motion_modes", "ray_serve", "ros2_latency", "sim_speed", "soak")
+           "motion_modes", "ray_serve", "record_hashes", "ros2_latency", "sim_speed", "soak")
 NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?|nan|inf)"
 
 
@@ -151,6 +151,27 @@ def test_ros2_latency_quick() -> None:
     positive(*numbers(rf"on the wire \(subscriber\) +p50 +{NUMBER}, p99 +{NUMBER}, "
                       rf"max +{NUMBER}", out))
     positive(*numbers(rf"3. odometry reaching the adapter: {NUMBER} samples per wall second", out))
+
+
+def test_record_hashes_quick(tmp_path: Path) -> None:
+    """Two runs decide the same (every run's hash equal), and a changed run is named."""
+    pytest.importorskip("mujoco")
+    import json
+
+    saved = tmp_path / "hashes.json"
+    out = quick("record_hashes", "--save", str(saved))
+    (runs,) = numbers(rf"{NUMBER} runs, combined sha256 [0-9a-f]{{64}}", out)
+    doc = json.loads(saved.read_text())
+    assert len(doc["hashes"]) == runs > 100 and any(k.startswith("world/") for k in doc["hashes"])
+    key = "timing/navida-g1/livevln"
+    doc["hashes"][key] = "0" * 64
+    saved.write_text(json.dumps(doc))
+    proc = subprocess.run([sys.executable, str(BENCHMARKS / "record_hashes.py"), "--quick",
+                           "--check", str(saved)], capture_output=True, text=True, timeout=240,
+                          cwd=BENCHMARKS.parent)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert f"changed: {key}\n" in proc.stdout
+    assert f"{runs - 1:g} of {runs:g} runs identical" in proc.stdout
 
 
 def test_sim_speed_quick() -> None:
