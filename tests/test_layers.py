@@ -23,7 +23,7 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_core_imports_only_the_standard_library_and_itself() -> None:
-    for path in (SRC / "core").glob("*.py"):
+    for path in (SRC / "core").rglob("*.py"):
         for name in _imports(path):
             if name.startswith("livevln."):
                 assert name.startswith("livevln.core"), f"{path.name} imports {name}"

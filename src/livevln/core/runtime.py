@@ -1,7 +1,13 @@
-"""The runtime core: a pure state machine over [executed | guard | tail] (events in, commands out).
+"""The runtime mechanism: a pure state machine over [executed | guard | tail] (events in,
+commands out) that consults its policies (``livevln.core.policies``) at fixed points.
 
 It never reads a clock and never does I/O. A driver feeds events with ``handle(event, now)``,
 collects commands with ``poll(now)`` and calls ``poll`` again at ``next_deadline()``.
+
+The paper's round, as it reads below: a reply is split into guard and tail as it arrives
+(``_split``) and held; when the released guard is exhausted (``_boundary``) the held reply is
+handed off (``_handoff``), else it is a miss: a backup from the tail, or HALT, until the reply
+comes; a late reply drops the steps the backups filled (``_align``).
 """
 
 from __future__ import annotations
@@ -9,20 +15,10 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable
 
-from livevln.core.budget import DurationEstimate, LatencyBudget, shortest_covering_prefix
-from livevln.core.config import (
-    ApplyMode,
-    BackupRule,
-    BudgetConfig,
-    Estimator,
-    GuardRule,
-    PrefixMode,
-    RuntimeConfig,
-    SenseTrigger,
-)
+from livevln.core.budget import DurationEstimate, LatencyBudget
+from livevln.core.config import Estimator, RuntimeConfig
 from livevln.core.errors import LocalProtocolError
 from livevln.core.events import (
     Abort,
@@ -42,8 +38,24 @@ from livevln.core.events import (
     UnitDone,
 )
 from livevln.core.latency_model import Sample
+from livevln.core.policies import Policies, compose
+from livevln.core.policies.backup import default_backup_check
+from livevln.core.policies.economy import ECONOMY_MIN_REPLIES, ECONOMY_REPLIES, LoadReports
+from livevln.core.policies.hedge import HEDGE_MAX_OUTSTANDING
 from livevln.core.records import EpisodeRecord, RoundRecord, UnitRecord
+from livevln.core.state import Held, InFlight, Queued
 from livevln.core.units import ActionUnit, drop_steps, expand, total_steps, truncate_at_stop
+
+__all__ = [
+    "ECONOMY_MIN_REPLIES",
+    "ECONOMY_REPLIES",
+    "HEDGE_MAX_OUTSTANDING",
+    "TRANSITIONS",
+    "Phase",
+    "Runtime",
+    "Tick",
+    "default_backup_check",
+]
 
 
 class Phase(enum.Enum):
@@ -115,61 +127,6 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
 }
 
 
-ECONOMY_REPLIES = 5
-"""Replies whose reported queueing, or time between tokens, the load-aware economy goes by
-(``economy_queue_s``, ``economy_itl_ratio``)."""
-ECONOMY_MIN_REPLIES = 3
-"""Replies with a time between tokens before the economy goes by it; the fastest decode seen is
-the least median of this many in a row (one fast reply is noise, not the server alone)."""
-HEDGE_MAX_OUTSTANDING = 4
-"""Requests a hedging runtime may have out at once: the round, its hedge, and replies still due
-of earlier hedged pairs (a Pareto tail keeps one out for seconds). A driver runs as many at a
-time."""
-
-
-def _median(values: Sequence[float]) -> float:
-    """The upper median (of an even count, the larger middle value)."""
-    return sorted(values)[len(values) // 2]
-
-
-def default_backup_check(unit: ActionUnit) -> bool:
-    """A backup may move but never end the episode: STOP is not a valid backup."""
-    return not unit.is_stop
-
-
-@dataclass(slots=True)
-class _InFlight:
-    round: int
-    obs_steps: int  # primitive index at which the reply's first unit applies
-    kept_until_seq: int  # replacing runtimes keep queued units with seq below this
-    t_sense: float
-    frames: int = 1  # frames the request carries: steps finished since the last sense, + 1
-    covered: bool = False  # sensed while a released unit ran: a guard was sized to hide it
-    shift: float | None = None  # how much earlier than predicted its guard ran out, once known
-    deep: bool = False  # a refresh that may replace the released queue behind its frozen part
-    sent: bool = False
-    streamed: tuple[ActionUnit, ...] = ()  # its reply's first units, streamed ahead of it
-    hedge_waited: bool = False  # its hedge waited once for the robot's units to run down
-
-
-@dataclass(slots=True)
-class _Queued:
-    unit: ActionUnit
-    source_round: int
-    t_obs: float
-
-
-@dataclass(slots=True)
-class _Held:
-    round: int
-    units: tuple[ActionUnit, ...]
-    t_obs: float
-    obs_steps: int
-    kept_until_seq: int
-    guard: tuple[ActionUnit, ...] = ()  # decided when the reply arrives, released at handoff
-    tail: tuple[ActionUnit, ...] = ()
-
-
 class Runtime:
     """One episode of a runtime variant (semantics: arXiv 2604.19536, and docs/metrics.md)."""
 
@@ -178,29 +135,27 @@ class Runtime:
         config: RuntimeConfig,
         backup_check: Callable[[ActionUnit], bool] = default_backup_check,
         budget: LatencyBudget | None = None,
+        policies: Policies | None = None,
     ) -> None:
         """``budget``: a latency budget carried over from the session's earlier episodes
-        (for a variant whose ``budget.carry`` is set); by default a fresh one."""
-        self.config = config
+        (for a variant whose ``budget.carry`` is set); by default a fresh one.
+        ``policies``: by default those ``config`` names."""
+        self._config = config
+        self.policies = compose(config) if policies is None else policies
         self.backup_check = backup_check
         self.budget = LatencyBudget(config.budget) if budget is None else budget
         self.budget.new_episode()
-        # RTC freezes what covers the max recent latency, whatever the guard budget says.
-        # lerobot-rtc: the running maximum since the episode's start (freeze_window None).
-        window = config.freeze_window or max(1, config.step_limit)
-        self._freeze_budget = LatencyBudget(
-            BudgetConfig(estimator=Estimator.MAX, delta_s=0.0, window=window)
-        )
         self.durations = DurationEstimate(config.durations)
+        self.load = LoadReports()
         self.record = EpisodeRecord(runtime=config.name)
         self._started = False
         self._done = False
         self._outbox: list[Command] = []
-        self._queue: deque[_Queued] = deque()
-        self._tail: list[_Queued] = []
+        self._queue: deque[Queued] = deque()  # the released guard, not yet started
+        self._tail: list[Queued] = []  # the revisable tail: released only as backups
         self._current: UnitRecord | None = None
-        self._inflight: _InFlight | None = None
-        self._held: _Held | None = None
+        self._inflight: InFlight | None = None
+        self._held: Held | None = None
         self._rounds: dict[int, RoundRecord] = {}
         self._next_round = 0
         self._next_seq = 0
@@ -218,14 +173,25 @@ class Runtime:
         self._guard_end: float | None = None  # when the released guard is predicted to end
         self._amend: Sample | None = None  # ADAPTIVE: a covered sample awaiting its shift
         self._deadline_end: float | None = None
-        self._queueing: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # servers' queue_s
-        self._itls: deque[float] = deque(maxlen=ECONOMY_REPLIES)  # ... and itl_s
         self._need_by: dict[int, float] = {}
         self._hedge_at: float | None = None  # when the round in flight is hedged, if unanswered
-        self._hedged: _InFlight | None = None  # the round the hedge in flight asked again for
-        self._retired: dict[int, _InFlight] = {}  # one of a hedged pair, the other used: measured
+        self._hedged: InFlight | None = None  # the round the hedge in flight asked again for
+        self._retired: dict[int, InFlight] = {}  # one of a hedged pair, the other used: measured
 
     # ---- public API ----------------------------------------------------------------------
+
+    @property
+    def config(self) -> RuntimeConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: RuntimeConfig) -> None:
+        """A new configuration before the episode starts (a driver turning a policy off):
+        the policies it names replace the current ones."""
+        if self._started:
+            raise LocalProtocolError("the configuration cannot change once the episode started")
+        self._config = config
+        self.policies = compose(config)
 
     @property
     def phase(self) -> Phase:
@@ -277,13 +243,7 @@ class Runtime:
         the request in flight keeps (a reply replaces the rest)."""
         if self._done:
             return ()
-        if self.config.apply is ApplyMode.REPLACE:
-            # What a request has promised to keep stays committed after its reply too: a
-            # commitment never shrinks under a base that planned to carry speed into it.
-            n_kept = max(0, self._promised_until - self._next_seq)
-            return tuple(q.unit for q in list(self._queue)[:n_kept])
-        held = () if self._held is None or self.config.refresh else self._held.guard
-        return (*(q.unit for q in self._queue), *held)
+        return self.policies.apply.committed(self)
 
     @property
     def open_rounds(self) -> frozenset[int]:
@@ -321,17 +281,7 @@ class Runtime:
     def economy(self) -> bool:
         """Load-aware: the server reports enough queueing, or a decode slowed enough by the
         other requests, to spare it requests."""
-        return self._loaded(self.config.economy_queue_s, self.config.economy_itl_ratio)
-
-    def _loaded(self, queue_s: float | None, itl_ratio: float | None) -> bool:
-        """The server's reports show load: the median queueing of the last replies reaches
-        ``queue_s``, or their time between tokens ``itl_ratio`` times the fastest seen."""
-        if queue_s is not None and self._queueing and _median(self._queueing) >= queue_s:
-            return True
-        floor = self.budget.itl_floor
-        return (itl_ratio is not None and floor is not None
-                and len(self._itls) >= ECONOMY_MIN_REPLIES
-                and _median(self._itls) >= itl_ratio * floor)
+        return self.policies.economy.active(self.load, self.budget)
 
     def handle(self, event: Event, now: float) -> None:
         before = self.phase
@@ -351,7 +301,7 @@ class Runtime:
         elif isinstance(event, ReplyReceived):
             self._on_reply(event, now)
         elif isinstance(event, ReplyStreamed):
-            self._on_streamed(event, now)
+            self.policies.streaming.on_streamed(self, event, now)
         elif isinstance(event, ReplyFailed):
             self._on_failed(event, now)
         elif isinstance(event, UnitDone):
@@ -372,7 +322,7 @@ class Runtime:
                         self._request(now)
                 if self._hedge_at is not None and now >= self._hedge_at:
                     self._hedge_at = None
-                    self._hedge(now)
+                    self.policies.hedge.fire(self, now)
             self._check(before, Tick)
         out, self._outbox = self._outbox, []
         return out
@@ -384,28 +334,7 @@ class Runtime:
                  if t is not None]
         return min(times) if times else None
 
-    # ---- event handlers ------------------------------------------------------------------
-
-    def _on_start(self, now: float) -> None:
-        self._started = True
-        self.record.t_start = now
-        self._idle_since = now
-        if self.config.time_limit_s is not None:
-            self._deadline_end = now + self.config.time_limit_s
-        self._request(now)
-
-    def _on_sent(self, event: RequestSent, now: float) -> None:
-        flight = self._inflight
-        if self._hedged is not None and self._hedged.round == event.round:
-            flight = self._hedged  # hedged before it was even sent
-        elif event.round in self._retired:
-            flight = self._retired[event.round]  # the other request answered before it was sent
-        if flight is None or flight.round != event.round or flight.sent:
-            raise LocalProtocolError(
-                f"RequestSent for round {event.round}, which is not awaiting sending"
-            )
-        flight.sent = True
-        self._rounds[event.round].t_send = now
+    # ---- the round: reply, split, handoff, miss ------------------------------------------
 
     def _on_reply(self, event: ReplyReceived, now: float) -> None:
         flight, hedged = self._inflight, self._hedged
@@ -423,7 +352,7 @@ class Runtime:
         self._hedge_at = None
         rec = self._rounds[event.round]
         rec.t_recv = now
-        self._observe_load(event)
+        self.load.observe(event, self.budget)
         if flight.covered:
             rec.late = self._late_round == flight.round
             self.budget.feedback(rec.late)
@@ -432,331 +361,16 @@ class Runtime:
             self._amend = sample  # scored against its guard's actual end once that is known
         units = truncate_at_stop(event.units)
         rec.n_units = len(units)
-        held = _Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
+        held = Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
         if self._held is not None or flight.deep:  # a refresh (a deep one may find none held)
-            self._on_refresh(held, rec, now, flight.deep)
+            self.policies.refresh.on_reply(self, held, rec, now, flight.deep)
             return
         if not units:
             self._fail_round(rec, "empty continuation", now)
             return
-        if self.config.apply is ApplyMode.REPLACE:
-            self._failed_in_row = 0
-            self._replace_queue(held, now)
-        elif self._split(held, rec, now):
-            self._failed_in_row = 0  # a disagreement neither counts nor ends a failure streak
-            self._held = held
-            if self._current is None:
-                self._boundary(now)
-            else:
-                self._maybe_refresh(now)
+        self.policies.apply.apply(self, held, rec, now)
 
-    def _observe_load(self, event: ReplyReceived) -> None:
-        """What a reply says of the server's load: its queueing and time between tokens."""
-        if event.queue_s is not None:
-            self._queueing.append(event.queue_s)
-        if event.itl_s is not None and event.itl_s > 0:
-            self._itls.append(event.itl_s)
-            if len(self._itls) >= ECONOMY_MIN_REPLIES:  # one fast reply is not the floor
-                self.budget.observe_itl(_median(list(self._itls)[-ECONOMY_MIN_REPLIES:]))
-
-    def _on_stale(self, event: ReplyReceived, now: float) -> None:
-        """A reply for a round no longer awaited. One of a hedged pair that came second is
-        still measured: the budget must see the latencies that made it hedge."""
-        flight = self._retired.pop(event.round, None)
-        if flight is None:
-            self.record.n_stale += 1
-            return
-        self._rounds[event.round].t_recv = now
-        self._observe_load(event)
-        self._measure(flight, now - flight.t_sense)
-
-    def _measure(self, flight: _InFlight, latency: float) -> Sample | None:
-        """A request's latency into the budgets (the guard-sizing one scores it against its
-        guard's actual end, when known): its reply's, or at the episode's end how long a
-        request still out has waited so far. The ADAPTIVE model's sample of it."""
-        shift = (flight.shift or 0.0) if self._adaptive else 0.0
-        sample = self.budget.update(latency + shift, flight.frames,
-                                    flight.t_sense - self.record.t_start)
-        self._freeze_budget.update(latency)
-        return sample
-
-    def _arm_hedge(self, flight: _InFlight) -> None:
-        """Hedge ``flight`` if it is still unanswered at the budget's ``hedge_level`` quantile
-        (only a confident model knows how late that is). Not the bootstrap round: the robot
-        stands still for it whatever, and a cold server would get two first passes."""
-        if self.config.hedge and self.budget.confident and flight.round > 0:
-            self._hedge_at = flight.t_sense + self.budget.hedge_budget(
-                flight.frames, flight.t_sense - self.record.t_start)
-
-    def _hedge(self, now: float) -> None:
-        """The round in flight is older than the budget's ``hedge_level`` quantile: ask again
-        from a fresh observation, as a deep refresh (its reply replaces the released queue
-        behind the running unit). Whichever reply comes first is used, the other is only
-        measured. Not while the robot has more to run (the rest of the running unit, the
-        released queue, the tail its backups may take) than a fresh reply at ``hedge_level``
-        takes: then once, later, when that is all it has left. Not for a refresh (a held reply
-        stands in for it), nor behind a released STOP, nor to spare a loaded server, nor past
-        ``HEDGE_MAX_OUTSTANDING`` requests out."""
-        flight = self._inflight
-        if (flight is None or self._hedged is not None or self._held is not None
-                or len(self._retired) + 2 > HEDGE_MAX_OUTSTANDING
-                or self._loaded(self.config.hedge_queue_s, self.config.hedge_itl_ratio)
-                or self.economy or self._stop_queued()):
-            return
-        left = self._released_left(now) + self.durations.total([q.unit for q in self._tail])
-        lead = self.budget.hedge_budget(self._frames_now(), now - self.record.t_start)
-        if left > lead and not flight.hedge_waited:
-            flight.hedge_waited = True
-            self._hedge_at = now + (left - lead)
-            return
-        self._inflight = None
-        self._request(now, frozen=0, hedged=flight)
-        if self._inflight is None:  # pragma: no cover - no STOP is queued, so a request is made
-            self._inflight = flight
-            return
-        self._hedged = flight
-
-    def _retire_hedged(self) -> None:
-        """A hedge's reply was used: the hedged round is scored now (late if a miss found it
-        in flight), and measured if its reply still comes."""
-        flight, self._hedged = self._hedged, None
-        if flight is None:
-            return
-        rec = self._rounds[flight.round]
-        if flight.covered:
-            rec.late = self._late_round == flight.round
-            self.budget.feedback(rec.late)
-        self._retire(flight)
-
-    def _retire(self, flight: _InFlight) -> None:
-        """One of a hedged pair whose other reply was used: only measured from now on."""
-        self._retired[flight.round] = flight
-        self._need_by[flight.round] = math.inf
-
-    def _on_streamed(self, event: ReplyStreamed, now: float) -> None:
-        """The first units of the awaited reply (``use_streamed``): kept for the boundary
-        that finds nothing else to run; a robot standing still starts on them at once."""
-        flight = self._inflight
-        if not self.config.use_streamed or flight is None or flight.round != event.round:
-            return
-        if not flight.sent:
-            raise LocalProtocolError(f"streamed reply for round {event.round} before its "
-                                     "RequestSent")
-        units, known = truncate_at_stop(event.units), expand(flight.streamed)
-        steps = expand(units)
-        if len(steps) > len(known) and steps[:len(known)] == known:  # only a stream that grows
-            flight.streamed = units
-        if self._current is None and not self._queue and self._held is None:
-            item = self._streamed_next()
-            if item is not None:
-                self._issue_streamed(item, now)
-
-    def _issue_streamed(self, item: _Queued, now: float) -> None:
-        """Run a streamed unit: the reply it starts supersedes the previous plan's tail, which
-        no backup may take from any more."""
-        self._tail = []
-        self._issue(item, Role.GUARD, now)
-
-    def _streamed_next(self) -> _Queued | None:
-        """The next unit of the awaited reply's streamed units, after the steps the robot ran
-        since the point that reply applies from (which must agree with it); None if there is
-        none. Not for a deep refresh, whose reply replaces a queue."""
-        flight = self._inflight
-        if flight is None or flight.deep or not flight.streamed:
-            return None
-        ran = self._started_steps - flight.obs_steps
-        if ran < 0:
-            return None
-        rest, dropped = drop_steps(flight.streamed, ran)
-        if expand(dropped) != self._prims[flight.obs_steps:self._started_steps] or not rest:
-            return None
-        return _Queued(rest[0], flight.round, flight.t_sense)
-
-    def _on_refresh(self, held: _Held, rec: RoundRecord, now: float, deep: bool) -> None:
-        """The reply to a refresh, sensed while ``self._held`` waited for its handoff: a
-        newer plan of the same units' successors, which replaces the held one; one that
-        cannot (empty, disagreeing) is dropped and the held reply stays. A deep refresh's
-        plan starts after the running unit: it replaces the released queue too, and hands
-        off at once (what of the queue started meanwhile must agree with it)."""
-        if not held.units:
-            rec.failed = "empty continuation (a refresh: the held reply stays)"
-        elif self._split(held, rec, now, fallback=True, replace_queue=deep):
-            if deep:
-                self._retire_hedged()
-                self._early_handoff(held, now)
-                if self._done:
-                    return
-            else:
-                self._held = held
-            self._maybe_refresh(now)
-            return
-        if self._hedged is not None:  # a hedge that cannot be used: the round is awaited again
-            self._inflight, self._hedged = self._hedged, None
-            return
-        if self._held is None and self._sense_at is None and not self._done:
-            self._ask_again(now, held.round)  # it stood in for the round due meanwhile
-
-    def _early_handoff(self, held: _Held, now: float) -> None:
-        """A refresh's reply is released behind the queued units it froze; the rest of the
-        queue and the held reply are dropped; the next round is sensed just in time. A robot
-        that ran out of units meanwhile starts on them at once, as in ``_replace_queue``."""
-        self._held = None
-        self._amend = None  # the old guard's round is no longer what this guard hides
-        self._rounds[held.round].applied = True
-        n_kept = max(0, held.kept_until_seq - self._next_seq)
-        kept = list(self._queue)[:n_kept]
-        self._queue = deque([*kept, *(_Queued(u, held.round, held.t_obs) for u in held.guard)])
-        self._tail = [_Queued(u, held.round, held.t_obs) for u in held.tail]
-        self._backups_in_row = 0
-        start = now + self._running_left(now) + self.durations.total([q.unit for q in kept])
-        t_guard = self.durations.total(held.guard)
-        self._guard_end = start + t_guard
-        # The running and kept units finish before the guard starts: their steps are frames too.
-        ahead = total_steps([*self._running_units(), *(q.unit for q in kept)])
-        self._sense_at = start + self._jit_offset(held.guard, t_guard, start, ahead)
-        if self._current is None:
-            self._boundary(now)
-
-    def _maybe_refresh(self, now: float) -> None:
-        """While a unit runs and either a reply is held, or the next round waits for its
-        just-in-time moment, or a released STOP leaves no next round to ask: sense again when
-        a reply to a fresh observation is likely to be used. A deep refresh (the running unit
-        frozen) if a reply at ``deep_level`` lands before the unit ends; else, with a reply
-        held, an ordinary one if a reply at ``refresh_level`` lands before its handoff."""
-        if (not self.config.refresh or self.economy or self._current is None
-                or self._inflight is not None
-                or (self._held is None and (not self._queue or (
-                    self._sense_at is None and not self._stop_queued())))):
-            return
-        running_left = self._running_left(now)
-        left = self._released_left(now)
-        frames, t = self._frames_now(), now - self.record.t_start
-        expect = self.budget.refresh_budget(frames, t)
-        if self._queue and running_left >= self.budget.deep_budget(frames, t):
-            # Likely back before the queue starts: its reply replaces the queue, and the held
-            # reply if there is one, behind the running unit.
-            self._request(now, frozen=0)
-        elif self._held is not None and left >= expect:
-            self._request(now)  # its reply replaces the held reply
-
-    def _on_failed(self, event: ReplyFailed, now: float) -> None:
-        flight = self._inflight
-        self._retired.pop(event.round, None)
-        if event.fatal and event.round in {f.round for f in (flight, self._hedged) if f}:
-            self._rounds[event.round].failed = event.reason
-            self._end(Outcome.ERROR, f"the navigator stopped answering: {event.reason}", now)
-            return
-        if self._hedged is not None and self._hedged.round == event.round:
-            self._rounds[event.round].failed = f"{event.reason} (hedged: the hedge goes on)"
-            self._hedged = None
-            return
-        if flight is None or flight.round != event.round:
-            return
-        self._inflight = None
-        if self._hedged is not None:  # the hedged round is awaited again
-            self._rounds[event.round].failed = f"{event.reason} (a hedge)"
-            self._inflight, self._hedged = self._hedged, None
-            return
-        if self._held is not None or (flight.deep and self._stop_queued()):
-            # A refresh: the held reply still hands off, or the released STOP still runs.
-            self._rounds[event.round].failed = f"{event.reason} (a refresh)"
-            return
-        self._fail_round(self._rounds[event.round], event.reason, now)
-
-    def _stop_queued(self) -> bool:
-        """A STOP is released: the episode ends there unless a deep refresh replaces it."""
-        return any(q.unit.is_stop for q in self._queue)
-
-    def _on_unit_done(self, event: UnitDone, now: float) -> None:
-        current = self._current
-        if current is None or current.seq != event.seq:
-            raise LocalProtocolError(f"UnitDone for seq {event.seq}, which is not executing")
-        current.t_done = now
-        self._steps_done += current.unit.steps
-        self.durations.observe(current.unit, now - current.t_issue)
-        self._rounds[current.source_round].t_done = now
-        self._current = None
-        self._boundary(now)
-
-    # ---- the mechanism -------------------------------------------------------------------
-
-    def _boundary(self, now: float) -> None:
-        """Nothing is executing: issue the next unit, hand off, back up, or halt."""
-        if self._done:
-            return
-        if self._queue:
-            self._issue_from_queue(now)
-            return
-        if self._guard_end is not None:
-            self._guard_ran_out(self._guard_end - now)
-            self._guard_end = None
-        if self._held is not None:
-            self._handoff(now)
-            return
-        streamed = self._streamed_next()
-        last = self.record.units[-1] if self.record.units else None
-        if streamed is not None and last is not None and last.source_round == streamed.source_round:
-            self._issue_streamed(streamed, now)  # the next streamed unit: no new miss
-            return
-        # The released queue is exhausted and no reply is there: a miss.
-        self.record.n_miss += 1
-        awaited = self._hedged or self._inflight
-        if awaited is not None:
-            self._late_round = awaited.round
-        if streamed is not None:
-            self._issue_streamed(streamed, now)  # the awaited reply's first units, streamed
-            return
-        backup = self._backup_candidate(now)
-        if backup is not None:
-            self._backups_in_row += 1
-            self._issue(backup, Role.BACKUP, now)
-            if self._done:
-                return
-        if self._inflight is None:
-            # Nothing asked yet (blocking, a JIT sense not yet due, a failed round): ask now,
-            # after the backup was chosen so that the request's pending prefix includes it.
-            self._sense_at = None
-            self._request(now)
-        if self._current is None and self._idle_since is None:
-            self._idle_since = now
-            self.record.n_halt += 1
-            self._outbox.append(Halt("no unit available: waiting for a reply"))
-            flight = self._inflight
-            if flight is not None and flight.hedge_waited and self._hedge_at is not None:
-                self._hedge_at = now  # the robot ran out sooner than its hedge waited for
-
-    def _backup_candidate(self, now: float) -> _Queued | None:
-        """The backup after a miss, taken from the front of the previous tail, or None (HALT).
-
-        STEP (the paper): one primitive step; another only while the reply is still due (its
-        elapsed latency under the longest plausible one); never past the tail. UNIT: the whole
-        first unit, unchecked.
-        """
-        if not self._tail or self._backups_in_row >= self.config.max_backups:
-            return None
-        if self._inflight is None and self._sense_at is None:
-            # Nothing will ever replace the tail: no point in spending it as a backup.
-            return None
-        head = self._tail[0]
-        if self.config.backup is BackupRule.UNIT:
-            if not self.backup_check(head.unit):
-                return None
-            return self._tail.pop(0)
-        flight = self._inflight
-        if (self.config.backup_while_due and self._backups_in_row > 0 and flight is not None
-                and now - flight.t_sense >= self.budget.latest_expected()):
-            return None  # the reply is later than any plausible latency: stop spending the tail
-        step = head.unit.primitives()[0]
-        if not self.backup_check(step):
-            return None
-        if head.unit.steps > 1:
-            rest = ActionUnit(head.unit.kind, head.unit.steps - 1)
-            self._tail[0] = _Queued(rest, head.source_round, head.t_obs)
-        else:
-            self._tail.pop(0)
-        return _Queued(step, head.source_round, head.t_obs)
-
-    def _split(self, held: _Held, rec: RoundRecord, now: float, fallback: bool = False,
+    def _split(self, held: Held, rec: RoundRecord, now: float, fallback: bool = False,
                replace_queue: bool = False) -> bool:
         """Decide, as the reply arrives, what its handoff will release: drop the steps that
         other units fill before it (backups, the released queue in skip mode), then split guard
@@ -785,25 +399,76 @@ class Runtime:
         if not units:
             self._fail_round(rec, "reply fully covered by units already run", now)
             return False
-        cfg = self.config
         # The next request senses after the running and released units finish (at least).
         ahead = sum(u.steps for u in (*self._running_units(), *kept))
         psi = self.budget.psi(self._frames_now() + ahead, now - self.record.t_start)
         rec.psi = psi
-        if cfg.guard is GuardRule.BUDGET and not self.economy:
-            # A robot that carries speed across units must also brake inside the guard.
-            k = shortest_covering_prefix(units, self.durations, psi + cfg.stop_margin_s)
-        elif cfg.guard is GuardRule.COUNT:
-            k = min(cfg.guard_units, len(units))
-        else:
-            k = len(units)
+        k = self.policies.guard.length(units, self.durations, psi, self.economy)
         guard = units[:k]
         if any(u.is_stop for u in guard):
             k = next(i for i, u in enumerate(guard) if u.is_stop) + 1
             guard = guard[:k]
-        held.guard, held.tail = tuple(guard), tuple(units[k:] if cfg.keep_tail else ())
+        held.guard = tuple(guard)
+        held.tail = tuple(units[k:] if self.policies.apply.keep_tail else ())
         rec.guard, rec.tail = len(held.guard), len(held.tail)
         return True
+
+    def _align(self, held: Held, rec: RoundRecord, kept: list[ActionUnit]) -> list[ActionUnit]:
+        """Drop the reply's first steps that other units (backups, old plan) already filled."""
+        committed_end = self._started_steps + total_steps(kept)
+        n_drop = committed_end - held.obs_steps
+        if n_drop <= 0:
+            return list(held.units)
+        units, dropped = drop_steps(held.units, n_drop)
+        committed = (self._prims + expand(kept))[held.obs_steps : committed_end]
+        rec.dropped_steps = total_steps(dropped)
+        rec.agreed = expand(dropped) == committed[: len(expand(dropped))]
+        return units
+
+    def _boundary(self, now: float) -> None:
+        """Nothing is executing: issue the next unit, hand off, back up, or halt."""
+        if self._done:
+            return
+        if self._queue:
+            self._issue_from_queue(now)
+            return
+        if self._guard_end is not None:
+            self._guard_ran_out(self._guard_end - now)
+            self._guard_end = None
+        if self._held is not None:
+            self._handoff(now)
+            return
+        streamed = self.policies.streaming.next_unit(self)
+        last = self.record.units[-1] if self.record.units else None
+        if streamed is not None and last is not None and last.source_round == streamed.source_round:
+            self._issue_streamed(streamed, now)  # the next streamed unit: no new miss
+            return
+        # The released queue is exhausted and no reply is there: a miss.
+        self.record.n_miss += 1
+        awaited = self._hedged or self._inflight
+        if awaited is not None:
+            self._late_round = awaited.round
+        if streamed is not None:
+            self._issue_streamed(streamed, now)  # the awaited reply's first units, streamed
+            return
+        backup = self.policies.miss.backup(self, now)
+        if backup is not None:
+            self._backups_in_row += 1
+            self._issue(backup, Role.BACKUP, now)
+            if self._done:
+                return
+        if self._inflight is None:
+            # Nothing asked yet (blocking, a JIT sense not yet due, a failed round): ask now,
+            # after the backup was chosen so that the request's pending prefix includes it.
+            self._sense_at = None
+            self._request(now)
+        if self._current is None and self._idle_since is None:
+            self._idle_since = now
+            self.record.n_halt += 1
+            self._outbox.append(Halt("no unit available: waiting for a reply"))
+            flight = self._inflight
+            if flight is not None and flight.hedge_waited and self._hedge_at is not None:
+                self._hedge_at = now  # the robot ran out sooner than its hedge waited for
 
     def _handoff(self, now: float) -> None:
         held = self._held
@@ -811,8 +476,8 @@ class Runtime:
         self._held = None
         rec = self._rounds[held.round]
         rec.applied = True
-        self._queue = deque(_Queued(u, held.round, held.t_obs) for u in held.guard)
-        self._tail = [_Queued(u, held.round, held.t_obs) for u in held.tail]
+        self._queue = deque(Queued(u, held.round, held.t_obs) for u in held.guard)
+        self._tail = [Queued(u, held.round, held.t_obs) for u in held.tail]
         self._backups_in_row = 0
         t_guard = self.durations.total(held.guard)
         self._guard_end = now + t_guard
@@ -825,108 +490,27 @@ class Runtime:
                 flight = self._inflight
                 flight.covered = True
                 self._need_by[flight.round] = self._guard_end
-                self._arm_hedge(flight)
+                self.policies.hedge.arm(self, flight)
             return
         if self._done:
             return
-        if self.config.sense is SenseTrigger.HANDOFF:
-            self._request(now)
-        elif self.config.sense is SenseTrigger.JIT:
-            self._sense_at = now + self._jit_offset(held.guard, t_guard, now)
-            if self._sense_at <= now:
-                self._sense_at = None
-                self._request(now)
-            else:
-                self._maybe_refresh(now)
-
-    @property
-    def _adaptive(self) -> bool:
-        return self.config.budget.estimator is Estimator.ADAPTIVE
-
-    def _guard_ran_out(self, shift: float) -> None:
-        """The released guard ended ``shift`` seconds before its predicted end: the round
-        sensed under it is scored as if its latency were that much longer (a miss is a reply
-        later than the guard's actual end, whatever the durations predicted)."""
-        if self._amend is not None:
-            self.budget.amend(self._amend, shift)
-            self._amend = None
-        else:
-            awaited = self._hedged or self._inflight
-            if awaited is not None and awaited.covered:
-                awaited.shift = shift
-
-    def _frames_now(self) -> int:
-        """The frames a request sensed now would carry: steps finished since the last sense,
-        plus the current frame."""
-        return self._steps_done - self._steps_at_sense + 1
-
-    def _running_units(self) -> tuple[ActionUnit, ...]:
-        return () if self._current is None else (self._current.unit,)
-
-    def _running_left(self, now: float) -> float:
-        """The predicted rest of the running unit (0 when none runs)."""
-        current = self._current
-        if current is None:
-            return 0.0
-        return max(0.0, self.durations.tau(current.unit) - (now - current.t_issue))
-
-    def _jit_offset(self, guard: tuple[ActionUnit, ...], t_guard: float, now: float,
-                    ahead: int = 0) -> float:
-        """When to sense after the handoff: as late as the budget allows. Sensing after j of
-        the guard's units sends their steps as frames, and a request of more frames takes
-        longer; the latest moment whose budget, for the frames it sends, still ends by the
-        guard's end. Not at a unit's predicted end (the unit may end a little early and add
-        its frames): at least a tenth of the unit before it. ``ahead``: the steps that finish
-        before the guard starts, sent as frames too. Until the budget is confident, at once."""
-        if not self.budget.confident:
-            return 0.0
-        ends = [0.0]
-        for unit in guard:
-            ends.append(ends[-1] + self.durations.tau(unit))
-        steps = [0]
-        for unit in guard:
-            steps.append(steps[-1] + unit.steps)
-        for j in range(len(guard) - 1, -1, -1):
-            frames = self._frames_now() + ahead + steps[j]
-            lead = self.budget.psi(frames, now + ends[j] - self.record.t_start)
-            lead += self.config.stop_margin_s
-            at = t_guard - lead
-            if at >= ends[j]:
-                edge = ends[j + 1] - 0.1 * self.durations.tau(guard[j])
-                return max(ends[j], min(at, edge))
-        return 0.0
-
-    def _replace_queue(self, held: _Held, now: float) -> None:
-        rec = self._rounds[held.round]
-        n_kept = max(0, held.kept_until_seq - self._next_seq)
-        kept = list(self._queue)[:n_kept]
-        units = self._align(held, rec, kept=[q.unit for q in kept])
-        rec.psi = self._freeze_budget.psi()
-        rec.guard, rec.tail, rec.applied = len(units), 0, bool(units)
-        self._queue = deque(kept + [_Queued(u, held.round, held.t_obs) for u in units])
-        if self._current is None:
-            self._boundary(now)
-
-    def _align(self, held: _Held, rec: RoundRecord, kept: list[ActionUnit]) -> list[ActionUnit]:
-        """Drop the reply's first steps that other units (backups, old plan) already filled."""
-        committed_end = self._started_steps + total_steps(kept)
-        n_drop = committed_end - held.obs_steps
-        if n_drop <= 0:
-            return list(held.units)
-        units, dropped = drop_steps(held.units, n_drop)
-        committed = (self._prims + expand(kept))[held.obs_steps : committed_end]
-        rec.dropped_steps = total_steps(dropped)
-        rec.agreed = expand(dropped) == committed[: len(expand(dropped))]
-        return units
+        self.policies.sense.after_handoff(self, held, t_guard, now)
 
     def _issue_from_queue(self, now: float) -> None:
         item = self._queue.popleft()
         self._issue(item, Role.GUARD, now)
         if not self._done:
-            self._maybe_request(now)
+            if self._inflight is None and self._held is None:
+                self.policies.sense.at_issue(self, now)
             self._maybe_refresh(now)
 
-    def _issue(self, item: _Queued, role: Role, now: float) -> None:
+    def _issue_streamed(self, item: Queued, now: float) -> None:
+        """Run a streamed unit: the reply it starts supersedes the previous plan's tail, which
+        no backup may take from any more."""
+        self._tail = []
+        self._issue(item, Role.GUARD, now)
+
+    def _issue(self, item: Queued, role: Role, now: float) -> None:
         unit = item.unit
         rec = self._rounds[item.source_round]
         if not unit.is_stop and self._started_steps + unit.steps > self.config.step_limit:
@@ -951,63 +535,32 @@ class Runtime:
         self._current = urec
         self._outbox.append(Execute(urec.seq, unit, item.source_round, role))
 
-    def _maybe_request(self, now: float) -> None:
-        """Queue-driven triggers, evaluated at unit boundaries (the moment a unit is issued)."""
-        if self._inflight is not None or self._held is not None:
-            return
-        cfg = self.config
-        if cfg.sense is SenseTrigger.QUEUE:
-            if len(self._queue) / cfg.horizon <= cfg.queue_threshold:
-                self._request(now)
-        elif cfg.sense is SenseTrigger.EVERY and self._issued_since_send >= cfg.resend_every:
-            self._request(now)
+    # ---- requests ------------------------------------------------------------------------
 
     def _request(self, now: float, frozen: int | None = None,
-                 hedged: _InFlight | None = None) -> None:
+                 hedged: InFlight | None = None) -> None:
         """Sense now and ask for the continuation after the pending prefix of this mode
         (``frozen``: after the running unit and the first ``frozen`` queued units only, a
         refresh whose reply replaces the rest of the queue). ``hedged``: the round this
-        request hedges (``_hedge`` has set it aside): that round's guard hides it, that round
-        is scored, and its reply is needed when that round's is."""
-        cfg = self.config
-        deep = frozen is not None  # FROZEN mode below sizes its own frozen prefix
+        request hedges (the hedge policy has set it aside): that round's guard hides it, that
+        round is scored, and its reply is needed when that round's is."""
+        deep = frozen is not None
         current = self._current
-        running = () if current is None else (current.unit,)
         progress = 0.0
         if current is not None:
             tau = self.durations.tau(current.unit)
             progress = min(0.99, max(0.0, (now - current.t_issue) / tau)) if tau > 0 else 0.0
         queued = [q.unit for q in self._queue]
         if frozen is not None:
-            pending = (*running, *queued[:frozen])
-            obs_steps = self._started_steps + total_steps(queued[:frozen])
-            kept_until = self._next_seq + frozen
-        elif cfg.prefix is PrefixMode.FORCE:
-            pending = (*running, *queued)
-            obs_steps = self._started_steps + total_steps(queued)
-            kept_until = self._next_seq + len(queued)
-        elif cfg.prefix is PrefixMode.FROZEN:
-            # Freeze the queued units that will run during the next inference (RTC's d).
-            left = 0.0 if current is None else self.durations.tau(current.unit) * (1 - progress)
-            need = self._freeze_budget.psi() - left
-            frozen = shortest_covering_prefix(queued, self.durations, need) if need > 0 else 0
-            frozen = max(frozen, min(len(queued), self._promised_until - self._next_seq))
-            pending = (*running, *queued[:frozen])
+            pending = (*self._running_units(), *queued[:frozen])
             obs_steps = self._started_steps + total_steps(queued[:frozen])
             kept_until = self._next_seq + frozen
         else:
-            pending = ()
-            done_in_current = 0 if current is None else math.floor(progress * current.unit.steps)
-            obs_steps = self._started_steps - (0 if current is None else current.unit.steps)
-            obs_steps += done_in_current
-            kept_until = self._next_seq
-        if cfg.apply is ApplyMode.REPLACE:
-            kept_until = max(kept_until, self._promised_until)
-            self._promised_until = kept_until
+            pending, obs_steps, kept_until = self.policies.prefix.pending(self, queued, progress)
+        kept_until = self.policies.apply.promise(self, kept_until)
         # A STOP that runs whatever the reply says ends the episode before any of its units
         # (only a deep refresh, which replaces the queue, can still revise it).
-        n_kept = (len(queued) if cfg.apply is not ApplyMode.REPLACE and not deep
-                  else max(0, kept_until - self._next_seq))
+        n_kept = self.policies.apply.kept_at_request(self, len(queued), kept_until, deep)
         if any(u.is_stop for u in queued[:n_kept]):
             return
         rnd = self._next_round
@@ -1025,23 +578,17 @@ class Runtime:
             self._need_by[rnd] = self._need_by.get(hedged.round, now)
         else:
             self._need_by[rnd] = math.inf if refresh else self._needed_by(now)
-        self._inflight = _InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
-                                   deep=deep)
+        self._inflight = InFlight(rnd, obs_steps, kept_until, now, self._frames_now(), covered,
+                                  deep=deep)
         self._hedge_at = None  # whatever was armed was for a request no longer in flight
         if not refresh and hedged is None:
-            self._arm_hedge(self._inflight)
+            self.policies.hedge.arm(self, self._inflight)
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
 
-    def _released_left(self, now: float) -> float:
-        """The predicted time until the released units run out (the running unit's rest and
-        the released queue)."""
-        return self._running_left(now) + self.durations.total([q.unit for q in self._queue])
-
-    def _needed_by(self, now: float) -> float:
-        """When a reply asked for now is needed: when the released units run out."""
-        return now + self._released_left(now)
+    def _maybe_refresh(self, now: float) -> None:
+        self.policies.refresh.maybe(self, now)
 
     def _fail_round(self, rec: RoundRecord, reason: str, now: float, counts: bool = True
                     ) -> None:
@@ -1053,14 +600,7 @@ class Runtime:
             why = f"{self._failed_in_row} rounds in a row failed: {reason}"
             self._end(Outcome.ERROR, why, now)
             return
-        if self.config.sense in (SenseTrigger.QUEUE, SenseTrigger.EVERY, SenseTrigger.EMPTY):
-            # Ask again at the next unit boundary, or now if nothing is left to run.
-            self._issued_since_send = self.config.resend_every
-            if self._current is None and not self._queue:
-                self._request(now)
-        else:
-            self._sense_at = None
-            self._ask_again(now, rec.round)
+        self.policies.sense.after_failure(self, rec, now)
         if self._current is None and not self._queue and self._idle_since is None:
             self._idle_since = now
             self.record.n_halt += 1
@@ -1081,6 +621,149 @@ class Runtime:
         self._inflight = hedge
         self._need_by[hedge.round] = self._needed_by(now)
         self._hedge_at = now
+
+    def _retire_hedged(self) -> None:
+        """A hedge's reply was used: the hedged round is scored now (late if a miss found it
+        in flight), and measured if its reply still comes."""
+        flight, self._hedged = self._hedged, None
+        if flight is None:
+            return
+        rec = self._rounds[flight.round]
+        if flight.covered:
+            rec.late = self._late_round == flight.round
+            self.budget.feedback(rec.late)
+        self._retire(flight)
+
+    def _retire(self, flight: InFlight) -> None:
+        """One of a hedged pair whose other reply was used: only measured from now on."""
+        self._retired[flight.round] = flight
+        self._need_by[flight.round] = math.inf
+
+    # ---- the other events ----------------------------------------------------------------
+
+    def _on_start(self, now: float) -> None:
+        self._started = True
+        self.record.t_start = now
+        self._idle_since = now
+        if self.config.time_limit_s is not None:
+            self._deadline_end = now + self.config.time_limit_s
+        self._request(now)
+
+    def _on_sent(self, event: RequestSent, now: float) -> None:
+        flight = self._inflight
+        if self._hedged is not None and self._hedged.round == event.round:
+            flight = self._hedged  # hedged before it was even sent
+        elif event.round in self._retired:
+            flight = self._retired[event.round]  # the other request answered before it was sent
+        if flight is None or flight.round != event.round or flight.sent:
+            raise LocalProtocolError(
+                f"RequestSent for round {event.round}, which is not awaiting sending"
+            )
+        flight.sent = True
+        self._rounds[event.round].t_send = now
+
+    def _on_stale(self, event: ReplyReceived, now: float) -> None:
+        """A reply for a round no longer awaited. One of a hedged pair that came second is
+        still measured: the budget must see the latencies that made it hedge."""
+        flight = self._retired.pop(event.round, None)
+        if flight is None:
+            self.record.n_stale += 1
+            return
+        self._rounds[event.round].t_recv = now
+        self.load.observe(event, self.budget)
+        self._measure(flight, now - flight.t_sense)
+
+    def _on_failed(self, event: ReplyFailed, now: float) -> None:
+        flight = self._inflight
+        self._retired.pop(event.round, None)
+        if event.fatal and event.round in {f.round for f in (flight, self._hedged) if f}:
+            self._rounds[event.round].failed = event.reason
+            self._end(Outcome.ERROR, f"the navigator stopped answering: {event.reason}", now)
+            return
+        if self._hedged is not None and self._hedged.round == event.round:
+            self._rounds[event.round].failed = f"{event.reason} (hedged: the hedge goes on)"
+            self._hedged = None
+            return
+        if flight is None or flight.round != event.round:
+            return
+        self._inflight = None
+        if self._hedged is not None:  # the hedged round is awaited again
+            self._rounds[event.round].failed = f"{event.reason} (a hedge)"
+            self._inflight, self._hedged = self._hedged, None
+            return
+        if self._held is not None or (flight.deep and self._stop_queued()):
+            # A refresh: the held reply still hands off, or the released STOP still runs.
+            self._rounds[event.round].failed = f"{event.reason} (a refresh)"
+            return
+        self._fail_round(self._rounds[event.round], event.reason, now)
+
+    def _on_unit_done(self, event: UnitDone, now: float) -> None:
+        current = self._current
+        if current is None or current.seq != event.seq:
+            raise LocalProtocolError(f"UnitDone for seq {event.seq}, which is not executing")
+        current.t_done = now
+        self._steps_done += current.unit.steps
+        self.durations.observe(current.unit, now - current.t_issue)
+        self._rounds[current.source_round].t_done = now
+        self._current = None
+        self._boundary(now)
+
+    # ---- the budget's measurements -------------------------------------------------------
+
+    def _measure(self, flight: InFlight, latency: float) -> Sample | None:
+        """A request's latency into the budgets (the guard-sizing one scores it against its
+        guard's actual end, when known): its reply's, or at the episode's end how long a
+        request still out has waited so far. The ADAPTIVE model's sample of it."""
+        adaptive = self.config.budget.estimator is Estimator.ADAPTIVE
+        shift = (flight.shift or 0.0) if adaptive else 0.0
+        sample = self.budget.update(latency + shift, flight.frames,
+                                    flight.t_sense - self.record.t_start)
+        self.policies.observe_latency(latency)
+        return sample
+
+    def _guard_ran_out(self, shift: float) -> None:
+        """The released guard ended ``shift`` seconds before its predicted end: the round
+        sensed under it is scored as if its latency were that much longer (a miss is a reply
+        later than the guard's actual end, whatever the durations predicted)."""
+        if self._amend is not None:
+            self.budget.amend(self._amend, shift)
+            self._amend = None
+        else:
+            awaited = self._hedged or self._inflight
+            if awaited is not None and awaited.covered:
+                awaited.shift = shift
+
+    # ---- what the policies read ----------------------------------------------------------
+
+    def _frames_now(self) -> int:
+        """The frames a request sensed now would carry: steps finished since the last sense,
+        plus the current frame."""
+        return self._steps_done - self._steps_at_sense + 1
+
+    def _running_units(self) -> tuple[ActionUnit, ...]:
+        return () if self._current is None else (self._current.unit,)
+
+    def _running_left(self, now: float) -> float:
+        """The predicted rest of the running unit (0 when none runs)."""
+        current = self._current
+        if current is None:
+            return 0.0
+        return max(0.0, self.durations.tau(current.unit) - (now - current.t_issue))
+
+    def _released_left(self, now: float) -> float:
+        """The predicted time until the released units run out (the running unit's rest and
+        the released queue)."""
+        return self._running_left(now) + self.durations.total([q.unit for q in self._queue])
+
+    def _needed_by(self, now: float) -> float:
+        """When a reply asked for now is needed: when the released units run out."""
+        return now + self._released_left(now)
+
+    def _stop_queued(self) -> bool:
+        """A STOP is released: the episode ends there unless a deep refresh replaces it."""
+        return any(q.unit.is_stop for q in self._queue)
+
+    # ---- ending --------------------------------------------------------------------------
 
     def _close_idle(self, now: float) -> None:
         if self._idle_since is not None:
