@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from livevln.core.config import (
@@ -42,138 +42,142 @@ PRESETS: dict[str, NavigatorPreset] = {
 }
 
 
-def _blocking(p: NavigatorPreset) -> dict[str, Any]:
+Options = dict[str, Any]
+"""RuntimeConfig fields: one policy choice of a slot."""
+Choice = Options | Callable[[NavigatorPreset], Options]
+"""A slot's choice, fixed or for a navigator preset."""
+
+# ---- the choices, slot by slot (livevln.core.policies: compose) ------------------------------
+
+# When to sense.
+AT_EMPTY: Options = {"sense": SenseTrigger.EMPTY}
+AT_HANDOFF: Options = {"sense": SenseTrigger.HANDOFF}
+JUST_IN_TIME: Options = {"sense": SenseTrigger.JIT}
+AT_HALF_QUEUE: Options = {"sense": SenseTrigger.QUEUE, "queue_threshold": 0.5}
+
+
+def every_half_chunk(p: NavigatorPreset) -> Options:
+    """d <= s <= H - d with d usually one unit: sense every half chunk."""
+    return {"sense": SenseTrigger.EVERY, "resend_every": max(1, p.horizon // 2)}
+
+
+# How long the guard is.
+EMA_BUDGET: Options = {"guard": GuardRule.BUDGET}
+SRTT_BUDGET: Options = {"guard": GuardRule.BUDGET,
+                       "budget": BudgetConfig(estimator=Estimator.SRTT, delta_s=0.05)}
+# A latency model kept across episodes, its quantile held to 2% late rounds.
+ADAPTIVE_BUDGET: Options = {"guard": GuardRule.BUDGET,
+                           "budget": BudgetConfig(estimator=Estimator.ADAPTIVE, carry=True)}
+WHOLE: Options = {"guard": GuardRule.ALL}
+ONE_UNIT: Options = {"guard": GuardRule.COUNT, "guard_units": 1}
+
+
+def native(p: NavigatorPreset) -> Options:
+    """The units the native loop runs per call (all, or its first N)."""
     n = p.native_execute
-    return {
-        "sense": SenseTrigger.EMPTY,
-        "guard": GuardRule.ALL if n is None else GuardRule.COUNT,
-        "guard_units": n or 1,
-        "keep_tail": False,
-        "prefix": PrefixMode.FORCE,
-        "max_backups": 0,
-    }
+    return {"guard": GuardRule.ALL if n is None else GuardRule.COUNT, "guard_units": n or 1}
 
 
-def _blocking_more_rounds(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_blocking(p), "guard": GuardRule.COUNT, "guard_units": 1}
+def fixed_k(p: NavigatorPreset) -> Options:
+    return {"guard": GuardRule.COUNT, "guard_units": p.fixed_guard}
 
 
-def _livevln(p: NavigatorPreset) -> dict[str, Any]:
-    return {"sense": SenseTrigger.HANDOFF, "guard": GuardRule.BUDGET, "keep_tail": True}
+# How a reply is applied.
+HOLD_TAIL: Options = {"apply": ApplyMode.HOLD, "keep_tail": True}
+HOLD_NO_TAIL: Options = {"apply": ApplyMode.HOLD, "keep_tail": False, "prefix": PrefixMode.FORCE}
+REPLACE_LATEST: Options = {"apply": ApplyMode.REPLACE, "keep_tail": False,
+                          "prefix": PrefixMode.NONE}
+REPLACE_FROZEN: Options = {"apply": ApplyMode.REPLACE, "keep_tail": False,
+                          "prefix": PrefixMode.FROZEN}  # the max of the last 10 latencies
+REPLACE_FROZEN_SINCE_RESET: Options = {**REPLACE_FROZEN, "freeze_window": None}
+
+# What a miss does.
+HALT: Options = {"max_backups": 0}
+ONE_STEP_WHILE_DUE: Options = {}  # the defaults: one step, up to 3, while the reply is due
+WHOLE_UNIT: Options = {"backup": BackupRule.UNIT, "max_backups": 1}
 
 
-def _livevln_no_tail(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln(p), "guard": GuardRule.ALL, "keep_tail": False}
+def through_tail(p: NavigatorPreset) -> Options:
+    """Backups may spend the whole tail: the units a native loop would run from that plan."""
+    return {"backup_while_due": False, "max_backups": p.horizon * p.max_merge}
 
 
-def _livevln_fixed(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln(p), "guard": GuardRule.COUNT, "guard_units": p.fixed_guard}
+# Extensions.
+NONE: Options = {}
+REFRESH_HEDGE: Options = {"refresh": True, "hedge": True}
+# 0.2 s: the threshold of 0.05-0.5 s that let the most simulated robots share fleet-7b.
+# No hedges: a fleet's robots spare their server the requests a hedge would add.
+REFRESH_ECONOMY_STREAMED: Options = {"refresh": True, "hedge": False, "economy_queue_s": 0.2,
+                                    "economy_itl_ratio": 2.0, "use_streamed": True}
 
 
-def _livevln_unit_backup(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln(p), "backup": BackupRule.UNIT, "max_backups": 1}
+@dataclass(frozen=True, slots=True)
+class Variant:
+    """A named runtime: one choice per policy slot."""
+
+    name: str
+    what: str
+    sense: Choice
+    guard: Choice
+    reply: Choice
+    miss: Choice
+    extensions: Choice = field(default_factory=dict)
+
+    def options(self, p: NavigatorPreset) -> Options:
+        out: Options = {}
+        for choice in (self.sense, self.guard, self.reply, self.miss, self.extensions):
+            out.update(choice(p) if callable(choice) else choice)
+        return out
 
 
-def _livevln_srtt(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln(p), "budget": BudgetConfig(estimator=Estimator.SRTT, delta_s=0.05)}
+TABLE: tuple[Variant, ...] = (
+    Variant("blocking",
+            "native stop-and-go loop (StreamVLN: all 4 units per call; NaVIDA: first 2)",
+            AT_EMPTY, native, HOLD_NO_TAIL, HALT),
+    Variant("blocking-more-rounds", "blocking, one unit per round (paper ablation)",
+            AT_EMPTY, ONE_UNIT, HOLD_NO_TAIL, HALT),
+    Variant("livevln", "the paper: guard covers EMA latency + delta, revisable tail, one-step "
+                       "backups while the reply is due, then HALT",
+            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-no-tail", "LiveVLN committing the whole continuation (paper ablation)",
+            AT_HANDOFF, WHOLE, HOLD_NO_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-fixed", "LiveVLN with a fixed guard of k units (StreamVLN k=2, NaVIDA k=1)",
+            AT_HANDOFF, fixed_k, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-unit-backup", "LiveVLN whose backup is the whole first tail unit, "
+                                   "unchecked (before the paper's one-step rule)",
+            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, WHOLE_UNIT),
+    Variant("lerobot-async",
+            "LeRobot async: send when queue/H <= 0.5, latest reply replaces the queue",
+            AT_HALF_QUEUE, WHOLE, REPLACE_LATEST, HALT),
+    Variant("rtc-freeze", "Real-Time Chunking: freeze units covering the max of the last 10 "
+                          "latencies, refresh every s units",
+            every_half_chunk, WHOLE, REPLACE_FROZEN, HALT),
+    Variant("lerobot-rtc", "LeRobot's shipped RTC: rtc-freeze with the max of every latency "
+                           "since the episode's start",
+            every_half_chunk, WHOLE, REPLACE_FROZEN_SINCE_RESET, HALT),
+    Variant("livevln-srtt", "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
+            AT_HANDOFF, SRTT_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-jit", "ours: just-in-time sensing at the last boundary that still leaves "
+                           "psi",
+            JUST_IN_TIME, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-ours", "ours: SRTT budget and just-in-time sensing together",
+            JUST_IN_TIME, SRTT_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-adaptive",
+            "ours: a latency model of frames and episode time, kept across episodes, its "
+            "quantile held to 2% late rounds; just-in-time sensing, refreshes while a reply "
+            "is held, a hedge for a round unanswered at the 85% quantile once the robot is "
+            "about to run out, backups through the tail",
+            JUST_IN_TIME, ADAPTIVE_BUDGET, HOLD_TAIL, through_tail, REFRESH_HEDGE),
+    Variant("livevln-fleet",
+            "ours, load-aware: livevln-adaptive until the server reports 0.2 s of queueing "
+            "or a decode at half the fastest speed seen, then whole replies and no refreshes "
+            "(fewer requests); no hedges; a waiting robot starts on a streamed reply's first "
+            "units",
+            JUST_IN_TIME, ADAPTIVE_BUDGET, HOLD_TAIL, through_tail, REFRESH_ECONOMY_STREAMED),
+)
 
-
-def _livevln_jit(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln(p), "sense": SenseTrigger.JIT}
-
-
-def _livevln_ours(p: NavigatorPreset) -> dict[str, Any]:
-    return {**_livevln_srtt(p), "sense": SenseTrigger.JIT}
-
-
-def _livevln_adaptive(p: NavigatorPreset) -> dict[str, Any]:
-    # Backups may spend the whole tail: the units a native loop would run from that plan.
-    return {**_livevln(p), "sense": SenseTrigger.JIT,
-            "budget": BudgetConfig(estimator=Estimator.ADAPTIVE, carry=True),
-            "backup_while_due": False, "max_backups": p.horizon * p.max_merge, "refresh": True,
-            "hedge": True}
-
-
-def _livevln_fleet(p: NavigatorPreset) -> dict[str, Any]:
-    # 0.2 s: the threshold of 0.05-0.5 s that let the most simulated robots share fleet-7b.
-    # No hedges: a fleet's robots spare their server the requests a hedge would add.
-    return {**_livevln_adaptive(p), "economy_queue_s": 0.2, "economy_itl_ratio": 2.0,
-            "use_streamed": True, "hedge": False}
-
-
-def _lerobot_async(p: NavigatorPreset) -> dict[str, Any]:
-    return {
-        "sense": SenseTrigger.QUEUE,
-        "apply": ApplyMode.REPLACE,
-        "guard": GuardRule.ALL,
-        "keep_tail": False,
-        "prefix": PrefixMode.NONE,
-        "max_backups": 0,
-        "queue_threshold": 0.5,
-    }
-
-
-def _rtc_freeze(p: NavigatorPreset) -> dict[str, Any]:
-    return {
-        "sense": SenseTrigger.EVERY,
-        "apply": ApplyMode.REPLACE,
-        "guard": GuardRule.ALL,
-        "keep_tail": False,
-        "prefix": PrefixMode.FROZEN,
-        "max_backups": 0,
-        # d <= s <= H - d with d usually one unit: refresh every half chunk.
-        "resend_every": max(1, p.horizon // 2),
-    }
-
-
-def _lerobot_rtc(p: NavigatorPreset) -> dict[str, Any]:
-    # LeRobot's shipped RTC: the delay is the running max of latency since the reset.
-    return {**_rtc_freeze(p), "freeze_window": None}
-
-
-VARIANTS: dict[str, Callable[[NavigatorPreset], dict[str, Any]]] = {
-    "blocking": _blocking,
-    "blocking-more-rounds": _blocking_more_rounds,
-    "livevln": _livevln,
-    "livevln-no-tail": _livevln_no_tail,
-    "livevln-fixed": _livevln_fixed,
-    "livevln-unit-backup": _livevln_unit_backup,
-    "lerobot-async": _lerobot_async,
-    "rtc-freeze": _rtc_freeze,
-    "lerobot-rtc": _lerobot_rtc,
-    "livevln-srtt": _livevln_srtt,
-    "livevln-jit": _livevln_jit,
-    "livevln-ours": _livevln_ours,
-    "livevln-adaptive": _livevln_adaptive,
-    "livevln-fleet": _livevln_fleet,
-}
-
-VARIANT_HELP: dict[str, str] = {
-    "blocking": "native stop-and-go loop (StreamVLN: all 4 units per call; NaVIDA: first 2)",
-    "blocking-more-rounds": "blocking, one unit per round (paper ablation)",
-    "livevln": "the paper: guard covers EMA latency + delta, revisable tail, one-step "
-               "backups while the reply is due, then HALT",
-    "livevln-no-tail": "LiveVLN committing the whole continuation (paper ablation)",
-    "livevln-fixed": "LiveVLN with a fixed guard of k units (StreamVLN k=2, NaVIDA k=1)",
-    "livevln-unit-backup": "LiveVLN whose backup is the whole first tail unit, unchecked "
-                           "(before the paper's one-step rule)",
-    "lerobot-async": "LeRobot async: send when queue/H <= 0.5, latest reply replaces the queue",
-    "rtc-freeze": "Real-Time Chunking: freeze units covering the max of the last 10 latencies, "
-                  "refresh every s units",
-    "lerobot-rtc": "LeRobot's shipped RTC: rtc-freeze with the max of every latency since the "
-                   "episode's start",
-    "livevln-srtt": "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
-    "livevln-jit": "ours: just-in-time sensing at the last boundary that still leaves psi",
-    "livevln-ours": "ours: SRTT budget and just-in-time sensing together",
-    "livevln-adaptive": "ours: a latency model of frames and episode time, kept across episodes, "
-                        "its quantile held to 2% late rounds; just-in-time sensing, refreshes "
-                        "while a reply is held, a hedge for a round unanswered at the 85% "
-                        "quantile once the robot is about to run out, backups through the tail",
-    "livevln-fleet": "ours, load-aware: livevln-adaptive until the server reports 0.2 s of "
-                     "queueing or a decode at half the fastest speed seen, then whole replies "
-                     "and no refreshes (fewer requests); no hedges; a waiting robot starts on "
-                     "a streamed reply's first units",
-}
+VARIANTS: dict[str, Callable[[NavigatorPreset], Options]] = {v.name: v.options for v in TABLE}
+VARIANT_HELP: dict[str, str] = {v.name: v.what for v in TABLE}
 
 
 def make_config(
