@@ -16,8 +16,8 @@ from __future__ import annotations
 import argparse
 
 from livevln.adapters.timemodel import load_profile
-from livevln.experiments.paper import PAPER_ROWS
-from livevln.experiments.simulate import SimulateConfig, simulate_profile
+from livevln.eval.paper import PAPER_ROWS
+from livevln.eval.simulate import SimulateConfig, simulate_profile
 from livevln.motion.chain import MotionMode
 
 METRICS = ("n_round", "t_execution", "t_wait", "l_gap", "l_exec", "l_infer", "t_episode",

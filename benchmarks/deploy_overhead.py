@@ -33,7 +33,7 @@ from livevln.core import Runtime, make_config
 from livevln.core.config import DurationPrior
 from livevln.core.variants import PRESETS
 from livevln.drivers.realtime import RealtimeDriver
-from livevln.experiments.routes import generate_route
+from livevln.eval.routes import generate_route
 from livevln.ports.navigator import NavRequest, Observation
 
 

@@ -14,8 +14,8 @@ import json
 import time
 from pathlib import Path
 
-from livevln.experiments.aggregate import paired_difference_ci
-from livevln.experiments.bench import BenchConfig, run_bench
+from livevln.deploy.aggregate import paired_difference_ci
+from livevln.eval.bench import BenchConfig, run_bench
 from livevln.motion.chain import MotionMode
 
 RUNTIMES = ("blocking", "livevln", "livevln-fixed", "rtc-freeze")

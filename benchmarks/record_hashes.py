@@ -31,8 +31,8 @@ from typing import Any
 from livevln.adapters.timemodel.profile import builtin_profiles, load_profile
 from livevln.core.records import EpisodeRecord
 from livevln.core.variants import VARIANTS
-from livevln.experiments.motion import Carried
-from livevln.experiments.runner import episodes_for, run_episode
+from livevln.deploy.motion import Carried
+from livevln.eval.runner import episodes_for, run_episode
 
 
 def record_lines(record: EpisodeRecord) -> Iterable[str]:
@@ -70,7 +70,7 @@ def timing_hashes(episodes: int, seed: int = 0) -> dict[str, str]:
 
 
 def world_hashes(episodes: int, seed: int = 0) -> dict[str, str]:
-    from livevln.experiments.world_runner import WorldCache, WorldConfig, run_world_episode
+    from livevln.eval.world_runner import WorldCache, WorldConfig, run_world_episode
     from livevln.world.episodes import load_episodes
 
     profile = load_profile("navida-g1")

@@ -44,8 +44,8 @@ from procstat import pct, proc_status
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator
 from livevln.adapters.timemodel import load_profile
 from livevln.cli.deploy import start_server_process
-from livevln.experiments.deploy import RunConfig, run_realtime_episode
-from livevln.experiments.world_runner import WorldCache, WorldConfig
+from livevln.eval.realtime import RunConfig, run_realtime_episode
+from livevln.eval.world_runner import WorldCache, WorldConfig
 from livevln.ports.navigator import NavReply, NavRequest
 from livevln.world.episodes import load_episodes
 

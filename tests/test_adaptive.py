@@ -38,9 +38,9 @@ from livevln.core.latency_model import (
 from livevln.core.records import RoundRecord
 from livevln.core.units import FORWARD, LEFT, RIGHT, ActionUnit
 from livevln.core.variants import PRESETS
-from livevln.experiments.motion import runtime_config
-from livevln.experiments.routes import generate_route
-from livevln.experiments.runner import run_episode
+from livevln.deploy.motion import runtime_config
+from livevln.eval.routes import generate_route
+from livevln.eval.runner import run_episode
 from livevln.motion.chain import MotionMode
 
 # Every unit takes exactly 1 s per step and is never refined: times below are by hand.

@@ -27,6 +27,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
+import livevln.eval.served  # noqa: F401  (registers the oracle with build_factory)
 from livevln.adapters.navigators.served import build_factory
 from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
 from livevln.cli.main import main

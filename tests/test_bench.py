@@ -14,7 +14,7 @@ pytest.importorskip("matplotlib")
 from livevln.adapters.navigators.oracle import OracleConfig
 from livevln.adapters.timemodel import load_profile
 from livevln.cli.main import main
-from livevln.experiments.world_runner import (
+from livevln.eval.world_runner import (
     WorldCache,
     WorldConfig,
     run_world_episode,

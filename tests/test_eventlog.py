@@ -17,7 +17,7 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.variants import PRESETS, VARIANTS
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.routes import generate_route
+from livevln.eval.routes import generate_route
 
 
 def _logged_episode(variant: str, profile_name: str, index: int, path: Path) -> EpisodeRecord:

@@ -10,7 +10,7 @@ from livevln.core.events import End, Execute, Halt, Outcome, Role
 from livevln.core.metrics import continuity_metrics
 from livevln.core.variants import PRESETS
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.routes import generate_route
+from livevln.eval.routes import generate_route
 from livevln.ports.navigator import NavReply, NavRequest
 
 EPISODE = generate_route(0, 1, PRESETS["navida"])

@@ -257,7 +257,7 @@ class _KillAfterFirstEpisode:
 def _field_config(server: str, robot: str, url: str, out: Path, observer: object,
                   instructions: tuple[str, ...]):  # type: ignore[no-untyped-def]
     from livevln.adapters.timemodel import load_profile
-    from livevln.experiments.field import FieldConfig
+    from livevln.deploy.field import FieldConfig
 
     return FieldConfig(server=server, runtimes=("livevln",), profile=load_profile("navida-g1"),
                        instructions=instructions, robot=robot, robot_url=url, out=out,
@@ -266,7 +266,7 @@ def _field_config(server: str, robot: str, url: str, out: Path, observer: object
 
 def test_a_server_lost_between_episodes_stops_the_run_and_keeps_the_first(tmp_path: Path
                                                                           ) -> None:
-    from livevln.experiments.field import run_field
+    from livevln.deploy.field import run_field
 
     proc, port = start_server_process("navida-g1", SCALE, navigator="null")
     api, url = _motion_api()
@@ -298,7 +298,7 @@ def test_a_velocity_base_gone_at_the_end_is_a_fault_not_a_crash(tmp_path: Path) 
     pytest.importorskip("mujoco")
     from livevln.adapters.navigators.served import build_factory
     from livevln.adapters.transport.server import NavigatorServer, ServerConfig, ServerThread
-    from livevln.experiments.field import failed, run_field
+    from livevln.deploy.field import failed, run_field
 
     # A navigator that reads the pose only: what a velocity base without a camera can serve.
     preset, factory = build_factory("null", "navida")
@@ -321,7 +321,7 @@ def test_a_navigator_that_needs_frames_is_refused_for_a_robot_without_a_camera(
         server: str, tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     from livevln.core.errors import ConfigError
-    from livevln.experiments.field import run_field
+    from livevln.deploy.field import run_field
 
     base, url = _velocity_base()
     try:

@@ -42,15 +42,15 @@ from livevln.core.variants import PRESETS
 from livevln.drivers.fleet import FleetDriver
 from livevln.drivers.replies import reply_event
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.fleet import (
+from livevln.eval.fleet import (
     FleetConfig,
     capacity,
     fleet_json,
     fleet_point,
     run_fleet,
 )
-from livevln.experiments.routes import generate_route
-from livevln.experiments.runner import episode_driver
+from livevln.eval.routes import generate_route
+from livevln.eval.runner import episode_driver
 from livevln.ports.navigator import NavReply
 from livevln.ports.timing import ServerJob
 

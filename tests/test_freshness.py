@@ -72,8 +72,8 @@ def test_an_episode_without_units_has_no_motion_staleness() -> None:
 def test_a_real_blocking_run_moves_nothing_between_sensing_and_its_first_unit() -> None:
     from livevln.adapters.timemodel import load_profile
     from livevln.core.variants import PRESETS
-    from livevln.experiments.routes import generate_route
-    from livevln.experiments.runner import run_episode
+    from livevln.eval.routes import generate_route
+    from livevln.eval.runner import run_episode
 
     profile = load_profile("navida-g1")
     episode = generate_route(0, 0, PRESETS[profile.navigator])

@@ -335,11 +335,11 @@ def _bomb(path: Path, size: int) -> Path:
     return path
 
 
-LIMIT = 64 << 20  # livevln.world.files.DEFAULT_MAX_FILE_BYTES
+LIMIT = 64 << 20  # livevln.files.bounded.DEFAULT_MAX_FILE_BYTES
 
 
 def test_an_episode_or_instruction_gzip_bomb_is_refused_at_the_limit(tmp_path: Path) -> None:
-    from livevln.experiments.field import load_instructions
+    from livevln.deploy.field import load_instructions
     from livevln.world.episodes import load_episodes
 
     bomb = _bomb(tmp_path / "bomb.json.gz", LIMIT + 1)
@@ -350,14 +350,14 @@ def test_an_episode_or_instruction_gzip_bomb_is_refused_at_the_limit(tmp_path: P
         load_instructions(bomb)
     for caught in (episodes, instructions):
         assert "LIVEVLN_MAX_FILE_BYTES" in str(caught.value)  # how to raise it
-    from livevln.world.files import DEFAULT_MAX_FILE_BYTES
+    from livevln.files.bounded import DEFAULT_MAX_FILE_BYTES
 
     assert DEFAULT_MAX_FILE_BYTES == LIMIT
 
 
 def test_the_file_limit_is_raised_by_its_variable(tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    from livevln.experiments.field import load_instructions
+    from livevln.deploy.field import load_instructions
     from livevln.world.episodes import load_episodes
 
     monkeypatch.setenv("LIVEVLN_MAX_FILE_BYTES", str(1 << 20))

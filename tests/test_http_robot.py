@@ -15,6 +15,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
+import livevln.eval.served  # noqa: F401  (registers the oracle with build_factory)
 from livevln.adapters.navigators.served import build_factory
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig, RobotError
 from livevln.adapters.timemodel import load_profile
@@ -24,7 +25,7 @@ from livevln.adapters.transport.server import (
     ServerThread,
 )
 from livevln.core.units import FORWARD, LEFT, ActionUnit, Kind
-from livevln.experiments.deploy import RunConfig, run_realtime
+from livevln.eval.realtime import RunConfig, run_realtime
 from livevln.world.episodes import load_episodes
 from livevln.world.sim import Noise, World
 

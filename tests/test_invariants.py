@@ -19,8 +19,8 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.units import FORWARD, STOP, ActionUnit, Kind
 from livevln.core.variants import PRESETS, VARIANTS
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.routes import generate_route
-from livevln.experiments.runner import run_episode
+from livevln.eval.routes import generate_route
+from livevln.eval.runner import run_episode
 from livevln.ports.navigator import NavReply, NavRequest
 
 EPS = 1e-9

@@ -40,7 +40,7 @@ from livevln.core.units import ActionUnit, Kind
 from livevln.core.variants import PRESETS
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.status import Status, snapshot
-from livevln.experiments.routes import generate_route
+from livevln.eval.routes import generate_route
 from livevln.ports.navigator import NavReply, NavRequest, Observation
 
 SCALE = 0.05

@@ -14,7 +14,7 @@ from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import parse_profile
 from livevln.core.errors import ProfileError
 from livevln.core.units import FORWARD, LEFT, ActionUnit, Kind
-from livevln.experiments.runner import episodes_for, run_episode
+from livevln.eval.runner import episodes_for, run_episode
 from livevln.motion.chain import ChainMotion, MotionMode, Trace
 from livevln.motion.model import AxisLimits, Controller, MotionModel
 from livevln.motion.profile import (

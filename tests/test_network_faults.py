@@ -37,9 +37,9 @@ from livevln.core import Runtime
 from livevln.core.events import End, Execute, Halt, Outcome, Role, Sense
 from livevln.core.records import EpisodeRecord
 from livevln.core.units import ActionUnit
+from livevln.deploy.client import episode_runtime
 from livevln.drivers.realtime import RealtimeDriver
-from livevln.experiments.client import episode_runtime
-from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
+from livevln.eval.world_runner import WorldCache, WorldConfig, episode_seed
 from livevln.motion.chain import MotionMode
 from livevln.ports.navigator import supports_prefix
 from livevln.ports.robot import InProgress

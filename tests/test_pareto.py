@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from livevln.cli.main import main
-from livevln.experiments.pareto import dominates, frontier, runtime_points
+from livevln.eval.pareto import dominates, frontier, runtime_points
 
 
 def test_frontier_in_x_order() -> None:
@@ -130,7 +130,7 @@ def test_pareto_figure_draws_a_single_runtime_and_crowded_ones(tmp_path: Path) -
     pytest.importorskip("matplotlib")
     from PIL import Image
 
-    from livevln.experiments.plots import pareto_chart
+    from livevln.eval.plots import pareto_chart
 
     crowded = [("blocking", 10.0, 1.8), ("far", 15.0, 0.8),
                *((f"near-{i}", 0.001 * i, 2.0 + 0.01 * i) for i in range(6))]

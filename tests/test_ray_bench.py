@@ -22,8 +22,8 @@ import ray
 
 from livevln.cli.main import main
 from livevln.core.errors import ConfigError
-from livevln.experiments.bench import BenchConfig, run_bench
-from livevln.experiments.ray_tasks import ray_map
+from livevln.eval.bench import BenchConfig, run_bench
+from livevln.eval.ray_tasks import ray_map
 
 TINY = ("bench", "--runtimes", "blocking,livevln-adaptive", "--profiles", "navida-g1",
         "--episodes", "3")  # livevln-adaptive carries its model: its 3 episodes are one task

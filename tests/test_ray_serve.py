@@ -34,6 +34,7 @@ from livevln.adapters.transport.server import request_from_wire
 from livevln.cli.main import main
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit
+from livevln.eval.served import oracle_factory  # registers the oracle with build_factory
 from livevln.ports.navigator import NavRequest, Observation
 from livevln.world.episodes import load_episodes, to_vlnce
 
@@ -51,7 +52,8 @@ def deployment(ray_auth_token: Path) -> Iterator[Deployment]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     with local_ray(ray_auth_token):
-        spec = ReplicaSpec("oracle", token=TOKEN, max_frame_bytes=FRAME_BYTES, sessions=4)
+        spec = ReplicaSpec("oracle", token=TOKEN, max_frame_bytes=FRAME_BYTES, sessions=4,
+                           factory=oracle_factory)
         options = ScaleOut(replicas=2, port=port, sessions_per_replica=4, replica_cpus=0.5,
                            graceful_shutdown_s=0.2)
         with deployed(spec, options) as running:

@@ -25,7 +25,7 @@ from livevln.core.variants import PRESETS
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.routes import generate_route
+from livevln.eval.routes import generate_route
 
 SCALE = 0.05  # a ~30 s episode in ~1.5 s
 

@@ -30,9 +30,9 @@ from livevln.core.events import Outcome
 from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
 from livevln.core.units import STOP, ActionUnit, Kind
+from livevln.deploy.motion import runtime_settings
 from livevln.drivers.realtime import RealtimeDriver
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.motion import runtime_settings
 from livevln.motion.chain import ChainMotion, MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import Navigator, NavReply, NavRequest
@@ -346,7 +346,7 @@ def test_only_commit_aware_robots_are_told_the_commitment(world: World) -> None:
 
 def test_continuous_motion_with_an_http_robot_is_refused() -> None:
     from livevln.cli.main import build_parser
-    from livevln.experiments.deploy import RunConfig
+    from livevln.eval.realtime import RunConfig
 
     with pytest.raises(ConfigError, match="continuous motion needs a velocity robot"):
         RunConfig(server="ws://127.0.0.1:1", runtimes=("livevln",),
@@ -369,7 +369,7 @@ def test_a_run_keeps_each_variants_prefix_mode(runtime: str, forcing: bool,
                                                expected: PrefixMode) -> None:
     """The robot client once forced prefixes on every variant the server allowed, so its
     lerobot-async was not LeRobot's (7 requests where virtual time sent 20)."""
-    from livevln.experiments.client import episode_runtime
+    from livevln.deploy.client import episode_runtime
 
     chosen = episode_runtime(runtime, load_profile("navida-g1"), MotionMode.DISCRETE, 500,
                              forcing)

@@ -19,6 +19,7 @@ pytest.importorskip("mujoco")
 
 from websockets.sync.client import connect
 
+import livevln.eval.served  # noqa: F401  (registers the oracle with build_factory)
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator, ServerError
 from livevln.adapters.navigators.served import build_factory
 from livevln.adapters.timemodel import load_profile
@@ -40,7 +41,7 @@ from livevln.adapters.transport.server import (
     ServerThread,
 )
 from livevln.cli.deploy import start_server_process
-from livevln.experiments.deploy import RunConfig, check_logs, run_realtime
+from livevln.eval.realtime import RunConfig, check_logs, run_realtime
 from livevln.world.episodes import load_episodes, to_vlnce
 
 EPISODE = load_episodes("val_unseen")[0]

@@ -12,8 +12,8 @@ from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import Distribution
 from livevln.cli.main import main
 from livevln.core.metrics import CONTINUITY_METRICS
-from livevln.experiments.paper import CALIBRATION_METRICS, PAPER_ROWS
-from livevln.experiments.simulate import SimulateConfig, simulate_profile, unfinished
+from livevln.eval.paper import CALIBRATION_METRICS, PAPER_ROWS
+from livevln.eval.simulate import SimulateConfig, simulate_profile, unfinished
 from livevln.motion.trace import MOTION_METRICS
 
 

@@ -15,7 +15,7 @@ from livevln.cli.console import PIPED_WIDTH, console_width
 from livevln.cli.main import main
 from livevln.core.errors import ConfigError
 from livevln.core.variants import VARIANTS
-from livevln.experiments.tables import (
+from livevln.eval.tables import (
     TABLE_FORMATS,
     TableData,
     format_tables,
@@ -97,7 +97,7 @@ def test_wide_output_keeps_one_table(simulated: dict[str, Any]) -> None:
 
 def test_world_tables_fit_80_columns() -> None:
     pytest.importorskip("mujoco")
-    from livevln.experiments.bench import BenchConfig, run_bench
+    from livevln.eval.bench import BenchConfig, run_bench
 
     names = ("blocking", "livevln", "livevln-no-tail", "livevln-unit-backup")
     docs, _ = run_bench(BenchConfig(runtimes=names, profiles=("navida-g1",), episodes=1))

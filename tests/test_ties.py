@@ -18,7 +18,7 @@ from livevln.core.events import Role
 from livevln.core.units import FORWARD, STOP, ActionUnit
 from livevln.drivers.eventlog import EventLog
 from livevln.drivers.realtime import RealtimeDriver, _Done, _Replied, _Sent, arrival_order
-from livevln.experiments.runner import episodes_for, run_episode
+from livevln.eval.runner import episodes_for, run_episode
 from livevln.ports.navigator import NavReply, NavRequest
 
 

@@ -24,10 +24,10 @@ from livevln.core import Runtime
 from livevln.core.errors import ConfigError
 from livevln.core.events import Outcome
 from livevln.core.units import STOP, ActionUnit, Kind
+from livevln.deploy.motion import runtime_config
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.bench import BenchConfig, run_bench, write_run
-from livevln.experiments.motion import runtime_config
-from livevln.experiments.world_runner import (
+from livevln.eval.bench import BenchConfig, run_bench, write_run
+from livevln.eval.world_runner import (
     BASES,
     WorldCache,
     WorldConfig,
@@ -225,7 +225,7 @@ def test_blended_turns_cut_corners_by_at_most_the_braking_distance(cache: WorldC
     """With blend_turns a committed turn starts while the base brakes into it: the same
     episode runs faster, the path leaves the grammar's by no more than the braking distance,
     and the base still ends where it should."""
-    from livevln.experiments.motion import blended
+    from livevln.deploy.motion import blended
 
     profile = load_profile("navida-g1")
     episode = load_episodes("val_unseen")[3]

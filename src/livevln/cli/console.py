@@ -3,7 +3,7 @@
 In a terminal rich measures the window (and honours ``COLUMNS`` itself). When the output is a
 pipe or a file there is no window: ``COLUMNS`` is honoured if it is a positive integer (a user
 who pipes with ``COLUMNS=80`` gets 80-column output), else the width is ``PIPED_WIDTH``. Tables
-fit whatever width this gives (``livevln.experiments.tables.to_rich`` splits a wide one).
+fit whatever width this gives (``livevln.eval.tables.to_rich`` splits a wide one).
 """
 
 from __future__ import annotations

@@ -37,6 +37,7 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     Serve behind one endpoint (``serve_on_ray``)."""
     import asyncio
 
+    import livevln.eval.served  # noqa: F401  (registers the world's oracle; no simulator yet)
     from livevln.adapters.navigators.served import (
         BATCHED,
         INPUTS,
@@ -73,7 +74,8 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                         max_frame_bytes=max_frame_bytes, workers=workers,
                                         model=model, max_batch=max_batch,
                                         batch_window_s=batch_window_s,
-                                        sessions=scale_out.sessions_per_replica), scale_out)
+                                        sessions=scale_out.sessions_per_replica,
+                                        factory=SERVED[navigator]), scale_out)
     nav_preset, factory = build_factory(navigator, preset, {"model": model})
     server = NavigatorServer(ServerConfig(navigator, nav_preset, factory, host=host, port=port,
                                           token=token, max_frame_bytes=max_frame_bytes,
@@ -170,10 +172,10 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         reconnect_s: float = 0.0) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.deploy import RunConfig, run_realtime
-    from livevln.experiments.motion import parse_mode
-    from livevln.experiments.report import write_tables
-    from livevln.experiments.tables import render_tables, tables_for
+    from livevln.deploy.motion import parse_mode
+    from livevln.eval.realtime import RunConfig, run_realtime
+    from livevln.eval.report import write_tables
+    from livevln.eval.tables import render_tables, tables_for
     from livevln.world.episodes import check_episodes, load_episodes
 
     profile = load_profile(profile_name)
@@ -250,11 +252,11 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.field import FieldConfig, failed
-    from livevln.experiments.field import run_field as run_episodes
-    from livevln.experiments.motion import parse_mode
-    from livevln.experiments.report import write_tables
-    from livevln.experiments.tables import render_tables, tables_for
+    from livevln.deploy.field import FieldConfig, failed
+    from livevln.deploy.field import run_field as run_episodes
+    from livevln.deploy.motion import parse_mode
+    from livevln.eval.report import write_tables
+    from livevln.eval.tables import render_tables, tables_for
 
     console = make_console(stderr=fmt != "table")
     with live_status(quiet) as live:
@@ -300,7 +302,7 @@ def episode_error(entry: dict[str, Any]) -> str:
 
 
 def _write_manifest(out: Path, docs: dict[str, Any], command: str, split: str, seed: int) -> None:
-    from livevln.experiments.files import run_folder, write_text
+    from livevln.files.atomic import run_folder, write_text
 
     write_text(run_folder(out, "--out") / "manifest.json", json.dumps({
         "command": command, "livevln_version": __version__, "profiles": list(docs),
@@ -319,10 +321,10 @@ def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: 
     from rich.table import Table
 
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.bench import BenchConfig, run_bench
-    from livevln.experiments.deploy import check_logs
-    from livevln.experiments.motion import parse_mode
-    from livevln.experiments.world_runner import WorldConfig
+    from livevln.deploy.motion import parse_mode
+    from livevln.eval.bench import BenchConfig, run_bench
+    from livevln.eval.realtime import check_logs
+    from livevln.eval.world_runner import WorldConfig
     from livevln.motion.chain import MotionMode
     from livevln.world.sim import Noise
 
@@ -378,7 +380,7 @@ def loopback(runtimes: tuple[str, ...], profile_name: str, episodes: int, seed: 
                   f"{logs['stale_round_lines']} differ from the client's records; metrics "
                   f"rebuilt from the logs equal the client's in {logs['metrics_equal']} of "
                   f"{logs['episodes']} episodes")
-    from livevln.experiments.files import write_text
+    from livevln.files.atomic import write_text
 
     write_text(out / "comparison.json", json.dumps({"realtime": realtime["runtimes"] and {
         n: realtime["runtimes"][n]["episode_mean"] for n in runtimes},

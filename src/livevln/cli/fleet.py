@@ -13,8 +13,8 @@ def fleet(args: argparse.Namespace, command: str) -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.fleet import ROBOTS, FleetConfig, fleet_json, fleet_tables, run_fleet
-    from livevln.experiments.tables import render_tables
+    from livevln.eval.fleet import ROBOTS, FleetConfig, fleet_json, fleet_tables, run_fleet
+    from livevln.eval.tables import render_tables
 
     console = make_console(stderr=args.fmt != "table")
     config = FleetConfig(runtimes=args.runtimes, robots=args.robots or ROBOTS,
@@ -43,13 +43,13 @@ def fleet(args: argparse.Namespace, command: str) -> int:
                   f"{len(set(config.robots))} fleet size(s) x {config.seeds} seed(s) in "
                   f"{elapsed:.1f} s of wall time")
     if args.json is not None:
-        from livevln.experiments.files import write_text
+        from livevln.files.atomic import write_text
 
         args.json.parent.mkdir(parents=True, exist_ok=True)
         write_text(args.json, fleet_json(docs))
         console.print(f"results written to {args.json}")
     if args.report is not None:
-        from livevln.experiments.fleet import build_fleet_report
+        from livevln.eval.fleet import build_fleet_report
 
         path = build_fleet_report(args.report, docs, command)
         console.print(f"report in {args.report}/ (fleet.json, tables.md, img/): {path}")

@@ -25,8 +25,8 @@ from livevln.core.variants import VARIANT_HELP, VARIANTS
 from livevln.motion.chain import MotionMode
 
 MOTION_MODES = tuple(m.value for m in MotionMode)
-BASES = ("units", "velocity")  # experiments.world_runner.BASES, without importing the world
-FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # experiments.field.ROBOTS
+BASES = ("units", "velocity")  # eval.world_runner.BASES, without importing the world
+FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # deploy.field.ROBOTS
 ROBOTS_EPILOG = """real robots:
   http           GET /frame (JPEG), GET /pose, POST /forward {distance_m}, /rotate
                  {angle_deg}, /stop, each answering when done (docs/deployment.md)
@@ -266,7 +266,7 @@ def _motion_options(parser: argparse.ArgumentParser, continuous: str, blend: boo
                                  "brakes (a corner cut of at most the braking distance)")
 
 
-TABLE_FORMATS = ("table", "json", "csv", "markdown")  # experiments.tables.TABLE_FORMATS
+TABLE_FORMATS = ("table", "json", "csv", "markdown")  # eval.tables.TABLE_FORMATS
 
 
 def _format_option(parser: argparse.ArgumentParser) -> None:
@@ -845,7 +845,7 @@ def _is_gzip(head: bytes) -> bool:
     return head[:2] == b"\x1f\x8b"
 
 
-SIMULATE_REPORT_MARK = "simulate.json"  # experiments.report.SIMULATE_JSON
+SIMULATE_REPORT_MARK = "simulate.json"  # eval.report.SIMULATE_JSON
 
 
 def _is_simulate_json(head: bytes) -> bool:
@@ -854,7 +854,7 @@ def _is_simulate_json(head: bytes) -> bool:
     return _is_json(head) and b'"config"' in head
 
 
-FLEET_REPORT_MARK = "fleet.json"  # experiments.fleet.FLEET_JSON
+FLEET_REPORT_MARK = "fleet.json"  # eval.fleet.FLEET_JSON
 
 
 def check_report_folder(path: Path, option: str, mark_name: str = SIMULATE_REPORT_MARK,
@@ -882,8 +882,8 @@ OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
 
 def check_links(path: Path, option: str) -> None:
     """Neither ``path`` nor its ``img/`` and ``logs/`` is a symbolic link leading out of the
-    folder that holds it: nothing is ever written through one (``experiments.files``)."""
-    from livevln.experiments.files import check_link
+    folder that holds it: nothing is ever written through one (``files.atomic``)."""
+    from livevln.files.atomic import check_link
 
     check_link(path, option)
     for sub in ("img", "logs"):
@@ -954,7 +954,7 @@ def _render(split: str, index: int, width: int, height: int, out: Path) -> int:
                           f"here ({exc})") from None
     finally:
         world.close()
-    from livevln.experiments.files import run_folder, write_bytes
+    from livevln.files.atomic import run_folder, write_bytes
 
     run_folder(out, "--out")
     assert depth is not None
@@ -979,11 +979,11 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
            fmt: str = "table", ray: str | None = None) -> int:
     from rich.progress import Progress, TaskID
 
-    from livevln.experiments.bench import BenchConfig, run_bench, write_run
-    from livevln.experiments.motion import parse_mode
-    from livevln.experiments.report import build_report
-    from livevln.experiments.tables import render_tables, tables_for
-    from livevln.experiments.world_runner import scaled_noise
+    from livevln.deploy.motion import parse_mode
+    from livevln.eval.bench import BenchConfig, run_bench, write_run
+    from livevln.eval.report import build_report
+    from livevln.eval.tables import render_tables, tables_for
+    from livevln.eval.world_runner import scaled_noise
     from livevln.world.episodes import check_episodes, load_episodes
 
     chosen = load_episodes(split)[: episodes]
@@ -1030,8 +1030,8 @@ def _bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
 def _report(run_dir: Path, episode: int, runtimes: tuple[str, ...] | None) -> int:
     """``livevln report``: what can be read of the run is rebuilt and what cannot is said (on
     stderr); 0 when a report was built, 2 (an error) when nothing of the run can be read."""
-    from livevln.experiments.bench import load_run
-    from livevln.experiments.report import build_report
+    from livevln.eval.bench import load_run
+    from livevln.eval.report import build_report
 
     docs, manifest = load_run(run_dir)
     indices = sorted({ep["episode"] for doc in docs.values()
@@ -1071,14 +1071,14 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.motion import blended, parse_mode
-    from livevln.experiments.simulate import (
+    from livevln.deploy.motion import blended, parse_mode
+    from livevln.eval.simulate import (
         SimulateConfig,
         documents_json,
         simulate_profile,
         unfinished,
     )
-    from livevln.experiments.tables import render_tables, tables_for
+    from livevln.eval.tables import render_tables, tables_for
 
     console = make_console(stderr=fmt != "table")
     loaded = [blended(load_profile(p), blend_turns) for p in profiles]
@@ -1102,13 +1102,13 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     for line in unfinished(docs):
         print(f"livevln simulate: warning: {line}", file=sys.stderr)
     if json_path is not None:
-        from livevln.experiments.files import write_text
+        from livevln.files.atomic import write_text
 
         json_path.parent.mkdir(parents=True, exist_ok=True)
         write_text(json_path, documents_json(docs))
         console.print(f"results written to {json_path}")
     if report is not None:
-        from livevln.experiments.report import build_simulate_report
+        from livevln.eval.report import build_simulate_report
 
         notes: list[str] = []
         html_path = build_simulate_report(report, docs, command, notes)
@@ -1132,7 +1132,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
                           args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
                           quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s)
-    from livevln.experiments.field import load_instructions
+    from livevln.deploy.field import load_instructions
 
     instructions = tuple(args.instruction or ())
     if args.instructions is not None:

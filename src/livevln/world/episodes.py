@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln.core.errors import EpisodeError
-from livevln.world.files import read_bounded
+from livevln.files.bounded import read_bounded
 from livevln.world.navmesh import geodesic_field
 from livevln.world.scene import Scene, generate_scene, scene_id, seed_of
 from livevln.world.sim import Pose, World, wrap

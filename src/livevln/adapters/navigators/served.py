@@ -1,4 +1,8 @@
-"""Navigators that ``livevln serve`` can host, each built per session from the episode's reset."""
+"""Navigators that ``livevln serve`` can host, each built per session from the episode's reset.
+
+The null navigator and a Qwen2.5-VL checkpoint are here; the embedded world's oracle needs the
+world and evaluation's world cache, so ``livevln.eval.served`` registers it (``register``).
+"""
 
 from __future__ import annotations
 
@@ -8,57 +12,9 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Infer, Reset
-from livevln.core.errors import ConfigError, EpisodeError
+from livevln.core.errors import ConfigError
 from livevln.core.variants import PRESETS, NavigatorPreset
-from livevln.ports.navigator import Navigator, NavReply, NavRequest, Observation
-
-
-class _WirePoseOracle:
-    """The oracle behind the wire: the frame's pose arrives as [x, y, yaw]."""
-
-    def __init__(self, inner: Navigator) -> None:
-        self.inner = inner
-
-    def reset(self) -> None:
-        self.inner.reset()
-
-    def infer(self, request: NavRequest) -> NavReply:
-        from livevln.world.sim import Pose
-
-        frame = dict(request.observation.frame)
-        pose = frame.get("pose")
-        if not isinstance(pose, list | tuple) or len(pose) != 3:
-            return NavReply(request.round, (), readable=False, text="frame has no pose")
-        frame["pose"] = Pose(float(pose[0]), float(pose[1]), float(pose[2]))
-        obs = Observation(request.round, request.observation.t, frame,
-                          request.observation.steps_since_last)
-        return self.inner.infer(NavRequest(request.round, obs, request.pending,
-                                           request.progress, request.instruction))
-
-
-def oracle_factory(preset: NavigatorPreset, options: dict[str, Any]
-                   ) -> Callable[[Reset], Navigator]:
-    """The embedded oracle: needs the episode (scene seed, goal) in the reset."""
-    from livevln.adapters.navigators.oracle import OracleNavigator
-    from livevln.experiments.world_runner import WorldCache, WorldConfig, episode_seed
-    from livevln.world.episodes import parse_episode
-
-    cache = WorldCache(WorldConfig())
-    lock = threading.Lock()
-
-    def build(reset: Reset) -> Navigator:
-        if not reset.episode:
-            raise EpisodeError("the oracle needs the episode in the reset message")
-        episode = parse_episode(reset.episode, "reset", 0)
-        seed = episode_seed(reset.seed, reset.index)
-        with lock:  # the cache is shared by the sessions' worker threads
-            world = cache.world(episode)
-            _, belief, plan = cache.fields(episode, seed)
-        oracle = OracleNavigator(world, belief, preset, cache.config.oracle, seed=seed,
-                                 plan=plan)
-        return _WirePoseOracle(oracle)
-
-    return build
+from livevln.ports.navigator import Navigator, NavReply, NavRequest
 
 
 class NullNavigator:
@@ -146,14 +102,27 @@ class _SessionQwen:
         return result
 
 
-SERVED: dict[str, Callable[[NavigatorPreset, dict[str, Any]], Callable[[Reset], Navigator]]] = {
-    "oracle": oracle_factory,
+ServedFactory = Callable[[NavigatorPreset, dict[str, Any]], Callable[[Reset], Navigator]]
+"""What ``serve`` builds a navigator from: (preset, options) -> a per-session factory."""
+
+SERVED: dict[str, ServedFactory] = {
     "null": null_factory,
     "hf-qwen-vl": qwen_factory,
 }
 
 # What each servable navigator needs in a frame (stated in the handshake).
-INPUTS = {"oracle": ("pose",), "null": ("rgb",), "hf-qwen-vl": ("rgb",)}
+INPUTS: dict[str, tuple[str, ...]] = {"null": ("rgb",), "hf-qwen-vl": ("rgb",)}
+
+
+def register(name: str, factory: ServedFactory, inputs: tuple[str, ...], *,
+             first: bool = False) -> None:
+    """Make ``name`` servable from a layer above the adapters, which import nothing above
+    them: the embedded world's oracle is registered by ``livevln.eval.served``. ``first``
+    lists it before the others (where ``serve`` names what it can host)."""
+    entries = {name: factory, **SERVED} if first else {**SERVED, name: factory}
+    SERVED.clear()
+    SERVED.update(entries)
+    INPUTS[name] = inputs
 
 # The servable navigators whose sessions share a batch entry point (serve --max-batch).
 BATCHED = ("hf-qwen-vl",)

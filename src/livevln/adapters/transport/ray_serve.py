@@ -60,6 +60,10 @@ class ReplicaSpec:
     max_batch: int = 1
     batch_window_s: float = 0.0
     sessions: int = 32  # connections a replica holds at once (max_ongoing_requests)
+    # ``served.SERVED[navigator]``, for a navigator registered from above the adapters (the
+    # world's oracle, by livevln.eval.served): pickled by reference, so that the replica
+    # imports the module that defines it, and with it the registration build_factory reads.
+    factory: Callable[..., Any] | None = None
 
     def server_config(self) -> ServerConfig:
         """The replica's server (builds the navigator factory: a model loads here)."""

@@ -24,11 +24,11 @@ from livevln.core.config import PrefixMode
 from livevln.core.errors import ConfigError
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
+from livevln.deploy.motion import Carried, carried_budget, runtime_config
 from livevln.drivers.eventlog import EventLog, summary_of
 from livevln.drivers.realtime import RealtimeDriver, interrupt_signal
 from livevln.drivers.status import StatusSource
-from livevln.experiments.files import run_folder, subfolder, write_text
-from livevln.experiments.motion import Carried, carried_budget, runtime_config
+from livevln.files.atomic import run_folder, subfolder, write_text
 from livevln.motion.chain import MotionMode
 
 ClientNavigator = RemoteNavigator | StreamVLNProxy | LiveVLNDemoProxy | ChatNavigator

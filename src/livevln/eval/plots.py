@@ -44,7 +44,7 @@ def _save(plt: Any, fig: Any, path: Path, layout: bool = True) -> Path:
     it to ``path`` and free it."""
     if layout:
         fig.tight_layout()
-    from livevln.experiments.files import write_bytes
+    from livevln.files.atomic import write_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
     png = io.BytesIO()

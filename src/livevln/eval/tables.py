@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from livevln.core.errors import ConfigError
-from livevln.experiments.paper import (
+from livevln.eval.paper import (
     CALIBRATED_PROFILES,
     CALIBRATION_METRICS,
     OUR_ABLATIONS,

@@ -6,7 +6,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from livevln.experiments.tables import provenance
+from livevln.eval.tables import provenance
 
 Point = tuple[str, float, float]
 """A runtime's name and its two metrics (x, y), both lower-is-better."""

@@ -10,8 +10,8 @@ from typing import Any
 
 from livevln import __version__
 from livevln.core.errors import LiveVLNError
-from livevln.experiments.files import run_folder, subfolder, write_text
-from livevln.experiments.tables import tables_for, to_html, to_markdown
+from livevln.eval.tables import tables_for, to_html, to_markdown
+from livevln.files.atomic import run_folder, subfolder, write_text
 
 STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 1400px; }
@@ -55,8 +55,8 @@ def pareto_name(profile: str) -> str:
 
 def pareto_figure(doc: dict[str, Any], path: Path) -> Path:
     """One profile's runtimes, after-boot waiting against staleness, with their frontier."""
-    from livevln.experiments.pareto import chart_title, frontier, runtime_points
-    from livevln.experiments.plots import pareto_chart
+    from livevln.eval.pareto import chart_title, frontier, runtime_points
+    from livevln.eval.plots import pareto_chart
 
     points = runtime_points(doc)
     if not points:
@@ -101,7 +101,7 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
     why is appended to ``notes`` and said on the page beside ``manifest["notes"]``. Without
     matplotlib (the robot computer's ``[robot]`` install) the tables are written alone and a
     note says how to get the figures."""
-    from livevln.experiments.plots import waiting_bars
+    from livevln.eval.plots import waiting_bars
 
     left_out: list[str] = [] if notes is None else notes
     draw = importlib.util.find_spec("matplotlib") is not None
@@ -139,7 +139,7 @@ def _figures(doc: dict[str, Any], profile: str, names: tuple[str, ...], episode:
              ) -> list[tuple[str, Path]]:
     """One profile's figures of a bench or run report: the Pareto chart, and for ``episode``
     the timeline, the trajectories and the speeds (each one that cannot be drawn: a note)."""
-    from livevln.experiments.plots import timeline
+    from livevln.eval.plots import timeline
 
     chosen = [(n, ep) for n in names if (ep := _episode(doc, n, episode)) is not None]
     figs: list[tuple[str, Path]] = []
@@ -163,7 +163,7 @@ def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: st
     """A timing-only run's report folder: simulate.json (one document, or a list for several
     profiles, as ``--json`` writes), tables.md, img/pareto-<profile>.png and report.html;
     returns the HTML path. A figure that cannot be drawn is left out and said (``notes``)."""
-    from livevln.experiments.simulate import documents_json
+    from livevln.eval.simulate import documents_json
 
     left_out: list[str] = [] if notes is None else notes
     img = subfolder(run_folder(out), "img")
@@ -205,11 +205,11 @@ def _trajectory_plot(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]
     out = img / f"trajectory_{profile}_ep{episode}.png"
     paths = {name: e["trajectory"] for name, e in chosen if "trajectory" in e}
     if doc["config"].get("scenario") == "field":  # a real robot: its odometry, no world
-        from livevln.experiments.plots import clipped, odometry_paths
+        from livevln.eval.plots import clipped, odometry_paths
 
         instruction = next((e.get("instruction", "") for _, e in chosen), "")
         return odometry_paths(paths, out, f"{clipped(instruction, 200)} (odometry, measured)")
-    from livevln.experiments.plots import trajectories
+    from livevln.eval.plots import trajectories
     from livevln.world.episodes import load_episodes
     from livevln.world.sim import World
 
@@ -229,9 +229,9 @@ def _speed_figure(doc: dict[str, Any], chosen: list[tuple[str, dict[str, Any]]],
     """One runtime's speeds in this run's motion mode and, run again here on the same base, in
     the other."""
     from livevln.adapters.timemodel.profile import load_profile
-    from livevln.experiments.motion import parse_mode
-    from livevln.experiments.plots import speed_plot
-    from livevln.experiments.world_runner import WorldCache, run_world_episode, scaled_noise
+    from livevln.deploy.motion import parse_mode
+    from livevln.eval.plots import speed_plot
+    from livevln.eval.world_runner import WorldCache, run_world_episode, scaled_noise
     from livevln.motion.chain import MotionMode
     from livevln.world.episodes import load_episodes
 

@@ -1,4 +1,7 @@
-"""How an experiment runs the base: the motion mode's executor, runtime settings and metrics."""
+"""How a run drives the base: the motion mode's executor, runtime settings and metrics.
+
+Shared by the robot client (``deploy.client``) and evaluation's runners; here, below eval,
+because deploy never imports eval."""
 
 from __future__ import annotations
 

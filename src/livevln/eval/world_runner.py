@@ -18,9 +18,8 @@ from livevln.core.metrics import continuity_metrics
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.variants import PRESETS
-from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.client import unit_rows
-from livevln.experiments.motion import (
+from livevln.deploy.client import unit_rows
+from livevln.deploy.motion import (
     TRACE_HZ,
     Carried,
     carried_budget,
@@ -29,6 +28,7 @@ from livevln.experiments.motion import (
     speed_series,
     trace_metrics,
 )
+from livevln.drivers.virtual import VirtualDriver
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics, path_deviation, resample
 from livevln.world.episodes import Episode, check_start

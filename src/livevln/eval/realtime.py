@@ -20,10 +20,8 @@ from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
-from livevln.drivers.eventlog import EventLog, read_log, record_from_log
-from livevln.drivers.realtime import interrupt_signal
-from livevln.experiments.aggregate import summarize
-from livevln.experiments.client import (
+from livevln.deploy.aggregate import summarize
+from livevln.deploy.client import (
     ClientNavigator,
     Observer,
     close_log,
@@ -36,14 +34,16 @@ from livevln.experiments.client import (
     open_navigator,
     raise_if_interrupted,
 )
-from livevln.experiments.files import run_folder, write_text
-from livevln.experiments.motion import TRACE_HZ, Carried
-from livevln.experiments.world_runner import (
+from livevln.deploy.motion import TRACE_HZ, Carried
+from livevln.drivers.eventlog import EventLog, read_log, record_from_log
+from livevln.drivers.realtime import interrupt_signal
+from livevln.eval.world_runner import (
     WorldCache,
     WorldConfig,
     episode_entry,
     episode_seed,
 )
+from livevln.files.atomic import run_folder, write_text
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import supports_prefix

@@ -20,10 +20,8 @@ from livevln.adapters.timemodel.profile import Profile
 from livevln.adapters.transport.protocol import Reset
 from livevln.core.errors import ConfigError, LiveVLNError, RobotError
 from livevln.core.metrics import continuity_metrics
-from livevln.drivers.eventlog import EventLog
-from livevln.drivers.realtime import interrupt_signal
-from livevln.experiments.aggregate import summarize
-from livevln.experiments.client import (
+from livevln.deploy.aggregate import summarize
+from livevln.deploy.client import (
     ClientNavigator,
     Observer,
     close_log,
@@ -36,12 +34,14 @@ from livevln.experiments.client import (
     raise_if_interrupted,
     unit_rows,
 )
-from livevln.experiments.files import run_folder, write_text
-from livevln.experiments.motion import TRACE_HZ, Carried
+from livevln.deploy.motion import TRACE_HZ, Carried
+from livevln.drivers.eventlog import EventLog
+from livevln.drivers.realtime import interrupt_signal
+from livevln.files.atomic import run_folder, write_text
+from livevln.files.bounded import read_bounded
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import supports_prefix
-from livevln.world.files import read_bounded
 
 ROBOTS = ("http", "velocity-http", "ros2")
 """Real robots: a unit-level HTTP motion API, the HTTP velocity API, ROS 2 over DDS."""
@@ -104,7 +104,7 @@ class FieldConfig:
 def load_instructions(path: Path) -> tuple[str, ...]:
     """Instructions from a file: one per line (text), or a VLN-CE episode file (.json or
     .json.gz) whose episodes' ``instruction.instruction_text`` are used (its scenes are not).
-    Read up to ``livevln.world.files.max_file_bytes()`` once decompressed (ConfigError over
+    Read up to ``livevln.files.bounded.max_file_bytes()`` once decompressed (ConfigError over
     it, naming the limit)."""
     name = path.name
     try:

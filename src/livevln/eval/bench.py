@@ -16,17 +16,17 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.core.errors import ConfigError, LiveVLNError
-from livevln.experiments.aggregate import summarize
-from livevln.experiments.client import unit_rows
-from livevln.experiments.files import run_folder, write_text
-from livevln.experiments.motion import Carried, blended, runtime_config
-from livevln.experiments.ray_tasks import LOCAL, ray_map
-from livevln.experiments.world_runner import (
+from livevln.deploy.aggregate import summarize
+from livevln.deploy.client import unit_rows
+from livevln.deploy.motion import Carried, blended, runtime_config
+from livevln.eval.ray_tasks import LOCAL, ray_map
+from livevln.eval.world_runner import (
     WorldCache,
     WorldConfig,
     check_base,
     run_world_episode,
 )
+from livevln.files.atomic import run_folder, write_text
 from livevln.motion.chain import MotionMode
 from livevln.world.episodes import Episode, load_episodes
 

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile
-from livevln.experiments.aggregate import summarize
-from livevln.experiments.motion import Carried
-from livevln.experiments.runner import episodes_for, run_episode
+from livevln.deploy.aggregate import summarize
+from livevln.deploy.motion import Carried
+from livevln.eval.runner import episodes_for, run_episode
 from livevln.motion.chain import MotionMode
 
 

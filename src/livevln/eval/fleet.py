@@ -27,14 +27,14 @@ from livevln.adapters.timemodel.server import ServerModel, make_server
 from livevln.core.errors import ConfigError
 from livevln.core.metrics import continuity_metrics
 from livevln.core.variants import PRESETS
+from livevln.deploy.motion import Carried
 from livevln.drivers.fleet import FleetDriver, FleetRun
 from livevln.drivers.virtual import VirtualDriver
-from livevln.experiments.files import run_folder, subfolder, write_text
-from livevln.experiments.motion import Carried
-from livevln.experiments.routes import generate_route
-from livevln.experiments.runner import episode_driver
-from livevln.experiments.simulate import documents_json
-from livevln.experiments.tables import TableData, to_html, to_markdown
+from livevln.eval.routes import generate_route
+from livevln.eval.runner import episode_driver
+from livevln.eval.simulate import documents_json
+from livevln.eval.tables import TableData, to_html, to_markdown
+from livevln.files.atomic import run_folder, subfolder, write_text
 from livevln.ports.timing import SharedServer
 
 ROBOTS = (1, 2, 3, 4, 6, 8, 10, 12, 16, 24, 32, 48, 64)
@@ -310,7 +310,7 @@ def fleet_tables(doc: dict[str, Any]) -> list[TableData]:
 
 def capacity_figure(doc: dict[str, Any], path: Path) -> Path:
     """eta_wait against robots per runtime, the limit drawn (needs matplotlib)."""
-    from livevln.experiments.plots import capacity_chart
+    from livevln.eval.plots import capacity_chart
 
     cfg = doc["config"]
     curves: dict[str, Sequence[tuple[int, float]]] = {

@@ -13,15 +13,15 @@ from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
 from livevln.core.units import ActionUnit
 from livevln.core.variants import PRESETS
-from livevln.drivers.virtual import ReplyRoute, VirtualDriver
-from livevln.experiments.motion import (
+from livevln.deploy.motion import (
     Carried,
     carried_budget,
     executor,
     runtime_config,
     trace_metrics,
 )
-from livevln.experiments.routes import RouteEpisode, generate_route
+from livevln.drivers.virtual import ReplyRoute, VirtualDriver
+from livevln.eval.routes import RouteEpisode, generate_route
 from livevln.motion.chain import ChainMotion, MotionMode
 
 

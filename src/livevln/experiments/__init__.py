@@ -1,1 +1,0 @@
-"""Experiments: scenarios, the episode runner, benchmark aggregation and tables."""
