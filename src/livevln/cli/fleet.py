@@ -4,12 +4,94 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
 
 from livevln.cli.console import make_console
+from livevln.cli.options import (
+    _batch_window_ms,
+    _format_option,
+    _fraction,
+    _names,
+    _positive,
+    _robot_counts,
+    _runtime_list,
+    _runtimes_epilog,
+    _seconds,
+)
+
+FLEET_RUNTIMES = ("blocking", "livevln", "rtc-freeze", "lerobot-async", "livevln-adaptive",
+                  "livevln-fleet")
 
 
-def fleet(args: argparse.Namespace, command: str) -> int:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``fleet``'s options."""
+    fleet = sub.add_parser(
+        "fleet",
+        help="robots sharing one GPU server, in virtual time: capacity per runtime",
+        description=(
+            "Run N robots of each runtime on one shared server (the profile's [server]: a "
+            "queue, batched passes or vLLM-style steps), each robot running timing-only "
+            "episodes back to back for --duration seconds of fleet time, and print per fleet "
+            "size the waiting ratio eta_wait, the waiting after the bootstrap round, misses, "
+            "requests per second and the server's utilisation; then the capacity: the most "
+            "robots whose eta_wait (and every smaller fleet's) stays within --eta-limit, exact to "
+            "one robot (the sizes between the last one within and the next are run too). Every "
+            "robot's episodes, start time and timing draws are the same for every runtime and "
+            "fleet size. Every number is simulated."
+        ),
+        epilog=_runtimes_epilog() + "\n\nfleet profiles (with [server]): fleet-3b, fleet-7b",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    fleet.add_argument("--profile", "--profiles", dest="profile", type=_names("profile"),
+                       default=("fleet-7b",),
+                       help="profile name(s) or .toml path(s) with a [server] table, "
+                            "comma-separated (default: fleet-7b)")
+    fleet.add_argument("--runtimes", "--runtime", dest="runtimes", type=_runtime_list,
+                       default=FLEET_RUNTIMES,
+                       help="comma-separated runtimes, or 'all' (default: "
+                            f"{','.join(FLEET_RUNTIMES)})")
+    fleet.add_argument("--robots", type=_robot_counts, default=None,
+                       help="fleet sizes, comma-separated (default: 1,2,3,4,6,8,10,12,16,24,"
+                            "32,48,64)")
+    fleet.add_argument("--duration", type=_seconds, default=300.0, metavar="S",
+                       help="fleet time per fleet size in seconds; the episodes that start "
+                            "within it count, and the robots go on until those have ended "
+                            "(default: 300)")
+    fleet.add_argument("--eta-limit", type=_fraction, default=0.05, metavar="F",
+                       help="the capacity's bound on eta_wait, in (0, 1) (default: 0.05)")
+    fleet.add_argument("--seed", type=int, default=0, help="seed of routes, starts and timings "
+                                                            "(default: 0)")
+    fleet.add_argument("--seeds", type=_positive, default=1, metavar="K",
+                       help="run every point on seeds SEED..SEED+K-1 and report their mean, "
+                            "the worst seed and the capacity on every seed (default: 1)")
+    fleet.add_argument("--no-refine", action="store_true",
+                       help="only the sizes of --robots; by default every size between a "
+                            "runtime's capacity and the next size is run too, so that the "
+                            "capacity is exact")
+    fleet.add_argument("--max-batch", type=_positive, default=None, metavar="K",
+                       help="override the server's max_batch (1: one request at a time)")
+    fleet.add_argument("--batch-window-ms", type=_batch_window_ms, default=None, metavar="MS",
+                       help="override the server's batching window, 0..1000 ms")
+    fleet.add_argument("--policy", choices=("fcfs", "deadline"), default=None,
+                       help="override the server's policy: fcfs, or deadline (the requests "
+                            "needed soonest first, as vLLM's priority scheduling)")
+    fleet.add_argument("--queue-report", choices=("admission", "shared"), default=None,
+                       help="override what the server's replies report as queue_s: admission "
+                            "(the wait before a request's first step, as vLLM and livevln "
+                            "serve report; the default) or shared (what the other requests "
+                            "cost it, which no real server reports: an upper bound)")
+    _format_option(fleet)
+    fleet.add_argument("--json", type=Path, metavar="PATH",
+                       help="write the results as JSON (one document, or a list for several "
+                            "profiles): {config, runtimes: {name: {capacity, curve}}}")
+    fleet.add_argument("--report", type=Path, metavar="DIR", default=None,
+                       help="also write DIR/fleet.json, tables.md, img/capacity-<profile>.png "
+                            "(eta_wait against robots per runtime) and report.html; DIR must be "
+                            "new, empty or an earlier fleet report (needs the [report] extra)")
+
+
+def dispatch(args: argparse.Namespace, command: str) -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.adapters.timemodel.profile import load_profile
