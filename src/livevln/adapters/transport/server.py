@@ -6,7 +6,7 @@ Every frame is decoded within bounds (objects, depth, lengths) and every field i
 (protocol.SCHEMA) before use; frames above a few KiB are decoded off the event loop. Sessions,
 open connections, messages and bytes per second per session and failed authentications per
 address are limited (``ServerConfig``; docs/deployment.md, "Security"). With ``tls_cert`` and
-``tls_key`` the server speaks wss:// only, and accepts TCP itself (:class:`_TlsListener`): a
+``tls_key`` the server speaks wss:// only, and accepts TCP itself (:class:`TlsListener`): a
 connection counts among ``max_connections`` from its accept, its TLS layer (asyncio's, with a
 256 KiB buffer) is made only once the client has sent a first byte, and the first byte and the
 TLS handshake must come within ``hello_timeout_s`` of the accept.
@@ -30,6 +30,12 @@ client (code and message; never a traceback to the client; at most one line a se
 session and code, with a count of the lines held back); ERROR with the traceback only for a
 navigator or server bug; DEBUG for every request's timing (round, queue, inference and total
 ms, batch, units returned), and every ``summary_every_s`` an INFO summary of each busy session.
+
+The server's parts, one job each: ``channel`` (a connection as a session sees it),
+``server_config`` (settings and limits, checked), ``auth`` (the token), ``limits`` (rates,
+connection counts, authentication backoff), ``tls`` (wss://: the context and our own accept
+loop), ``resources`` (descriptors, memory reclaimed); here the sessions, the batching and the
+health check. Their public names are importable from here too.
 """
 
 from __future__ import annotations
@@ -37,42 +43,35 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
-import gc
-import hashlib
-import hmac
 import http
 import logging
 import math
 import secrets
 import signal
-import socket
-import ssl
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Protocol, cast
+from typing import Any
 
 from websockets.asyncio.server import Server as WsServer
 from websockets.asyncio.server import ServerConnection, serve
-from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 from websockets.http11 import SERVER
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
+from livevln.adapters.transport.auth import about_token, token_matches
+from livevln.adapters.transport.channel import Channel, ChannelClosed, Droppable, WebsocketsChannel
 from livevln.adapters.transport.codec import jpeg_size, printable
 from livevln.adapters.transport.limits import AuthBackoff, Connections, LogThrottle, TokenBucket
 from livevln.adapters.transport.protocol import (
     HELLO_FRAME_BYTES,
     HELLO_LIMITS,
-    MAX_FRAME_BYTES,
     MAX_TEXT_CHARS,
     SUPPORTED_VERSIONS,
     Error,
-    FieldError,
     Hello,
     Infer,
     Limits,
@@ -85,9 +84,10 @@ from livevln.adapters.transport.protocol import (
     units_from_wire,
     units_to_wire,
 )
-from livevln.core.errors import ConfigError, LiveVLNError, RemoteProtocolError
-from livevln.core.validation import require_finite
-from livevln.core.variants import NavigatorPreset
+from livevln.adapters.transport.resources import check_descriptors, malloc_trim, reclaim
+from livevln.adapters.transport.server_config import NavigatorFactory, ServerConfig
+from livevln.adapters.transport.tls import PreTls, TlsListener, backlog, server_ssl_context
+from livevln.core.errors import LiveVLNError, RemoteProtocolError
 from livevln.ports.navigator import (
     BatchInfer,
     Navigator,
@@ -99,8 +99,12 @@ from livevln.ports.navigator import (
 
 log = logging.getLogger("livevln.server")
 
-# Builds the session's navigator for an episode; may be slow (it runs in the worker pool).
-NavigatorFactory = Callable[[Reset], Navigator]
+# What tests, docs and the other transport modules import from here (defined in the modules
+# this one was split into: channel, server_config, auth, tls, resources).
+__all__ = ["Channel", "ChannelClosed", "NavigatorFactory", "NavigatorServer", "ServerConfig",
+           "ServerStats", "ServerThread", "WebsocketsChannel", "request_from_wire",
+           "server_ssl_context", "token_matches"]
+
 
 INLINE_DECODE_BYTES = 4 * 1024
 """Frames up to this size are decoded on the event loop; larger ones in the decode pool."""
@@ -115,12 +119,6 @@ HEAVY_FRACTION = 4
 at most half the workers decode big ones at once. 4 sessions sending 2048x2048 progressive
 JPEGs held all 4 workers, and a robot's 640x480 frames waited for one (p50 45 ms)."""
 
-ACCEPT_BATCH = 16
-"""wss://: connections accepted per wake-up of the listening socket."""
-
-ACCEPT_RETRY_S = 1.0
-"""After accept() failed for want of descriptors, how long until it is tried again (asyncio's
-own delay)."""
 
 TRIM_EVERY_S = 1.0
 TRIM_AFTER_CONNECTIONS = 256
@@ -135,271 +133,6 @@ WS_OPTIONS: dict[str, Any] = {"max_queue": 2, "ping_interval": 20.0, "ping_timeo
                               "close_timeout": 10.0, "write_limit": 2**15}
 """The WebSocket connection's options, the same on our ws:// and wss:// listeners (frames are
 limited to HELLO_FRAME_BYTES until the hello is accepted; no compression)."""
-
-
-class ChannelClosed(Exception):
-    """The client's connection is closed: ``code`` is the close code sent or received (None
-    when unknown); ``oversized``: it was closed on our side for a frame over the limit
-    (1009)."""
-
-    def __init__(self, code: int | None = None, oversized: bool = False) -> None:
-        super().__init__(f"connection closed ({code})")
-        self.code = code
-        self.oversized = oversized
-
-
-class Channel(Protocol):
-    """One client connection as a session sees it, whichever WebSocket server carries it:
-    ``websockets`` here (:class:`WebsocketsChannel`), Starlette behind Ray Serve
-    (``ray_replica.StarletteChannel``). ``recv`` and ``send`` raise :class:`ChannelClosed`
-    once the connection is gone; ``close`` never raises."""
-
-    @property
-    def remote_address(self) -> Any:
-        """The client's address: (host, port, ...) or what the server knows of it."""
-
-    @property
-    def close_code(self) -> int | None:
-        """The close code, once closed."""
-
-    async def recv(self) -> bytes | str:
-        """The next message (str for a text frame)."""
-
-    async def send(self, data: bytes) -> None:
-        """Send one binary message."""
-
-    async def close(self, code: int, reason: str) -> None:
-        """Close with this code and reason (nothing if already closed)."""
-
-    def abort(self) -> None:
-        """Drop the connection now, without a close handshake where the server allows it."""
-
-    def limit_frames(self, max_bytes: int) -> None:
-        """From now on a message over ``max_bytes`` closes the connection with 1009."""
-
-
-class WebsocketsChannel:
-    """A connection of the ``websockets`` server as a :class:`Channel`."""
-
-    __slots__ = ("ws",)
-
-    def __init__(self, ws: ServerConnection) -> None:
-        self.ws = ws
-
-    @property
-    def remote_address(self) -> Any:
-        return self.ws.remote_address
-
-    @property
-    def close_code(self) -> int | None:
-        return self.ws.close_code
-
-    async def recv(self) -> bytes | str:
-        try:
-            return await self.ws.recv()
-        except ConnectionClosed as exc:
-            raise _closed(exc) from None
-
-    async def send(self, data: bytes) -> None:
-        try:
-            await self.ws.send(data)
-        except ConnectionClosed as exc:
-            raise _closed(exc) from None
-
-    async def close(self, code: int, reason: str) -> None:
-        with contextlib.suppress(ConnectionClosed):
-            await self.ws.close(code, reason)
-
-    def abort(self) -> None:
-        self.ws.transport.abort()
-
-    def limit_frames(self, max_bytes: int) -> None:
-        self.ws.protocol.max_message_size = max_bytes
-
-
-def _closed(exc: ConnectionClosed) -> ChannelClosed:
-    frame = exc.sent if exc.sent is not None else exc.rcvd
-    return ChannelClosed(None if frame is None else int(frame.code),
-                         exc.sent is not None and exc.sent.code == CloseCode.MESSAGE_TOO_BIG)
-
-
-class _Droppable(Protocol):
-    """What the server counts among its open connections: anything it can drop."""
-
-    def abort(self) -> None:
-        """Drop the connection now."""
-
-
-class _PreTls:
-    """A wss:// TCP connection from its accept until its TLS handshake is done: counted among
-    the open connections, dropped by :meth:`abort` (at ``hello_timeout_s`` after the accept,
-    or when shed); once the handshake is done its WebSocket channel stands in for it."""
-
-    __slots__ = ("_gone", "_loop", "channel", "deadline", "dropped", "opened", "sock", "task",
-                 "timer", "waits")
-
-    def __init__(self, sock: socket.socket, deadline: float, loop: asyncio.AbstractEventLoop,
-                 gone: Callable[[_PreTls], None]) -> None:
-        self.sock = sock
-        self.opened = time.monotonic()
-        self.deadline = deadline  # loop.time(): first byte and TLS handshake by then
-        self.channel: WebsocketsChannel | None = None
-        self.task: asyncio.Task[None] | None = None  # the TLS handshake, once a byte came
-        self.timer: asyncio.TimerHandle | None = None
-        self.waits = 0  # wake-ups spent waiting for its whole first TLS record
-        self.dropped = False
-        self._loop = loop
-        self._gone = gone
-
-    def abort(self) -> None:
-        if self.channel is not None:
-            self.channel.abort()
-            return
-        if self.dropped:
-            return
-        self.dropped = True
-        if self.task is not None:  # cancelled, the handshake closes the socket
-            self.task.cancel()
-        else:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(self.sock.fileno())
-            self.sock.close()
-        self._gone(self)  # no longer counted (nor picked again)
-
-
-@dataclass(slots=True)
-class ServerConfig:
-    name: str  # the navigator's name, stated in the handshake
-    preset: NavigatorPreset
-    factory: NavigatorFactory
-    host: str = "127.0.0.1"
-    port: int = 8765
-    token: str = ""
-    max_frame_bytes: int = MAX_FRAME_BYTES  # after the hello (before it: HELLO_FRAME_BYTES)
-    workers: int = 4
-    # Each of the TLS handshake, the WebSocket handshake and the hello must come this fast.
-    hello_timeout_s: float = 5.0
-    inputs: tuple[str, ...] = ("pose",)  # what the navigator needs in a frame
-    # Simulated model time: built per episode from its reset, then (request, n_units) ->
-    # the seconds a reply should take in all (the navigator's own time is subtracted).
-    delay: Callable[[Reset], Callable[[Infer, int], float]] | None = None
-    # The time scale of that simulated time (serve --profile --time-scale), announced in the
-    # welcome (protocol 2) so that a client at another scale refuses it; None: none announced.
-    time_scale: float | None = None
-    # Per-request timing is logged at DEBUG (10 requests/s per robot); each session's
-    # requests are summed up at INFO at most this often (None: only when it closes).
-    summary_every_s: float | None = 60.0
-    # TLS: a PEM certificate (chain) and its private key; both or neither. With them the
-    # server speaks wss:// only (TLS 1.2 or later).
-    tls_cert: str | Path | None = None
-    tls_key: str | Path | None = None
-    max_delay_s: float = 30.0  # the most simulated model time one reply may take
-    max_sessions: int = 32  # authenticated sessions at once; more are refused with "busy"
-    # Open connections, authenticated or not; beyond it the oldest unauthenticated one is
-    # dropped. Keep it well under the descriptor limit (ulimit -n).
-    max_connections: int = 256
-    idle_timeout_s: float | None = 300.0  # an authenticated session silent this long is closed
-    rate_per_s: float = 100.0  # messages per second per session, on average...
-    rate_burst: int = 200  # ...and at once; beyond: an error "rate_limited", the frame dropped
-    # A session whose frames are dropped for the rate this many times in quick succession
-    # (the allowance refills at one a second) is closed (1008): a client pipelining 24k
-    # messages a second got 203k "rate_limited" frames back.
-    max_rate_violations: int = 50
-    # Bytes per second per session (bursts of two full frames): beyond, the server reads the
-    # session's frames more slowly and TCP pushes back on its sender.
-    rate_bytes_per_s: float = 8 * 1024 * 1024
-    # A frame's JPEG may claim at most this many pixels in its header (refused before it is
-    # decoded: 2048x2048; a 4096x4096 progressive JPEG took 220 ms and 150 MB to decode)...
-    max_image_pixels: int = 4 * 1024 * 1024
-    # ...and a session's JPEGs this many pixels per second (bursts of two of the largest):
-    # beyond, its frames are read more slowly, so that no session takes more than its share
-    # of the decoding (a 640x480 robot at 10 Hz sends 3 Mpixel/s).
-    rate_pixels_per_s: float = 10e6
-    # After the n-th wrong token in a row from an address, its next wrong tokens are answered
-    # (bad_token) only once auth_backoff_s * 2**(n-1) seconds have passed, at most
-    # auth_backoff_max_s (0: at once). Every hello is checked: a right token is welcomed at
-    # once, whatever its address did before.
-    auth_backoff_s: float = 0.5
-    auth_backoff_max_s: float = 60.0
-    # Batching, off by default (max_batch 1). Infer requests of different sessions whose
-    # navigators share a batch entry point (ports.navigator.batch_entry: the sessions of one
-    # hf-qwen-vl model) go through one forward pass: a pass starts once max_batch requests
-    # wait, every such session waits, or batch_window_s after the first of them arrived;
-    # while a pass runs the next one gathers those that arrive meanwhile. Other navigators
-    # never wait for company.
-    batch_window_s: float = 0.0  # at most 1 s
-    max_batch: int = 1
-
-    def __post_init__(self) -> None:
-        require_finite(self, "server")
-        positive = {"max_frame_bytes": self.max_frame_bytes, "workers": self.workers,
-                    "hello_timeout_s": self.hello_timeout_s, "max_sessions": self.max_sessions,
-                    "max_connections": self.max_connections, "rate_per_s": self.rate_per_s,
-                    "rate_burst": self.rate_burst, "rate_bytes_per_s": self.rate_bytes_per_s,
-                    "max_batch": self.max_batch, "max_rate_violations": self.max_rate_violations,
-                    "max_image_pixels": self.max_image_pixels,
-                    "rate_pixels_per_s": self.rate_pixels_per_s}
-        for name, value in positive.items():
-            if not value > 0:
-                raise ConfigError(f"server.{name} must be positive, got {value}")
-        for name, value in {"max_delay_s": self.max_delay_s,
-                            "auth_backoff_s": self.auth_backoff_s}.items():
-            if value < 0:
-                raise ConfigError(f"server.{name} must be >= 0, got {value}")
-        if not 0 <= self.batch_window_s <= 1.0:
-            raise ConfigError(f"server.batch_window_s must be in 0..1 s, got "
-                              f"{self.batch_window_s}")
-        if self.batch_window_s > 0 and self.max_batch == 1:
-            raise ConfigError(f"server.batch_window_s ({self.batch_window_s:g} s) needs "
-                              "server.max_batch > 1: with 1 there is no batching to wait for")
-        if self.time_scale is not None and not self.time_scale > 0:
-            raise ConfigError(f"server.time_scale must be positive or None, got "
-                              f"{self.time_scale}")
-        if self.idle_timeout_s is not None and not self.idle_timeout_s > 0:
-            raise ConfigError(f"server.idle_timeout_s must be positive or None, got "
-                              f"{self.idle_timeout_s}")
-        if self.summary_every_s is not None and self.summary_every_s < 0:
-            raise ConfigError(f"server.summary_every_s must be >= 0 or None, got "
-                              f"{self.summary_every_s}")
-        if not 0 <= self.port <= 65535:
-            raise ConfigError(f"server.port must be in 0..65535, got {self.port}")
-        if self.max_frame_bytes < 1024:
-            raise ConfigError(f"server.max_frame_bytes must be at least 1024, got "
-                              f"{self.max_frame_bytes}")
-        if self.max_connections < self.max_sessions:
-            raise ConfigError(f"server.max_connections ({self.max_connections}) must be at "
-                              f"least server.max_sessions ({self.max_sessions})")
-        if self.auth_backoff_max_s < self.auth_backoff_s:
-            raise ConfigError(f"server.auth_backoff_max_s ({self.auth_backoff_max_s}) must be "
-                              f"at least server.auth_backoff_s ({self.auth_backoff_s})")
-        if (self.tls_cert is None) != (self.tls_key is None):
-            raise ConfigError("server.tls_cert and server.tls_key go together: give both "
-                              "(wss://) or neither (ws://)")
-
-    @property
-    def scheme(self) -> str:
-        return "ws" if self.tls_cert is None else "wss"
-
-
-def server_ssl_context(cert: str | Path, key: str | Path) -> ssl.SSLContext:
-    """A server-side TLS context (TLS 1.2 or later) with this certificate chain and key."""
-    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-    context.minimum_version = ssl.TLSVersion.TLSv1_2
-    try:
-        context.load_cert_chain(str(cert), str(key))
-    except (OSError, ssl.SSLError) as exc:
-        raise ConfigError(f"server.tls_cert / server.tls_key: cannot load {cert} with {key}: "
-                          f"{getattr(exc, 'strerror', None) or exc}") from None
-    return context
-
-
-def token_matches(given: object, expected: str) -> bool:
-    """Compare a client's token in constant time, whatever its type or length."""
-    if not isinstance(given, str):
-        return False
-    digest = [hashlib.sha256(s.encode("utf-8", "surrogatepass")).digest()
-              for s in (given, expected)]
-    return hmac.compare_digest(digest[0], digest[1])
 
 
 @dataclass(slots=True)
@@ -490,7 +223,7 @@ class NavigatorServer:
                               horizon=config.preset.horizon,
                               max_image_pixels=config.max_image_pixels)
         self._auth = AuthBackoff(config.auth_backoff_s, config.auth_backoff_max_s)
-        self._connections: Connections[_Droppable] = Connections()
+        self._connections: Connections[Droppable] = Connections()
         self._throttle = LogThrottle(1.0)
         self._exhausted = 0  # accept() failures since descriptors last ran out
         self._halt = threading.Event()  # set on stop: wakes workers out of simulated time
@@ -499,7 +232,7 @@ class NavigatorServer:
         self._sessions: dict[int, _Session] = {}  # the authenticated ones, by id()
         self._passes: set[asyncio.Task[None]] = set()
         self._tracked = self._connection_class()
-        self._tls: _TlsListener | None = None  # wss://: our own accept loop, while serving
+        self._tls: TlsListener | None = None  # wss://: our own accept loop, while serving
         self.bound_port: int | None = None
 
     # ---- HTTP side -----------------------------------------------------------------------
@@ -518,7 +251,7 @@ class NavigatorServer:
         server = self
 
         class _Tracked(ServerConnection):
-            pending: _PreTls | None = None  # wss://: the TCP connection, counted since accept
+            pending: PreTls | None = None  # wss://: the TCP connection, counted since accept
 
             def connection_made(self, transport: asyncio.BaseTransport) -> None:
                 super().connection_made(transport)
@@ -548,7 +281,7 @@ class NavigatorServer:
 
         return _Tracked
 
-    def _opened(self, conn: _Droppable) -> None:
+    def _opened(self, conn: Droppable) -> None:
         now = time.monotonic()
         if self._exhausted:
             held = self._throttle.allow("descriptors-back", now, every_s=60.0)
@@ -561,13 +294,13 @@ class NavigatorServer:
             self._shed(self._victims(over),
                        f"over max_connections={self.config.max_connections}", now)
 
-    def _victims(self, n: int, opened_before: float | None = None) -> list[_Droppable]:
+    def _victims(self, n: int, opened_before: float | None = None) -> list[Droppable]:
         """Up to ``n`` unauthenticated connections to drop (only those opened before
         ``opened_before`` when given): wss:// sockets whose TLS handshake is not done first,
         then the rest, the oldest first in each. A flood of sockets that never finish their
         TLS handshake thus never pushes out a connection that has finished its own (a
         /healthz probe, a robot about to send its hello)."""
-        out: list[_Droppable] = []
+        out: list[Droppable] = []
         if self._tls is not None:
             out.extend(self._tls.oldest(n, opened_before))
         if len(out) < n:
@@ -576,7 +309,7 @@ class NavigatorServer:
             out.extend(c for c in rest if id(c) not in chosen)
         return out[:n]
 
-    def _shed(self, victims: list[_Droppable], why: str, now: float) -> None:
+    def _shed(self, victims: list[Droppable], why: str, now: float) -> None:
         for conn in victims:
             self._connections.authenticated(conn)  # counted once, even if abort is slow
             with contextlib.suppress(Exception):
@@ -623,7 +356,7 @@ class NavigatorServer:
 
     # ---- wss:// ----------------------------------------------------------------------------
 
-    def _new_connection(self, server: WsServer, pending: _PreTls) -> ServerConnection:
+    def _new_connection(self, server: WsServer, pending: PreTls) -> ServerConnection:
         """The WebSocket connection of a wss:// socket whose TLS handshake is done (the
         ServerConnection that websockets' serve() would make)."""
         protocol = ServerProtocol(max_size=HELLO_FRAME_BYTES, logger=server.logger)
@@ -703,7 +436,7 @@ class NavigatorServer:
             if not isinstance(hello, Hello):
                 raise RemoteProtocolError("the first message must be a hello")
         except RemoteProtocolError as exc:
-            if _about_token(exc):
+            if about_token(exc):
                 await self._wrong_token(ws, host)
             else:
                 await self._refuse(ws, "malformed", str(exc), 1002, "malformed hello")
@@ -1133,7 +866,7 @@ class NavigatorServer:
                     loop.add_signal_handler(sig, self.stop)
         previous = loop.get_exception_handler()
         loop.set_exception_handler(self._loop_error(previous))
-        _check_descriptors(cfg.max_connections)
+        check_descriptors(cfg.max_connections)
         trimmer = loop.create_task(self._trim_after_bursts())
         try:
             if self._ssl is None:
@@ -1144,10 +877,10 @@ class NavigatorServer:
                                   # A burst of connections waits in the kernel, not in SYN
                                   # resends (the default backlog of 100 cost a connect 1 s of
                                   # retries).
-                                  backlog=_backlog(cfg.max_connections),
+                                  backlog=backlog(cfg.max_connections),
                                   create_connection=self._tracked, **WS_OPTIONS)
             else:
-                listener = self._tls = _TlsListener(self, self._ssl)
+                listener = self._tls = TlsListener(self, self._ssl)
                 listening = WsServer(listener.create, self._tls_connection)
                 listener.ws = listening
             async with listening as server:
@@ -1171,13 +904,13 @@ class NavigatorServer:
 
     async def _trim_after_bursts(self) -> None:
         """Reclaim memory after a burst of connections (see TRIM_AFTER_CONNECTIONS)."""
-        trim = _malloc_trim()
+        trim = malloc_trim()
         loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(TRIM_EVERY_S)
             if self._connections.churn >= TRIM_AFTER_CONNECTIONS:
                 self._connections.churn = 0
-                await loop.run_in_executor(None, _reclaim, trim)
+                await loop.run_in_executor(None, reclaim, trim)
 
     def stop(self) -> None:
         """Stop serving (from the server's loop): workers in simulated time wake at once."""
@@ -1199,37 +932,6 @@ def _settle(future: asyncio.Future[Reply | Error], answer: Reply | Error) -> Non
         future.set_result(answer)
 
 
-def _reclaim(trim: Callable[[int], object] | None) -> None:
-    """Free the cycles left behind, then hand the heap's free pages back (glibc)."""
-    gc.collect()
-    if trim is not None:
-        trim(0)
-
-
-def _malloc_trim() -> Callable[[int], object] | None:
-    """glibc's malloc_trim, or None (another C library, another system)."""
-    try:
-        import ctypes
-
-        trim = getattr(ctypes.CDLL(None), "malloc_trim", None)
-    except (ImportError, OSError, TypeError):
-        return None
-    return trim if callable(trim) else None
-
-
-def _check_descriptors(max_connections: int) -> None:
-    """Warn when max_connections leaves few descriptors under the process's limit."""
-    try:
-        import resource
-    except ImportError:  # not a POSIX system
-        return
-    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft != resource.RLIM_INFINITY and max_connections + 64 > soft:
-        log.warning("max_connections=%d leaves fewer than 64 of the %d file descriptors this "
-                    "process may open (ulimit -n): accept() may run out; sessions already open "
-                    "are served, new ones wait", max_connections, soft)
-
-
 def _peer(ws: Channel) -> str:
     """The client's address as host:port (IPv6 in brackets)."""
     address = ws.remote_address
@@ -1237,13 +939,6 @@ def _peer(ws: Channel) -> str:
         return str(address)
     host, port = address[0], address[1]
     return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
-
-
-def _about_token(exc: RemoteProtocolError) -> bool:
-    """Whether a hello was refused for its token (not a string, too long, too big)."""
-    if not isinstance(exc, FieldError):
-        return False
-    return exc.where.removeprefix("hello.").split("[")[0].split(".")[0] == "token"
 
 
 def _host(ws: Channel) -> str:
@@ -1271,227 +966,6 @@ def request_from_wire(message: Infer) -> NavRequest:
     obs = Observation(message.round, float(message.t), message.frame, message.steps_since_last)
     return NavRequest(message.round, obs, units_from_wire(message.pending),
                       float(message.progress), message.instruction)
-
-
-def _backlog(max_connections: int) -> int:
-    """The listen backlog: a burst of connections waits in the kernel (which caps it at
-    net.core.somaxconn), not in SYN resends of a second each."""
-    return max(100, max_connections)
-
-
-def _listen(host: str, port: int, backlog: int) -> tuple[socket.socket, ...]:
-    """Listening sockets on every address of ``host`` (as asyncio's create_server binds)."""
-    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    sockets: list[socket.socket] = []
-    try:
-        for family, _, _, _, address in dict.fromkeys(infos):
-            sock = socket.create_server(address[:2], family=family, backlog=backlog)
-            sock.setblocking(False)
-            sockets.append(sock)
-    except OSError:
-        for sock in sockets:
-            sock.close()
-        raise
-    return tuple(sockets)
-
-
-TLS_RECORD_HEADER = 5
-TLS_RECORD_WAITS = 4
-"""A wss:// socket's first TLS record (its ClientHello) is waited for whole, without a TLS
-layer, over at most this many wake-ups (the kernel's SO_RCVLOWAT holds them back until the
-record's bytes are there; where it does not, the TLS layer takes over after that many)."""
-
-
-def _first_record(head: bytes) -> int:
-    """The bytes of the first TLS record the peer sends, header included, as far as its
-    first bytes tell: the whole record of a handshake (a ClientHello) of sane length, else
-    just what came (the TLS layer refuses what is not TLS)."""
-    if not head or head[0] != 0x16:  # not a handshake record: nothing to wait for
-        return len(head)
-    if len(head) < TLS_RECORD_HEADER:
-        return TLS_RECORD_HEADER
-    length = int.from_bytes(head[3:5], "big")
-    return TLS_RECORD_HEADER + length if length <= 16_384 + 2_048 else len(head)
-
-
-class _Handshaking(asyncio.Protocol):
-    """The protocol of a wss:// connection while its TLS handshake runs: the WebSocket
-    connection (websockets' objects, futures) is built only once the handshake is done, and
-    takes the transport over then."""
-
-    def __init__(self, make: Callable[[], ServerConnection]) -> None:
-        self.make = make
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        connection = self.make()
-        transport.set_protocol(connection)
-        connection.connection_made(transport)
-
-
-class _TlsListener:
-    """wss://: TCP accepted here, standing in for the asyncio.Server that websockets' Server
-    wraps (``create``, ``close``, ``wait_closed``, ``is_serving``, ``sockets``).
-
-    asyncio's own TLS server makes every accepted connection an SSLProtocol at once (a
-    256 KiB buffer, zeroed), and counts it nowhere until its handshake is done: 6,000 idle TCP
-    sockets took 730 MB that stayed. Here each accepted socket is counted among the open
-    connections (the oldest unauthenticated dropped beyond ``max_connections``), waits for
-    its first byte without a TLS layer, gets one (``connect_accepted_socket``) only then, and
-    must be done with the handshake ``hello_timeout_s`` after its accept."""
-
-    def __init__(self, server: NavigatorServer, context: ssl.SSLContext) -> None:
-        self.server = server
-        self.context = context
-        self.ws: WsServer | None = None
-        self.sockets: tuple[socket.socket, ...] = ()
-        self._loop = asyncio.get_running_loop()
-        self._pre: dict[_PreTls, None] = {}  # before their TLS handshake is done, in accept order
-        self._tasks: set[asyncio.Task[None]] = set()
-        self._serving = False
-
-    async def create(self) -> asyncio.Server:
-        """Bind and start accepting (websockets' Server calls it as its create_server)."""
-        cfg = self.server.config
-        self.sockets = _listen(cfg.host, cfg.port, _backlog(cfg.max_connections))
-        for sock in self.sockets:
-            self._loop.add_reader(sock.fileno(), self._accept, sock)
-        self._serving = True
-        return cast(asyncio.Server, self)
-
-    def _accept(self, listener: socket.socket) -> None:
-        # A few at a time: the handshakes under way move on between two batches, before
-        # newer connections can push them out (asyncio accepts a whole backlog at once).
-        for _ in range(ACCEPT_BATCH):
-            try:
-                sock, _ = listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:
-                if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
-                    self.server._out_of_descriptors(exc)
-                    self._loop.remove_reader(listener.fileno())
-                    self._loop.call_later(ACCEPT_RETRY_S, self._resume, listener)
-                    return
-                log.debug("accept failed: %s", exc)  # the peer gave up (ECONNABORTED)
-                continue
-            self._gate(sock)
-
-    def _resume(self, listener: socket.socket) -> None:
-        if self._serving:
-            self._loop.add_reader(listener.fileno(), self._accept, listener)
-
-    def _gate(self, sock: socket.socket) -> None:
-        """Count the connection; wait for its first byte (or drop it at the deadline)."""
-        sock.setblocking(False)
-        # asyncio sets TCP_NODELAY only on sockets whose proto says TCP; an accepted socket's
-        # is 0 (without it, every handshake waited 40 ms for a delayed ACK).
-        with contextlib.suppress(OSError):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        timeout = self.server.config.hello_timeout_s
-        pending = _PreTls(sock, self._loop.time() + timeout, self._loop, self._forget)
-        self._pre[pending] = None
-        pending.timer = self._loop.call_later(timeout, pending.abort)
-        self.server._opened(pending)  # beyond max_connections the oldest goes, not this one
-        if not pending.dropped:
-            self._readable(pending, waited=False)  # its first bytes are often there already
-
-    def oldest(self, n: int, opened_before: float | None) -> list[_PreTls]:
-        """Up to ``n`` of the connections not yet through their TLS handshake, the oldest
-        first."""
-        out: list[_PreTls] = []
-        for pending in self._pre:
-            if len(out) >= n or (opened_before is not None and pending.opened >= opened_before):
-                break
-            if not pending.dropped:
-                out.append(pending)
-        return out
-
-    def _readable(self, pending: _PreTls, waited: bool = True) -> None:
-        sock = pending.sock
-        if waited:
-            self._loop.remove_reader(sock.fileno())
-        need = 0
-        try:
-            head = sock.recv(TLS_RECORD_HEADER, socket.MSG_PEEK)
-            need = _first_record(head)
-            if need > TLS_RECORD_HEADER and pending.waits < TLS_RECORD_WAITS:
-                head = sock.recv(need, socket.MSG_PEEK)
-        except (BlockingIOError, InterruptedError):
-            self._loop.add_reader(sock.fileno(), self._readable, pending)
-            return
-        except OSError:
-            head = b""
-        if not head:  # closed (or reset) before its first byte: no TLS layer for it
-            pending.abort()
-            return
-        if len(head) < need and pending.waits < TLS_RECORD_WAITS:
-            # Its first TLS record is not all there (a ClientHello is one record): wait for
-            # the rest without a TLS layer; the kernel wakes us once that many bytes came.
-            pending.waits += 1
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, need)
-            self._loop.add_reader(sock.fileno(), self._readable, pending)
-            return
-        if pending.waits:
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, 1)
-        task = self._loop.create_task(self._handshake(pending))
-        pending.task = task
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
-
-    async def _handshake(self, pending: _PreTls) -> None:
-        assert self.ws is not None
-        server = self.ws
-
-        def made() -> ServerConnection:
-            return self.server._new_connection(server, pending)
-
-        try:
-            await self._loop.connect_accepted_socket(
-                lambda: _Handshaking(made), pending.sock, ssl=self.context,
-                ssl_handshake_timeout=max(0.01, pending.deadline - self._loop.time()))
-        except (OSError, ssl.SSLError, TimeoutError) as exc:  # asyncio closed the socket
-            log.debug("TLS handshake failed: %s: %s", type(exc).__name__, exc)
-        finally:
-            pending.task = None  # no cycle through a cancelled task's traceback
-            if pending.channel is None:
-                self._forget(pending)
-            else:  # the channel is counted in its place
-                self._pre.pop(pending, None)
-                if pending.timer is not None:
-                    pending.timer.cancel()
-
-    def _forget(self, pending: _PreTls) -> None:
-        self._pre.pop(pending, None)
-        if pending.timer is not None:
-            pending.timer.cancel()
-        self.server._connections.closed(pending)
-
-    def close(self) -> None:
-        """Stop accepting; drop the connections whose TLS handshake is not done."""
-        if not self._serving:
-            return
-        self._serving = False
-        for sock in self.sockets:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(sock.fileno())
-            sock.close()
-        for pending in list(self._pre):
-            pending.abort()
-
-    async def wait_closed(self) -> None:
-        if self._tasks:
-            await asyncio.gather(*self._tasks, return_exceptions=True)
-
-    def is_serving(self) -> bool:
-        return self._serving
-
-    def get_loop(self) -> asyncio.AbstractEventLoop:
-        return self._loop
-
-    async def start_serving(self) -> None:
-        """Serving starts in :meth:`create`."""
 
 
 class ServerThread:
