@@ -1074,9 +1074,9 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     from livevln.experiments.motion import blended, parse_mode
     from livevln.experiments.simulate import (
         SimulateConfig,
-        documents_json,
         simulate_profile,
         unfinished,
+        write_documents,
     )
     from livevln.experiments.tables import render_tables, tables_for
 
@@ -1102,10 +1102,8 @@ def _simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int,
     for line in unfinished(docs):
         print(f"livevln simulate: warning: {line}", file=sys.stderr)
     if json_path is not None:
-        from livevln.experiments.files import write_text
-
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        write_text(json_path, documents_json(docs))
+        write_documents(json_path, docs)  # in pieces: the episodes streamed from disk
         console.print(f"results written to {json_path}")
     if report is not None:
         from livevln.experiments.report import build_simulate_report

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 import platform
-from collections.abc import Mapping, Sequence
+import sys
+from array import array
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -16,6 +18,10 @@ REDUCTION_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_
                      "n_pause_after_boot")
 CI_METRICS = ("t_wait", "t_wait_after_boot", "t_episode", "eta_wait", "n_pause",
               "sr", "spl", "ndtw", "ne", "os")
+
+
+BOOT_BLOCK = 1 << 18
+"""How many resampled indices ``bootstrap_ci`` holds at once (2 MiB of them, and of values)."""
 
 
 def mean_of(values: Sequence[float]) -> float:
@@ -34,8 +40,12 @@ def bootstrap_ci(
     if data.size == 1:
         return (float(data[0]), float(data[0]))
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, data.size, size=(n_boot, data.size))
-    means = data[idx].mean(axis=1)
+    # The resamples drawn a block of rows at a time (at most BOOT_BLOCK indices at once): the
+    # same draws and means as one (n_boot, n) draw, in memory that does not grow with the episodes.
+    rows = max(1, BOOT_BLOCK // data.size)
+    means = np.concatenate([data[rng.integers(0, data.size, size=(min(rows, n_boot - start),
+                                                                  data.size))].mean(axis=1)
+                            for start in range(0, n_boot, rows)])
     lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
     return (float(lo), float(hi))
 
@@ -67,40 +77,106 @@ def reductions(means: dict[str, float], baseline: dict[str, float]) -> dict[str,
     return out
 
 
-def summarize(
-    profile: Profile, settings: dict[str, Any], entries: Mapping[str, Sequence[dict[str, Any]]]
-) -> dict[str, Any]:
-    """The benchmark document of one profile from per-episode entries (each with "metrics").
+class MetricTable:
+    """One runtime's episodes as the aggregate keeps them: per episode its index, its outcome
+    and its metrics as a row of floats (8 bytes a value, in columns), nothing else: what the
+    means, the bootstrap intervals, the outcome counts and the paired differences read. The
+    rounds and units of an episode are not kept here (``spool.EpisodeSpool`` holds them on
+    disk). Episodes may be added in any order; the document reads them in index order.
+
+    The columns are the metrics of the first episode added (as ``episode_means`` reads the
+    first episode's keys); ``names`` is every metric any episode had, in first-seen order."""
+
+    def __init__(self) -> None:
+        self.keys: tuple[str, ...] = ()
+        self.names: dict[str, None] = {}
+        self.indices = array("q")
+        self.outcomes: list[str] = []
+        self.columns: dict[str, array[float]] = {}
+        self._order: list[int] | None = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def add(self, index: int, entry: Mapping[str, Any]) -> None:
+        """One episode's entry (``"metrics"``, ``"outcome"``); only those are read."""
+        metrics: Mapping[str, Any] = entry["metrics"]
+        if not self.indices:
+            self.keys = tuple(metrics)
+            self.columns = {k: array("d") for k in self.keys}
+        for k in self.keys:  # a KeyError where episode_means would raise one
+            self.columns[k].append(metrics[k])
+        self.names.update(dict.fromkeys(metrics))
+        self.indices.append(index)
+        self._order = None
+        self.outcomes.append(sys.intern(str(entry.get("outcome"))))
+
+    @classmethod
+    def of(cls, episodes: Iterable[Mapping[str, Any]]) -> MetricTable:
+        """The table of episodes given in order (their positions stand for their indices)."""
+        table = cls()
+        for position, entry in enumerate(episodes):
+            table.add(position, entry)
+        return table
+
+    def order(self) -> list[int]:
+        """Positions of the episodes in index order (stable: equal indices as added)."""
+        if self._order is None:
+            self._order = sorted(range(len(self.indices)), key=self.indices.__getitem__)
+        return self._order
+
+    def values(self, key: str) -> list[float]:
+        """The metric ``key`` of every episode, in index order."""
+        column = self.columns[key]
+        return [column[i] for i in self.order()]
+
+    def means(self) -> dict[str, float]:
+        """``episode_means`` of the episodes."""
+        return {k: mean_of(self.values(k)) for k in self.keys} if self.indices else {}
+
+    def outcome_counts(self) -> dict[str, int]:
+        """Episodes per outcome, in the order the outcomes first occur (in index order)."""
+        counts: dict[str, int] = {}
+        for i in self.order():
+            counts[self.outcomes[i]] = counts.get(self.outcomes[i], 0) + 1
+        return counts
+
+
+def document(profile: Profile, settings: dict[str, Any], tables: Mapping[str, MetricTable],
+             episodes: Mapping[str, Sequence[dict[str, Any]]]) -> dict[str, Any]:
+    """The benchmark document of one profile from each runtime's ``MetricTable`` and its
+    episodes (a list, or a ``spool.SpooledEpisodes`` read from disk), in index order.
 
     ``{"config": {...}, "runtimes": {"<name>": {"episode_mean", "ci95", "outcomes",
     "reduction_vs_blocking", "episodes"}}}``; reductions only when blocking ran.
     """
     runtimes: dict[str, Any] = {}
-    baseline = None
-    if "blocking" in entries:
-        baseline = episode_means([e["metrics"] for e in entries["blocking"]])
-    for name, eps in entries.items():
-        per_episode = [e["metrics"] for e in eps]
-        means = episode_means(per_episode)
-        outcomes: dict[str, int] = {}
-        for e in eps:
-            outcomes[str(e.get("outcome"))] = outcomes.get(str(e.get("outcome")), 0) + 1
+    base = tables.get("blocking")
+    baseline = base.means() if base is not None else None
+    for name, table in tables.items():
+        means = table.means()
         entry: dict[str, Any] = {
             "episode_mean": means,
-            "ci95": {k: bootstrap_ci([m[k] for m in per_episode])
-                     for k in CI_METRICS if k in means},
-            "outcomes": outcomes,
-            "episodes": list(eps),
+            "ci95": {k: bootstrap_ci(table.values(k)) for k in CI_METRICS if k in means},
+            "outcomes": table.outcome_counts(),
+            "episodes": episodes[name],
         }
-        if baseline is not None:
+        if base is not None and baseline is not None:
             entry["reduction_vs_blocking"] = reductions(means, baseline)
-            base_eps = [e["metrics"] for e in entries["blocking"]]
-            if len(base_eps) == len(per_episode):
+            if len(base) == len(table):
                 entry["paired_vs_blocking"] = {
-                    k: paired_difference_ci([m[k] for m in per_episode],
-                                            [m[k] for m in base_eps])
+                    k: paired_difference_ci(table.values(k), base.values(k))
                     for k in PAIRED_METRICS if k in means}
         runtimes[name] = entry
     config = {"profile": profile.to_dict(), **settings, "livevln_version": __version__,
               "python": platform.python_version()}
     return {"config": config, "runtimes": runtimes}
+
+
+def summarize(
+    profile: Profile, settings: dict[str, Any], entries: Mapping[str, Sequence[dict[str, Any]]]
+) -> dict[str, Any]:
+    """The benchmark document of one profile from per-episode entries (each with "metrics"),
+    held in memory (``document`` with each runtime's ``MetricTable`` made of them)."""
+    tables = {name: MetricTable.of(eps) for name, eps in entries.items()}
+    return document(profile, settings, tables, {name: list(eps) for name, eps in entries.items()})

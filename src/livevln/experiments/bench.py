@@ -8,7 +8,7 @@ import io
 import json
 import multiprocessing
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -16,11 +16,12 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile, load_profile
 from livevln.core.errors import ConfigError, LiveVLNError
-from livevln.experiments.aggregate import summarize
+from livevln.experiments.aggregate import MetricTable, document, summarize
 from livevln.experiments.client import unit_rows
-from livevln.experiments.files import run_folder, write_text
+from livevln.experiments.files import run_folder, write_chunks, write_text
 from livevln.experiments.motion import Carried, blended, runtime_config
 from livevln.experiments.ray_tasks import LOCAL, ray_map
+from livevln.experiments.spool import EpisodeSpool, SpooledEpisodes, iter_json
 from livevln.experiments.world_runner import (
     WorldCache,
     WorldConfig,
@@ -128,7 +129,13 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
         for profile in profiles:
             profile.require_motion()  # refused here, in one line, not inside a worker
     tasks = _tasks(config, profiles, episodes)
-    results: dict[str, dict[int, dict[str, dict[str, Any]]]] = {p.name: {} for p in profiles}
+    # Each episode's entry goes to its profile's spool as it comes back from a worker; only its
+    # metrics row (MetricTable) and its offset stay here, whatever the number of episodes.
+    spools = {p.name: EpisodeSpool() for p in profiles}
+    tables: dict[str, dict[str, MetricTable]] = {
+        p.name: {name: MetricTable() for name in config.runtimes} for p in profiles}
+    offsets: dict[str, dict[str, dict[int, int]]] = {
+        p.name: {name: {} for name in config.runtimes} for p in profiles}
     busy = 0.0
     n_runs = 0
     slots = max(1, config.workers)
@@ -151,10 +158,13 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
         try:
             for name, done, spent in outputs:
                 for index, out in done:
-                    results[name].setdefault(index, {}).update(out)
+                    for runtime, entry in out.items():
+                        offsets[name][runtime][index] = spools[name].append(entry)
+                        tables[name][runtime].add(index, entry)
                     n_runs += len(out)
                     if progress is not None:
                         progress(len(out))
+                del done  # the task's entries are on disk: not held while the next one runs
                 busy += spent
         except BaseException:  # Ctrl-C, SIGTERM: not after every queued task has run
             if pool is not None:
@@ -163,14 +173,15 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
     wall = time.perf_counter() - started
     docs: dict[str, dict[str, Any]] = {}
     for profile in profiles:
-        per_index = results[profile.name]
-        entries = {name: [per_index[i][name] for i in sorted(per_index)]
-                   for name in config.runtimes}
+        spooled = {name: SpooledEpisodes(spools[profile.name],
+                                         (by_index[i] for i in sorted(by_index)),
+                                         tables[profile.name][name].names)
+                   for name, by_index in offsets[profile.name].items()}
         settings = {"runtimes": list(config.runtimes), "episodes": len(episodes),
                     "seed": config.seed, "split": config.split, "scenario": "world",
                     "world": asdict(config.world), "motion": config.motion.value,
                     "base": config.base}
-        docs[profile.name] = summarize(profile, settings, entries)
+        docs[profile.name] = document(profile, settings, tables[profile.name], spooled)
     timing = {"wall_s": wall, "episodes": float(n_runs),
               "episodes_per_s": n_runs / wall if wall > 0 else 0.0,
               "episodes_per_s_per_worker": n_runs / busy if busy > 0 else 0.0,
@@ -194,15 +205,25 @@ OPTIONAL_COLUMNS = ("path_deviation",)
 def metric_columns(docs: dict[str, dict[str, Any]]) -> tuple[str, ...]:
     """``METRIC_COLUMNS``, then the optional metrics any episode of ``docs`` reports."""
     seen = {k for doc in docs.values() for entry in doc["runtimes"].values()
-            for ep in entry["episodes"] for k in ep["metrics"]}
+            for k in _metric_names(entry["episodes"])}
     return (*METRIC_COLUMNS, *(k for k in OPTIONAL_COLUMNS if k in seen))
+
+
+def _metric_names(episodes: Sequence[dict[str, Any]]) -> Iterator[str]:
+    """Every metric name of the episodes (of a spooled list: as it was written, unread)."""
+    if isinstance(episodes, SpooledEpisodes):
+        yield from episodes.metric_names
+        return
+    for ep in episodes:
+        yield from ep["metrics"]
 
 
 def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, float],
               manifest: dict[str, Any]) -> list[Path]:
-    """Results as files: one JSON per profile, a per-episode CSV, and the run manifest."""
+    """Results as files: one JSON per profile, a per-episode CSV, and the run manifest. The
+    JSON is written in pieces, a spooled document's episodes streamed from its spool."""
     run_folder(out, "--out")
-    written = [write_text(out / f"{name}.json", json.dumps(doc)) for name, doc in docs.items()]
+    written = [write_chunks(out / f"{name}.json", iter_json(doc)) for name, doc in docs.items()]
     columns = metric_columns(docs)
     with io.StringIO(newline="") as fh:
         writer = csv.writer(fh)

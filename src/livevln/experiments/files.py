@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 from livevln.core.errors import ConfigError
@@ -62,11 +63,18 @@ def subfolder(run_dir: Path, name: str) -> Path:
 def write_bytes(path: Path, data: bytes) -> Path:
     """Replace ``path`` with ``data`` atomically (a temporary file in its folder, renamed over
     it): a symbolic link at ``path`` is replaced by the file, its target left alone."""
+    return write_chunks(path, (data,))
+
+
+def write_chunks(path: Path, chunks: Iterable[bytes | str]) -> Path:
+    """``write_bytes`` of the pieces ``chunks`` (text in UTF-8), written as they come: a file
+    larger than memory (a long run's JSON) is never held whole."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             os.fchmod(fh.fileno(), _FILE_MODE)
-            fh.write(data)
+            for chunk in chunks:
+                fh.write(chunk.encode("utf-8") if isinstance(chunk, str) else chunk)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

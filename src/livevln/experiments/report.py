@@ -163,11 +163,11 @@ def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: st
     """A timing-only run's report folder: simulate.json (one document, or a list for several
     profiles, as ``--json`` writes), tables.md, img/pareto-<profile>.png and report.html;
     returns the HTML path. A figure that cannot be drawn is left out and said (``notes``)."""
-    from livevln.experiments.simulate import documents_json
+    from livevln.experiments.simulate import write_documents
 
     left_out: list[str] = [] if notes is None else notes
     img = subfolder(run_folder(out), "img")
-    write_text(out / SIMULATE_JSON, documents_json(docs))
+    write_documents(out / SIMULATE_JSON, docs)  # in pieces: the episodes streamed
     by_profile = {str(doc["config"]["profile"]["name"]): doc for doc in docs}
     for stale in img.glob("pareto-*.png"):  # a previous report's profiles
         if stale.name not in {pareto_name(p) for p in by_profile}:

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
-import json
+from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from livevln.adapters.timemodel.profile import Profile
-from livevln.experiments.aggregate import summarize
+from livevln.experiments.aggregate import MetricTable, document
+from livevln.experiments.files import write_chunks
 from livevln.experiments.motion import Carried
 from livevln.experiments.runner import episodes_for, run_episode
+from livevln.experiments.spool import EpisodeSpool, SpooledEpisodes, iter_documents
 from livevln.motion.chain import MotionMode
 
 
@@ -30,22 +33,31 @@ def simulate_profile(
 ) -> dict[str, Any]:
     """Run every runtime of ``config`` on the same episodes of ``profile``.
 
-    Returns the ``{"config": ..., "runtimes": {...}}`` document of ``livevln simulate --json``.
+    Returns the ``{"config": ..., "runtimes": {...}}`` document of ``livevln simulate --json``;
+    each episode's entry is on disk (``spool.py``) as soon as it is done, and what the document
+    keeps in memory does not grow with the episodes but by a row of metrics each (its
+    ``episodes`` are a ``SpooledEpisodes``, read back from the spool when asked).
     """
     episodes = episodes_for(profile, config.episodes, config.seed, config.lengths)
-    entries: dict[str, list[dict[str, Any]]] = {}
+    spool = EpisodeSpool()  # every episode's entry on disk the moment it is done
+    tables: dict[str, MetricTable] = {}
+    spooled: dict[str, SpooledEpisodes] = {}
     carried: Carried = {}  # runtimes that keep their latency model from episode to episode
     for name in config.runtimes:
-        entries[name] = []
+        table = tables[name] = MetricTable()
+        offsets = array("q")
         for episode in episodes:
-            entries[name].append(run_episode(name, profile, episode, config.seed,
-                                             config.motion, carried=carried).to_dict())
+            entry = run_episode(name, profile, episode, config.seed, config.motion,
+                                carried=carried).to_dict()
+            offsets.append(spool.append(entry))
+            table.add(episode.index, entry)
             if progress is not None:
                 progress(1)
+        spooled[name] = SpooledEpisodes(spool, offsets, table.names)
     settings = {"runtimes": list(config.runtimes), "episodes": config.episodes,
                 "seed": config.seed, "lengths": config.lengths, "scenario": "timing-only",
                 "motion": config.motion.value}
-    return summarize(profile, settings, entries)
+    return document(profile, settings, tables, spooled)
 
 
 def unfinished(docs: Sequence[dict[str, Any]]) -> list[str]:
@@ -66,6 +78,12 @@ def unfinished(docs: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def documents_json(docs: Sequence[dict[str, Any]]) -> str:
-    """What ``livevln simulate --json`` writes: one document, or a list for several profiles."""
-    payload: Any = docs[0] if len(docs) == 1 else list(docs)
-    return json.dumps(payload, indent=1)
+    """What ``livevln simulate --json`` writes: one document, or a list for several profiles
+    (whole, as one string: ``write_documents`` writes a long run's without holding it)."""
+    return "".join(iter_documents(docs))
+
+
+def write_documents(path: Path, docs: Sequence[dict[str, Any]]) -> Path:
+    """``documents_json`` of ``docs`` into ``path`` (atomically), written in pieces: the
+    episodes streamed one at a time from their spool."""
+    return write_chunks(path, iter_documents(docs))
