@@ -10,12 +10,13 @@ All numbers are simulated (MuJoCo world, oracle navigator, virtual time).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 from livevln.experiments.aggregate import paired_difference_ci
 from livevln.experiments.bench import BenchConfig, run_bench
+from livevln.experiments.files import write_chunks
+from livevln.experiments.spool import iter_json
 from livevln.motion.chain import MotionMode
 
 RUNTIMES = ("blocking", "livevln", "livevln-fixed", "rtc-freeze")
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\n{2 * len(RUNTIMES) * args.episodes * len(docs[MotionMode.DISCRETE])} episodes "
           f"in {wall:.1f} s")
     if args.json is not None:
-        args.json.write_text(json.dumps({m.value: d for m, d in docs.items()}))
+        # the same text as json.dumps, the spooled episodes written one at a time
+        write_chunks(args.json, iter_json({m.value: d for m, d in docs.items()}))
 
 
 if __name__ == "__main__":

@@ -73,7 +73,9 @@ def test_run_bench_on_ray_gives_the_documents_of_a_run_here() -> None:
                          episodes=2, seed=3)
     docs, _ = run_bench(config)
     on_ray, timing = run_bench(replace(config, ray="local"))
-    assert json.dumps(_without_wall_times(on_ray)) == json.dumps(_without_wall_times(docs))
+    # the episodes are spooled on disk: default=list reads them into the JSON
+    assert json.dumps(_without_wall_times(on_ray), default=list) == \
+        json.dumps(_without_wall_times(docs), default=list)
     assert timing["workers"] == 2.0  # the cluster's CPUs
 
 

@@ -64,7 +64,8 @@ class SpooledEpisodes(Sequence[dict[str, Any]]):
     """A runtime's episode entries, in order, read from an ``EpisodeSpool`` when asked: in
     memory, one offset (8 bytes) per episode. Equal to a list of the same entries (as JSON
     reads them back); each read parses its line again (a fresh dict, so changing it changes
-    nothing here)."""
+    nothing here). Not a list: ``json.dumps(doc)`` of a document holding one needs
+    ``default=list`` (all in memory), or ``iter_json(doc)`` (in pieces)."""
 
     def __init__(self, spool: EpisodeSpool, offsets: Iterable[int],
                  names: Iterable[str] = ()) -> None:
