@@ -196,3 +196,32 @@ def test_memory_does_not_grow_with_the_episodes(monkeypatch: pytest.MonkeyPatch)
     entry = doc["runtimes"]["livevln"]
     assert isinstance(entry["episodes"], SpooledEpisodes) and len(entry["episodes"]) == 100
     assert entry["episodes"].spool.size > 100 * 2 * 4000  # the records are on disk instead
+
+
+def test_bench_tasks_here_write_their_entries_to_files_that_are_read_and_removed(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A task run on this machine writes each entry to its file as it is done and sends back
+    metrics and outcomes only; the run's documents read the entries from the spool, equal to
+    what the task returns whole (a Ray task's way), and no task file is left behind."""
+    pytest.importorskip("mujoco")
+    import tempfile
+
+    from livevln.experiments import bench
+    from livevln.experiments.bench import BenchConfig, run_bench
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    config = BenchConfig(runtimes=("blocking", "livevln-adaptive"), profiles=("navida-g1",),
+                         episodes=2)
+    docs, _ = run_bench(config)
+    entry = docs["navida-g1"]["runtimes"]["livevln-adaptive"]
+    assert isinstance(entry["episodes"], SpooledEpisodes) and len(entry["episodes"]) == 2
+    assert list(tmp_path.iterdir()) == []  # the tasks' folder and files are gone
+    whole = {}
+    for task in bench._tasks(config, [load_profile("navida-g1")],
+                             bench.load_episodes(config.split)[:2]):
+        for index, out in bench._task(task)[1]:
+            for name, e in out.items():
+                whole[(name, index)] = e
+    for name in config.runtimes:
+        got = list(docs["navida-g1"]["runtimes"][name]["episodes"])
+        assert got == as_json([whole[(name, i)] for i in range(2)])

@@ -7,8 +7,10 @@ import csv
 import io
 import json
 import multiprocessing
+import os
+import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -68,20 +70,56 @@ _Task = tuple[Profile, tuple[tuple[int, Episode], ...], tuple[str, ...], int, Wo
 _Done = tuple[str, list[tuple[int, dict[str, dict[str, Any]]]], float]
 
 
-def _task(args: _Task) -> _Done:
+def _episodes(args: _Task) -> Iterator[tuple[int, dict[str, dict[str, Any]]]]:
     """Episodes under one profile, in order, every runtime of the task on each (the world is
     built once for all); a runtime that carries its latency model carries it through them."""
     global _CACHE
     profile, episodes, runtimes, seed, world_config, motion, base = args
     if _CACHE is None or _CACHE.config != world_config:
         _CACHE = WorldCache(world_config)
-    started = time.perf_counter()
     carried: Carried = {}
-    out = [(index, {name: run_world_episode(name, profile, episode, index, seed, _CACHE, motion,
-                                            base=base, carried=carried)
-                    for name in runtimes})
-           for index, episode in episodes]
-    return profile.name, out, time.perf_counter() - started
+    for index, episode in episodes:
+        yield index, {name: run_world_episode(name, profile, episode, index, seed, _CACHE, motion,
+                                              base=base, carried=carried)
+                      for name in runtimes}
+
+
+def _task(args: _Task) -> _Done:
+    """``_episodes`` of one task, their entries whole (a Ray task: its machine may be another)."""
+    started = time.perf_counter()
+    out = list(_episodes(args))
+    return args[0].name, out, time.perf_counter() - started
+
+
+_Filed = tuple[str, list[tuple[int, dict[str, dict[str, Any]]]], float, str]
+
+
+def _filed_task(args: tuple[_Task, str]) -> _Filed:
+    """``_task`` on this machine: each entry is written to a JSONL file in the folder given the
+    moment it is done (one line an entry, in the order of the rows), and only each episode's
+    metrics and outcome come back, with the file's path (so that neither this process nor
+    the one that reads the results holds a long task's episodes)."""
+    task, folder = args
+    started = time.perf_counter()
+    fd, path = tempfile.mkstemp(dir=folder, prefix="task-", suffix=".jsonl")
+    rows: list[tuple[int, dict[str, dict[str, Any]]]] = []
+    with os.fdopen(fd, "wb") as fh:
+        for index, out in _episodes(task):
+            for entry in out.values():
+                fh.write(json.dumps(entry).encode("utf-8") + b"\n")
+            rows.append((index, {name: {"metrics": entry["metrics"],
+                                        "outcome": entry.get("outcome")}
+                                 for name, entry in out.items()}))
+    return task[0].name, rows, time.perf_counter() - started, path
+
+
+def _lines(path: str) -> Generator[bytes, None, None]:
+    """The lines of a task's file (``_filed_task``), one at a time; the file removed after."""
+    try:
+        with open(path, "rb") as fh:
+            yield from fh
+    finally:
+        os.unlink(path)
 
 
 def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
@@ -143,27 +181,35 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
     started = time.perf_counter()
     pool: ProcessPoolExecutor | None = None
     with contextlib.ExitStack() as stack:
-        outputs: Iterator[_Done]
+        outputs: Iterator[_Done | _Filed]
         if config.ray is not None:  # ray is imported there, and only then
             cpus = config.workers if config.ray == LOCAL else None
             outputs, slots = stack.enter_context(ray_map(_task, tasks, config.ray, cpus))
             startup["ray_startup_s"] = time.perf_counter() - started  # start or join, submit
-        elif config.workers <= 1:
-            outputs = map(_task, tasks)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            pool = stack.enter_context(ProcessPoolExecutor(max_workers=config.workers,
-                                                           mp_context=ctx))
-            outputs = pool.map(_task, tasks, chunksize=1)
+        else:  # on this machine: the tasks write their entries to files here
+            folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="livevln-bench-"))
+            filed = [(task, folder) for task in tasks]
+            if config.workers <= 1:
+                outputs = map(_filed_task, filed)
+            else:
+                ctx = multiprocessing.get_context("spawn")
+                pool = stack.enter_context(ProcessPoolExecutor(max_workers=config.workers,
+                                                               mp_context=ctx))
+                outputs = pool.map(_filed_task, filed, chunksize=1)
         try:
-            for name, done, spent in outputs:
+            for name, done, spent, *filed_at in outputs:
+                lines = _lines(filed_at[0]) if filed_at else None
                 for index, out in done:
                     for runtime, entry in out.items():
-                        offsets[name][runtime][index] = spools[name].append(entry)
+                        offsets[name][runtime][index] = (
+                            spools[name].append(entry) if lines is None
+                            else spools[name].append_line(next(lines)))
                         tables[name][runtime].add(index, entry)
                     n_runs += len(out)
                     if progress is not None:
                         progress(len(out))
+                if lines is not None:
+                    lines.close()  # the task's file removed
                 del done  # the task's entries are on disk: not held while the next one runs
                 busy += spent
         except BaseException:  # Ctrl-C, SIGTERM: not after every queued task has run

@@ -41,6 +41,15 @@ class EpisodeSpool:
         self._end += len(line)
         return offset
 
+    def append_line(self, line: bytes) -> int:
+        """Write an entry already in JSON (``json.dumps`` of it, with or without its newline);
+        returns its offset."""
+        offset = self._end
+        self._file.seek(offset)
+        self._file.write(line if line.endswith(b"\n") else line + b"\n")
+        self._end = self._file.tell()
+        return offset
+
     def line(self, offset: int) -> bytes:
         """The JSON text of the entry at ``offset`` (without its newline)."""
         self._file.seek(offset)
