@@ -66,12 +66,17 @@ def test_paper_profiles_reproduce_the_native_rows_and_livevln_overlaps_the_rest(
     live = doc["runtimes"]["livevln"]
     # How much waiting is left after the bootstrap round is a property of the time model
     # (a light tail hides it all), not of the method: assert the mechanism, not a cut.
+    # A handoff with the reply there costs only the command path's dead time (handoff_s; a
+    # round that opens with STOP starts nothing and pays nothing).
+    handoff = profile.require_motion().handoff_s
     for episode in live["episodes"]:
         for r in episode["rounds"][1:]:
             if r["applied"] and r["t_recv"] <= r["t_empty"]:
-                assert r["l_gap"] == 0.0  # the reply was there when the guard ran out
+                assert (r["l_gap"] == pytest.approx(handoff, abs=1e-9)
+                        or r["l_gap"] == 0.0)  # the reply was there when the guard ran out
         if episode["metrics"]["n_halt"] == 0:
-            assert episode["metrics"]["t_wait_after_boot"] == pytest.approx(0.0, abs=1e-9)
+            handoffs = episode["metrics"]["n_round"] - 1
+            assert episode["metrics"]["t_wait_after_boot"] <= handoffs * handoff + 1e-9
     assert live["episode_mean"]["t_wait_after_boot"] < blocking["t_wait_after_boot"]
     assert live["episode_mean"]["t_episode"] < blocking["t_episode"]
 

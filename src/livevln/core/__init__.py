@@ -15,6 +15,7 @@ from livevln.core.events import (
     Sense,
     Start,
     UnitDone,
+    UnitStarted,
 )
 from livevln.core.runtime import Phase, Runtime
 from livevln.core.units import ActionUnit, Continuation, Kind
@@ -42,5 +43,6 @@ __all__ = [
     "Sense",
     "Start",
     "UnitDone",
+    "UnitStarted",
     "make_config",
 ]

@@ -86,13 +86,24 @@ class UnitDone:
 
 
 @dataclass(frozen=True, slots=True)
+class UnitStarted:
+    """The unit issued as ``seq`` began to run only now: the robot's command path held it
+    since its Execute (a handoff's dead time, ``[motion] handoff_s`` in docs/profiles.md).
+    The time in between counts as waiting, not execution: the unit's and its round's
+    ``t_issue`` move here. A driver whose units start at their Execute never sends it."""
+
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
 class Abort:
     """The driver gives up on the episode (robot fault, operator interrupt, lost server)."""
 
     reason: str
 
 
-Event = Start | RequestSent | ReplyReceived | ReplyStreamed | ReplyFailed | UnitDone | Abort
+Event = (Start | RequestSent | ReplyReceived | ReplyStreamed | ReplyFailed | UnitDone
+         | UnitStarted | Abort)
 
 
 # ---- commands out -----------------------------------------------------------------------

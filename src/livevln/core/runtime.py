@@ -36,6 +36,7 @@ from livevln.core.events import (
     Sense,
     Start,
     UnitDone,
+    UnitStarted,
 )
 from livevln.core.latency_model import Sample
 from livevln.core.policies import Policies, compose
@@ -94,6 +95,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
         ReplyStreamed: frozenset({Phase.RUNNING}),
         ReplyFailed: frozenset({Phase.RUNNING, Phase.DONE}),
         UnitDone: _ANY_RUN,
+        UnitStarted: frozenset({Phase.RUNNING}),
         Abort: frozenset({Phase.DONE}),
         Tick: frozenset({Phase.RUNNING, Phase.DONE}),
     },
@@ -103,6 +105,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
         ReplyStreamed: frozenset({Phase.BACKUP}),
         ReplyFailed: frozenset({Phase.BACKUP, Phase.DONE}),
         UnitDone: _ANY_RUN,
+        UnitStarted: frozenset({Phase.BACKUP}),
         Abort: frozenset({Phase.DONE}),
         Tick: frozenset({Phase.BACKUP, Phase.DONE}),
     },
@@ -121,6 +124,7 @@ TRANSITIONS: dict[Phase, dict[type, frozenset[Phase]]] = {
         ReplyStreamed: frozenset({Phase.DONE}),
         ReplyFailed: frozenset({Phase.DONE}),
         UnitDone: frozenset({Phase.DONE}),
+        UnitStarted: frozenset({Phase.DONE}),
         Abort: frozenset({Phase.DONE}),
         Tick: frozenset({Phase.DONE}),
     },
@@ -306,6 +310,8 @@ class Runtime:
             self._on_failed(event, now)
         elif isinstance(event, UnitDone):
             self._on_unit_done(event, now)
+        elif isinstance(event, UnitStarted):
+            self._on_unit_started(event, now)
         elif isinstance(event, Abort):
             self._end(Outcome.ERROR, event.reason, now)
         self._check(before, type(event))
@@ -707,6 +713,22 @@ class Runtime:
         self._rounds[current.source_round].t_done = now
         self._current = None
         self._boundary(now)
+
+    def _on_unit_started(self, event: UnitStarted, now: float) -> None:
+        """The running unit began only now: the time since its Execute was waiting."""
+        current = self._current
+        if current is None or current.seq != event.seq:
+            raise LocalProtocolError(f"UnitStarted for seq {event.seq}, which is not executing")
+        held = now - current.t_issue
+        if held <= 0:
+            return
+        rec = self._rounds[current.source_round]
+        if rec.t_issue == current.t_issue:
+            rec.t_issue = now  # the round's gap runs until its first unit really started
+        current.t_issue = now
+        self.record.t_wait += held
+        if self._guard_end is not None:
+            self._guard_end += held  # the released guard ends that much later
 
     # ---- the budget's measurements -------------------------------------------------------
 

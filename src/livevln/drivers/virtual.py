@@ -13,9 +13,11 @@ from livevln.core.events import (
     Halt,
     ReplyStreamed,
     RequestSent,
+    Role,
     Sense,
     Start,
     UnitDone,
+    UnitStarted,
 )
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import Runtime
@@ -37,7 +39,7 @@ from livevln.ports.velocity import VelocityRobot
 
 # A control tick ends a unit when it finds it done: it ranks as a unit end.
 _RANKS = {"sent": RANK_SENT, "reply": RANK_REPLY, "streamed": RANK_REPLY, "done": RANK_DONE,
-          "tick": RANK_DONE}
+          "tick": RANK_DONE, "started": RANK_DONE}
 SETTLE_TICKS = 1000
 """After the episode ends, a base still moving is stepped to rest for at most this many ticks."""
 
@@ -156,6 +158,7 @@ class VirtualDriver:
         self._base_t = 0.0  # the virtual time the base's physics has reached
         self._tick_token = 0  # the scheduled tick that counts
         self._committed: tuple[ActionUnit, ...] = ()
+        self._last_round: int | None = None  # the source round of the last unit issued
 
     def run(self) -> EpisodeRecord:
         self.begin()
@@ -270,6 +273,10 @@ class VirtualDriver:
             self._feed(reply_event(reply), now)
         elif kind == "tick":
             self._on_tick(payload, now)
+        elif kind == "started":
+            running = self._running
+            if running is not None and running.seq == payload:
+                self._feed(UnitStarted(payload), now)
         elif kind == "done":
             running = self._running
             if running is None or (running.seq, running.token) != payload:
@@ -289,13 +296,23 @@ class VirtualDriver:
             if isinstance(command, Sense):
                 self._sense(command, now)
             elif isinstance(command, Execute):
+                release = (command.role is Role.GUARD and not command.unit.is_stop
+                           and command.source_round != self._last_round)
+                self._last_round = command.source_round
                 running = _Running(command.seq, command.unit, now, 0.0)
                 self._running = running
                 if self.base is not None:
                     self.base.begin(command.unit)
                     self._schedule_tick(now)  # a new unit wakes the control loop at once
                 elif self.motion is not None:
-                    t_done = self.motion.start(now, command.unit, self.runtime.committed)
+                    # A handoff's dead time: the new release waits on the command path, and
+                    # the core counts it as waiting (UnitStarted), not as this unit's run.
+                    held = self.motion.handoff_delay(now, release)
+                    running.t_start = now + held
+                    t_done = self.motion.start(running.t_start, command.unit,
+                                               self.runtime.committed)
+                    if held > 0:
+                        self._at(running.t_start, "started", command.seq)
                     self._schedule_done(running, t_done)
                 else:
                     self._schedule_done(running, now + self.timing.unit_s(command.unit))

@@ -72,6 +72,17 @@ class ChainMotion:
         self._recorded[axis] = max(self._recorded[axis], now)
         return self._plan(self._t_move, 0.0, self._v, committed)
 
+    def handoff_delay(self, now: float, release: bool) -> float:
+        """How long a unit issued at ``now`` waits on the command path before it can start:
+        the model's ``handoff_s`` for the first unit of a new release (``release``), except
+        where a continuous base streams into it (the unit was committed before the boundary,
+        so its reference was extended without a new command)."""
+        if not release or self.model.handoff_s <= 0:
+            return 0.0
+        if self.mode is MotionMode.CONTINUOUS and self._last_done == now:
+            return 0.0
+        return self.model.handoff_s
+
     def replan(self, now: float, committed: Sequence[ActionUnit]) -> float | None:
         """The commitment after the running unit changed: the new end time, or None."""
         if self._unit is None or self.mode is MotionMode.DISCRETE:

@@ -46,6 +46,12 @@ class MotionModel:
     client, motion API, the robot's controller loop), follows the fastest profile its axis
     limits allow, and, for a goal-pose controller, needs ``settle_s`` to settle into the
     tolerance once it stops. A robot that crosses a unit boundary at speed pays neither.
+
+    At a handoff (the first unit of a newly released continuation) the controller also sits
+    ``handoff_s`` idle before that unit starts: the client hands the new continuation through
+    the motion-control API and the controller accepts it. It is waiting, not execution (the
+    unit's ``t_issue`` is when it starts), and a continuous base whose reference was extended
+    before the boundary (the next guard committed ahead) crosses it without paying it.
     """
 
     controller: Controller
@@ -58,12 +64,15 @@ class MotionModel:
     # Continuous motion: a forward run followed by a committed turn ends as it starts braking,
     # so the turn starts while the base brakes (a corner cut of at most the braking distance).
     blend_turns: bool = False
+    # The dead time of a handoff: the controller idle between the end of one release and the
+    # start of the next (motion-control API, the controller accepting the new goal).
+    handoff_s: float = 0.0
 
     def __post_init__(self) -> None:
         require_finite(self, "motion")
         if not 0 < self.control_hz <= 1000:
             raise ConfigError(f"motion.control_hz must be in (0, 1000], got {self.control_hz}")
-        for name in ("dispatch_s", "settle_s"):
+        for name in ("dispatch_s", "settle_s", "handoff_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"motion.{name} must be >= 0, got {getattr(self, name)}")
 

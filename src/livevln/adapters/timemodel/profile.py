@@ -179,6 +179,8 @@ def _motion_dict(m: MotionModel) -> dict[str, Any]:
 
     return {"controller": m.controller.value, "control_hz": m.control_hz,
             "dispatch_s": m.dispatch_s, "settle_s": m.settle_s, "blend_turns": m.blend_turns,
+            # only where given: a profile without it reads (and hashes) as it did before
+            **({"handoff_s": m.handoff_s} if m.handoff_s else {}),
             "forward": axis(m.forward),
             "turn": axis(m.turn)}
 
@@ -462,6 +464,7 @@ def _motion(sec: _Section) -> MotionModel | None:
     control_hz = sec.number("control_hz", 10.0, low=0.1, high=1000.0)
     dispatch = sec.number("dispatch_s", 0.0, high=10.0)
     settle = sec.number("settle_s", 0.0, high=10.0)
+    handoff = sec.number("handoff_s", 0.0, high=10.0)
     blend = sec.flag("blend_turns", False)
     axes: dict[str, AxisLimits] = {}
     for kind in ("forward", "turn"):
@@ -471,7 +474,7 @@ def _motion(sec: _Section) -> MotionModel | None:
         axis.done()
     sec.done()
     return MotionModel(Controller(controller), control_hz, dispatch, settle, axes["forward"],
-                       axes["turn"], blend_turns=blend)
+                       axes["turn"], blend_turns=blend, handoff_s=handoff)
 
 
 def _linear_fit(motion: MotionModel, kind: Kind) -> UnitTiming:
