@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 
 from livevln.adapters.timemodel import load_profile
 from livevln.adapters.timemodel.profile import parse_profile
-from livevln.core.errors import ProfileError
+from livevln.core.errors import ConfigError, ProfileError
 from livevln.core.units import FORWARD, LEFT, ActionUnit, Kind
-from livevln.eval.runner import episodes_for, run_episode
+from livevln.eval.runner import episode_driver, episodes_for, run_episode
 from livevln.motion.chain import ChainMotion, MotionMode, Trace
 from livevln.motion.model import AxisLimits, Controller, MotionModel
 from livevln.motion.profile import (
@@ -209,3 +209,44 @@ def test_resampling_keeps_the_ends_and_spaces_points_by_arc_length() -> None:
     assert points[1:4] == [pytest.approx((0.25, 0.0)), pytest.approx((0.5, 0.0)),
                            pytest.approx((0.6, 0.15))]  # around the corner, 0.25 m of path
     assert len(points) == 5
+
+
+@pytest.mark.parametrize("name", ["navida-g1", "streamvln-g1"])
+def test_actuation_noise_slows_a_base_but_never_speeds_it_past_its_cap(name: str) -> None:
+    """A limit is a limit: every drawn run reaches at most its axis's max_velocity (so no unit
+    is faster than the noiseless one), and the noise still varies the durations."""
+    profile = load_profile(name)
+    motion = profile.require_motion()
+    assert profile.relative_noise > 0
+    # Units long enough to reach the limit (a short one never does, and noise on the cap
+    # leaves it alone).
+    for unit in (ActionUnit(Kind.FORWARD, 3), ActionUnit(Kind.TURN_LEFT, 3)):
+        timing = profile.for_episode(0, 0)
+        nominal = motion.discrete_s(unit)
+        drawn = [timing.unit_s(unit) for _ in range(2000)]
+        assert min(drawn) >= nominal - 1e-12
+        assert max(drawn) > nominal * 1.01  # the slow tail is there
+        assert 0.4 < sum(d > nominal + 1e-12 for d in drawn) / len(drawn) < 0.6
+        assert len({round(d, 9) for d in drawn}) > 500  # each slowed run by its own draw
+    runs = 0
+    for mode in MotionMode:
+        for episode in episodes_for(profile, 3, 0):
+            driver, _, chain = episode_driver("livevln", profile, episode, 0, mode)
+            driver.run()
+            assert chain is not None
+            for kind, seg in chain.trace.pieces:
+                runs += 1
+                cap = motion.limits(kind).max_velocity
+                assert max(abs(seg.v0), abs(seg.v0 + seg.a * seg.duration)) <= cap + 1e-9
+    assert runs > 50
+
+
+def test_a_speed_factor_above_one_is_capped_at_the_limit() -> None:
+    unit = ActionUnit(Kind.FORWARD, 3)
+    assert MODEL.discrete_s(unit, 1.3) == MODEL.discrete_s(unit)
+    assert MODEL.discrete_s(unit, 0.8) > MODEL.discrete_s(unit)
+    chain = ChainMotion(MODEL, MotionMode.CONTINUOUS, speed_factor=lambda: 1.5)
+    t_done = chain.start(0.0, unit, committed=())
+    assert t_done == pytest.approx(MODEL.discrete_s(unit))
+    with pytest.raises(ConfigError, match="speed factor"):
+        MODEL.discrete_s(unit, 0.0)

@@ -127,6 +127,10 @@ def test_profile_features_change_latency_as_documented() -> None:
     assert 0.05 < sum(d > 1.4 for d in draws) / len(draws) < 0.11
     three = ActionUnit(Kind.FORWARD, 3)
     t = base.for_episode(0, 1)
-    assert statistics.mean(t.unit_s(three) for _ in range(500)) == pytest.approx(
-        base.forward.overhead_s + 3 * base.forward.per_step_s, rel=0.02)
+    # Noise slows a run, never speeds it past its cap: the noiseless duration is the least,
+    # and the mean lies above it (by about relative_noise / sqrt(2 pi) of the cruise).
+    nominal = base.forward.overhead_s + 3 * base.forward.per_step_s
+    drawn = [t.unit_s(three) for _ in range(500)]
+    assert min(drawn) == pytest.approx(nominal)
+    assert nominal < statistics.mean(drawn) < nominal * (1 + base.relative_noise)
     assert t.unit_s(FORWARD) > 0

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from livevln.core.units import ActionUnit, Kind
-from livevln.motion.model import MotionModel
+from livevln.motion.model import MotionModel, capped
 from livevln.motion.profile import Segment, end_time, plan_to_rest, state_at, time_at
 
 
@@ -64,7 +64,7 @@ class ChainMotion:
         # path (its reference was already extended); after a wait it starts like any other.
         streaming = self.mode is MotionMode.CONTINUOUS and self._last_done == now
         if not (streaming and self._kind is unit.kind and self._v > 1e-9):
-            self._v, self._factor = 0.0, self.speed_factor()  # a new run: its noise is drawn
+            self._v, self._factor = 0.0, capped(self.speed_factor())  # a new run: its noise
         self._unit, self._unit_len = unit, self.model.magnitude(unit)
         self._t_move = now if streaming else now + self.model.dispatch_s
         self._v_start = self._v

@@ -19,6 +19,14 @@ class Controller(enum.Enum):
     VELOCITY = "velocity"  # hold a velocity for magnitude / velocity seconds (NaVILA)
 
 
+def capped(speed_factor: float) -> float:
+    """A run's factor on its velocity limit, as the base can follow it: in (0, 1]. Actuation
+    noise may slow a base (tracking, load, floor), never speed it past its cap."""
+    if not speed_factor > 0:
+        raise ConfigError(f"motion: a speed factor must be > 0, got {speed_factor}")
+    return min(1.0, speed_factor)
+
+
 @dataclass(frozen=True, slots=True)
 class AxisLimits:
     """Speed and acceleration limits of one axis (m and m/s, or rad and rad/s)."""
@@ -82,12 +90,13 @@ class MotionModel:
         return self.settle_s if self.controller is Controller.GOAL_POSE else 0.0
 
     def discrete_s(self, unit: ActionUnit, speed_factor: float = 1.0) -> float:
-        """A unit from rest to rest, as the native loop runs it; ``speed_factor`` scales the
-        velocity limit (actuation noise)."""
+        """A unit from rest to rest, as the native loop runs it; ``speed_factor`` (actuation
+        noise) scales the velocity the run reaches, capped at 1: noise never takes a base
+        past its limit."""
         if unit.is_stop:
             return 0.0
         axis = self.limits(unit.kind)
-        move = rest_to_rest_s(self.magnitude(unit), axis.max_velocity * speed_factor,
+        move = rest_to_rest_s(self.magnitude(unit), axis.max_velocity * capped(speed_factor),
                               axis.max_acceleration)
         return self.dispatch_s + move + self.stop_settle_s
 

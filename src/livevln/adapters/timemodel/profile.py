@@ -238,9 +238,12 @@ class ProfileTiming:
         return max(0.05 * nominal, nominal * (1.0 + noise))
 
     def speed_factor(self) -> float:
-        """Actuation noise of one run of motion: its velocity limit is scaled by this."""
+        """Actuation noise of one run of motion: the velocity it reaches is its limit times
+        this, in (0, 1]. The noise may slow a run, never speed it past its cap: a draw
+        ``N(0, relative_noise)`` of ``n`` > 0 gives 1 / (1 + n), one of ``n`` <= 0 the cap
+        itself (one draw per run either way)."""
         noise = self._units.gauss(0.0, self.profile.relative_noise)
-        return 1.0 / max(0.05, 1.0 + noise)
+        return 1.0 / max(1.0, 1.0 + noise)
 
     def duration_prior(self) -> DurationPrior:
         return self.profile.duration_prior()
