@@ -48,6 +48,7 @@ from livevln.eval.fleet import (
     fleet_json,
     fleet_point,
     run_fleet,
+    server_model,
 )
 from livevln.eval.routes import generate_route
 from livevln.eval.runner import episode_driver
@@ -96,6 +97,31 @@ def test_the_window_history_holds_up_to_max_frames_spread_over_the_episode() -> 
     window = ServerModel(max_frames=9, history="window")
     assert [window.images(1, steps) for steps in (0, 3, 8, 40)] == [1, 4, 9, 9]
     assert [MODEL.images(frames, 40) for frames in (1, 4, 20)] == [1, 4, 9]  # since_last
+
+
+def test_encoding_every_image_is_an_option_beside_the_new_frames_assumption() -> None:
+    # The default (an assumption: an encoder cache): only the new frames are encoded.
+    assert MODEL.encode == "new_frames"
+    assert MODEL.encode_s(2, 3) == pytest.approx(2 * MODEL.encode_per_frame_s)
+    every = dataclasses.replace(MODEL, encode="every_image")
+    assert every.encode_s(2, 3) == pytest.approx(3 * MODEL.encode_per_frame_s)
+    assert every.request_s(2, 3) - MODEL.request_s(2, 3) == pytest.approx(
+        MODEL.encode_per_frame_s)
+    assert every.alone_s(1, 9, 3) > MODEL.alone_s(1, 9, 3)
+    stepped = dataclasses.replace(every, batching="continuous")
+    a = _job(0, 0.0, 1, 3, 1)
+    _drain(ContinuousServer(stepped), [a])
+    assert a.t_end == pytest.approx(stepped.alone_s(1, 3, 1))
+    with pytest.raises(ProfileError, match="encode"):
+        ServerModel(encode="cached")
+    data = tomllib.loads((resources.files("livevln.adapters.timemodel") / "profiles"
+                          / "fleet-7b.toml").read_text(encoding="utf-8"))
+    parsed = parse_profile({**data, "server": {**data["server"], "encode": "every_image"}})
+    assert parsed.server is not None and parsed.server.encode == "every_image"
+    profile = load_profile("fleet-7b")
+    assert server_model(profile, FleetConfig(("blocking",))).encode == "new_frames"
+    assert server_model(profile, FleetConfig(("blocking",), encode="every_image")).encode \
+        == "every_image"
 
 
 def test_a_static_server_batches_what_waits_and_a_late_request_waits_for_the_pass() -> None:

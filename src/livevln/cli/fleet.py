@@ -81,6 +81,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                             "(the wait before a request's first step, as vLLM and livevln "
                             "serve report; the default) or shared (what the other requests "
                             "cost it, which no real server reports: an upper bound)")
+    fleet.add_argument("--encode", choices=("new_frames", "every_image"), default=None,
+                       help="override which images the server's vision encoder runs on: "
+                            "new_frames (those new since the robot's previous request, the "
+                            "rest cached: the profiles' assumption) or every_image (the whole "
+                            "window on every request, a server without an encoder cache)")
     _format_option(fleet)
     fleet.add_argument("--json", type=Path, metavar="PATH",
                        help="write the results as JSON (one document, or a list for several "
@@ -105,7 +110,8 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
                          max_batch=args.max_batch,
                          batch_window_s=None if args.batch_window_ms is None
                          else args.batch_window_ms / 1000.0,
-                         policy=args.policy, queue_report=args.queue_report)
+                         policy=args.policy, queue_report=args.queue_report,
+                         encode=args.encode)
     profiles = [load_profile(p) for p in args.profile]
     docs: list[dict[str, Any]] = []
     started = time.perf_counter()

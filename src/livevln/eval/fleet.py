@@ -57,6 +57,7 @@ class FleetConfig:
     batch_window_s: float | None = None
     policy: str | None = None
     queue_report: str | None = None
+    encode: str | None = None  # which images the server encodes (server.ENCODES)
 
     def __post_init__(self) -> None:
         if not self.runtimes:
@@ -99,6 +100,8 @@ def server_model(profile: Profile, config: FleetConfig) -> ServerModel:
         changes["policy"] = config.policy
     if config.queue_report is not None:
         changes["queue_report"] = config.queue_report
+    if config.encode is not None:
+        changes["encode"] = config.encode
     model = dataclasses.replace(profile.server, **changes)
     if model.batch_window_s > 0 and model.max_batch == 1:
         raise ConfigError(f"profile {profile.name!r}: a batching window needs max_batch > 1 "

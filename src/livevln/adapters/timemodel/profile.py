@@ -449,6 +449,7 @@ def _server(sec: _Section) -> ServerModel | None:
         batching=sec.text("batching", "static"),
         step_tokens=sec.integer("step_tokens", 2048, low=1, high=10_000_000),
         queue_report=sec.text("queue_report", "admission"),
+        encode=sec.text("encode", "new_frames"),
     )
     sec.done()
     return model

@@ -1,7 +1,8 @@
 """A GPU server shared by a fleet, in virtual time: a queue, batched passes or steps, service time.
 
 A request costs what a vision-language model spends on it: the vision encoder on each new frame
-it carries, the prefill of its prompt and image tokens, and the decode of its units' tokens.
+it carries (an assumption, the default: ``ENCODES``), the prefill of its prompt and image
+tokens, and the decode of its units' tokens.
 Encoding and prefill are compute-bound, so a batch costs the sum of its requests'; decode is
 bound by reading the weights once per step, so a batch decodes its longest answer at a step
 time that grows only by ``decode_batch_share`` per extra sequence. That is where batching pays.
@@ -25,7 +26,17 @@ HISTORIES = ("since_last", "window")
 """Which frames a prompt holds: ``since_last``, those since the sender's previous request (a
 streaming navigator that keeps the rest in its KV cache); ``window``, the current frame and up
 to ``max_frames - 1`` past ones spread over the whole episode (NaVIDA: a fresh single-turn
-prompt per call), of which only the new ones go through the encoder (the rest are cached)."""
+prompt per call), of which only the new ones go through the encoder (the rest are cached, an
+assumption: ``ENCODES``)."""
+
+
+ENCODES = ("new_frames", "every_image")
+"""Which of a prompt's images go through the vision encoder. ``new_frames`` (the default) is an
+assumption: only the frames new since the sender's previous request (at least the current one),
+the rest served from an encoder cache. vLLM's cache of encoder outputs, and whether it serves
+them across requests, differs by version; a server without one re-encodes the whole prompt:
+``every_image``, every image of the window on every request (docs/fleets.md gives what it
+changes)."""
 
 
 BATCHING = ("static", "continuous")
@@ -71,6 +82,7 @@ class ServerModel:
     batching: str = "static"  # whole passes, or vLLM's steps (BATCHING)
     step_tokens: int = 2048  # continuous: prompt tokens prefilled per step at most
     queue_report: str = "admission"  # what a reply's queue_s says (QUEUE_REPORTS)
+    encode: str = "new_frames"  # which images the encoder runs on (ENCODES): an assumption
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
@@ -88,6 +100,9 @@ class ServerModel:
         if self.queue_report not in QUEUE_REPORTS:
             raise ProfileError(f"server.queue_report must be one of {', '.join(QUEUE_REPORTS)}, "
                                f"got {self.queue_report!r}")
+        if self.encode not in ENCODES:
+            raise ProfileError(f"server.encode must be one of {', '.join(ENCODES)}, "
+                               f"got {self.encode!r}")
         if self.history not in HISTORIES:
             raise ProfileError(f"server.history must be one of {', '.join(HISTORIES)}, "
                                f"got {self.history!r}")
@@ -105,12 +120,14 @@ class ServerModel:
 
     def encode_s(self, frames: int, images: int) -> float:
         """The vision encoder on the new frames (at least the current one, at most the
-        prompt's images)."""
+        prompt's images), or on every image of the prompt (``encode = "every_image"``)."""
+        if self.encode == "every_image":
+            return self.encode_per_frame_s * max(1, images)
         return self.encode_per_frame_s * max(1, min(frames, images))
 
     def request_s(self, frames: int, images: int) -> float:
-        """Encode of the ``frames`` new frames and prefill of a prompt of ``images`` images
-        (compute-bound: a batch adds them up)."""
+        """Encode (``encode_s``) and prefill of a prompt of ``images`` images carrying
+        ``frames`` new frames (compute-bound: a batch adds them up)."""
         return self.encode_s(frames, images) + self.prefill_per_token_s * self.prompt_size(images)
 
     def answer_tokens(self, units: int) -> int:
@@ -238,7 +255,7 @@ class ContinuousServer(_Server):
     """Iteration-level batching, as vLLM schedules (the SharedServer port): the server runs
     steps back to back while it has work. Each step admits waiting requests up to
     ``max_batch`` running ones, prefills up to ``step_tokens`` of the admitted ones' prompts
-    (a long prompt spans steps; a request's new frames are encoded in its first; a request
+    (a long prompt spans steps; a request's encoding, ``encode_s``, is done in its first; a request
     starts, ``t_start``, at its first step with prompt tokens), and decodes one token of
     every sequence whose prompt is done. A step costs ``pass_s``, its prefill
     and encoding, and one decode step (``decode_batch_share`` more per extra sequence). Each
