@@ -1,8 +1,10 @@
 """Runtime and transport overhead on this machine, measured side by side in one run.
 
-1. Handoff cost: when the reply is already there the core's l_gap is 0 by definition; the
-   physical gap is the time from one unit's execute() returning to the next execute() being
-   entered on the robot (real-time driver, instant navigator, 40 ms units), p50 and p99.
+1. Handoff cost: when the reply is already there, the physical gap is the time from one unit's
+   execute() returning to the next execute() being entered on the robot (real-time driver,
+   instant navigator, 40 ms units), p50 and p99. The core's l_gap holds the same hop: the
+   driver tells the core when execute() was entered (``UnitDone.t_start``), so the gap is the
+   driver's own dispatch, measured, not 0 by definition.
 2. Per-round overhead beyond the model's own time with 640x480 RGB frames over loopback:
    client (JPEG encode, msgpack, send, receive) and server (decode, queue, reply).
 3. The same server with 1 and with 8 concurrent sessions.
@@ -143,7 +145,8 @@ def main(argv: list[str] | None = None) -> None:
         args = parser.parse_args(argv)
 
     gaps, physical = handoff_cost(args.episodes, args.lengths)
-    print(f"1. handoff with the reply already there: core l_gap p99 {1e3 * pct(gaps, 99):.3f} ms "
+    print(f"1. handoff with the reply already there: core l_gap p50 {1e3 * pct(gaps, 50):.3f} "
+          f"ms, p99 {1e3 * pct(gaps, 99):.3f} ms "
           f"over {len(gaps)} rounds; physical gap between units over {len(physical)} "
           f"boundaries: p50 {1e3 * pct(physical, 50):.3f} ms, p99 {1e3 * pct(physical, 99):.3f} "
           f"ms, max {1e3 * max(physical):.3f} ms")

@@ -367,3 +367,71 @@ def test_a_hedge_on_a_concurrent_navigator_escapes_a_stalled_request() -> None:
             assert hedges == []
         waits[concurrent] = continuity_metrics(record)["t_wait_after_boot"]
     assert waits[True] < waits[False]
+
+
+def test_a_unit_the_robot_began_after_its_execute_counts_the_hop_as_waiting() -> None:
+    """``UnitDone.t_start``: the robot got the unit later than the core issued it; the core
+    moves the unit's (and its round's) issue there and counts the hop as waiting."""
+    from helpers import runtime as make_runtime
+
+    from livevln.core.events import ReplyReceived, RequestSent, Start, UnitDone
+    from livevln.core.units import FORWARD
+
+    rt = make_runtime("blocking")
+    rt.handle(Start(), 0.0)
+    rt.poll(0.0)
+    rt.handle(RequestSent(0), 0.1)
+    rt.handle(ReplyReceived(0, (FORWARD, FORWARD)), 1.0)
+    rt.poll(1.0)
+    assert rt.record.t_wait == pytest.approx(1.0)
+    rt.handle(UnitDone(0, t_start=1.002), 2.0)
+    unit, first = rt.record.units[0], rt.record.rounds[0]
+    assert unit.t_issue == first.t_issue == pytest.approx(1.002)
+    assert rt.record.t_wait == pytest.approx(1.002)
+    assert first.l_gap == pytest.approx(1.002)
+    rt.poll(2.0)
+    rt.handle(UnitDone(1, t_start=1.5), 3.0)  # before its Execute: ignored
+    assert rt.record.units[1].t_issue == pytest.approx(2.0)
+    assert rt.record.t_wait == pytest.approx(1.002)
+    with pytest.raises(ValueError, match="t_start"):
+        UnitDone(2, t_start=float("nan"))
+
+
+def test_real_time_t_wait_holds_the_drivers_own_dispatch() -> None:
+    """Each unit is issued when the robot's execute() is entered, not when the core's
+    Execute went to the execution thread: the hop between is waiting. Orderings only (a
+    loaded 2-core machine delays threads)."""
+    profile = _steady()
+    episode = generate_route(0, 1, PRESETS["navida"])
+    runtime = Runtime(make_config("livevln", "navida", profile.duration_prior()))
+    issued: dict[int, float] = {}
+    original = runtime.poll
+
+    def poll(now: float) -> list[object]:
+        out = original(now)
+        issued.update((c.seq, now) for c in out if isinstance(c, Execute))
+        return out
+
+    runtime.poll = poll  # type: ignore[method-assign]
+    entered: list[float] = []
+
+    class Stamped(TimedRobot):
+        def execute(self, unit) -> None:  # type: ignore[no-untyped-def]
+            entered.append(driver.now())
+            super().execute(unit)
+
+    scale = 0.2
+    driver = RealtimeDriver(
+        runtime, DelayedNavigator(RouteNavigator(episode.units, 3), profile.for_episode(0, 1),
+                                  scale),
+        Stamped(RouteRobot(), profile.for_episode(0, 1), scale), time_scale=scale)
+    record = driver.run()
+    moving = [u for u in record.units if not u.unit.is_stop]
+    assert len(moving) == len(entered) > 3
+    hops = [u.t_issue - issued[u.seq] for u in moving]
+    assert min(hops) > 0  # the Execute reaches the robot after the core issued it
+    for u, t in zip(moving, entered, strict=True):
+        assert u.t_issue <= t  # stamped just before execute() is entered
+    m = continuity_metrics(record)
+    assert m["t_episode"] == pytest.approx(m["t_execution"] + m["t_wait"], abs=1e-6)
+    assert m["t_wait"] >= sum(hops)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 from livevln.core.units import ActionUnit
@@ -80,9 +81,20 @@ class ReplyFailed:
 
 @dataclass(frozen=True, slots=True)
 class UnitDone:
-    """The unit issued with sequence number ``seq`` has finished executing."""
+    """The unit issued with sequence number ``seq`` has finished executing.
+
+    ``t_start``: when the robot began it, on the core's clock, if the driver knows that to be
+    later than the ``Execute`` (a real-time driver hands the unit to its execution thread, and
+    the robot gets it a millisecond or two later). The core then takes the unit to have
+    started there: the time between is waiting, not execution. None: it started at its
+    ``Execute`` (virtual time)."""
 
     seq: int
+    t_start: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.t_start is not None and not math.isfinite(self.t_start):
+            raise ValueError(f"UnitDone.t_start must be finite, got {self.t_start}")
 
 
 @dataclass(frozen=True, slots=True)

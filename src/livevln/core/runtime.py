@@ -702,11 +702,26 @@ class Runtime:
         if current is None or current.seq != event.seq:
             raise LocalProtocolError(f"UnitDone for seq {event.seq}, which is not executing")
         current.t_done = now
+        if event.t_start is not None:
+            self._started_at(current, min(now, event.t_start))
         self._steps_done += current.unit.steps
         self.durations.observe(current.unit, now - current.t_issue)
         self._rounds[current.source_round].t_done = now
         self._current = None
         self._boundary(now)
+
+    def _started_at(self, unit: UnitRecord, t: float) -> None:
+        """The robot began ``unit`` at ``t``, after its Execute (the driver's dispatch): it
+        stood still until then, so that time is waiting, and the unit (and a round it began)
+        was issued to the robot there."""
+        late = t - unit.t_issue
+        if late <= 0:
+            return
+        rec = self._rounds[unit.source_round]
+        if rec.t_issue == unit.t_issue:
+            rec.t_issue = t
+        unit.t_issue = t
+        self.record.t_wait += late
 
     # ---- the budget's measurements -------------------------------------------------------
 

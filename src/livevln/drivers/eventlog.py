@@ -57,6 +57,8 @@ class EventLog:
     def event(self, t: float, event: Any) -> None:
         """A core event, as it is handed to the core at ``t``."""
         fields = {k: getattr(event, k) for k in ("round", "seq", "reason") if hasattr(event, k)}
+        if getattr(event, "t_start", None) is not None:  # a unit the robot began after its Execute
+            fields["t_start"] = event.t_start
         self.write({"line": "event", "t": t, "event": type(event).__name__, **fields})
 
     def command(self, t: float, command: Any) -> None:

@@ -55,6 +55,7 @@ class _Done:
     seq: int
     t: float
     error: str | None = None
+    t_start: float | None = None  # when robot.execute was entered: what the robot got
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,12 +199,15 @@ class RealtimeDriver:
             seq, unit = item
             if self._ended:  # queued before the episode ended: never started
                 continue
+            # The Execute reaches the robot here, after the core issued it: the core learns
+            # when, and counts the hop as waiting (the robot stood still through it).
+            t_start = self.now()
             try:
                 self.robot.execute(unit)
             except Exception as exc:  # a robot fault ends the episode, it does not hang it
                 self._events.put(_Done(seq, self.now(), f"{type(exc).__name__}: {exc}"))
                 continue
-            self._events.put(_Done(seq, self.now()))
+            self._events.put(_Done(seq, self.now(), t_start=t_start))
 
     def _inference(self) -> None:
         while True:
@@ -388,7 +392,7 @@ class RealtimeDriver:
                 self._feed(Abort(f"robot fault: {item.error}"), item.t)
                 return
             self._steps_done += self.runtime.record.units[item.seq].unit.steps
-            self._feed(UnitDone(item.seq), item.t)
+            self._feed(UnitDone(item.seq, item.t_start), item.t)
         elif isinstance(item, _Sent):
             if item.round in self.runtime.outstanding:
                 self._feed(RequestSent(item.round), item.t)
