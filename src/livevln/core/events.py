@@ -87,10 +87,11 @@ class UnitDone:
 
 @dataclass(frozen=True, slots=True)
 class UnitStarted:
-    """The unit issued as ``seq`` began to run only now: the robot's command path held it
-    since its Execute (a handoff's dead time, ``[motion] handoff_s`` in docs/profiles.md).
-    The time in between counts as waiting, not execution: the unit's and its round's
-    ``t_issue`` move here. A driver whose units start at their Execute never sends it."""
+    """The unit issued as ``seq`` began to run only now: something held it since its Execute
+    (a handoff's dead time, ``[motion] handoff_s`` in docs/profiles.md, in virtual time; the
+    real-time driver's hand-over to its execution thread, a millisecond or two). The robot
+    stood still in between, so that time counts as waiting, not execution: the unit's and its
+    round's ``t_issue`` move here. A driver whose units start at their Execute never sends it."""
 
     seq: int
 

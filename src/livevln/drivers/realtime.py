@@ -23,6 +23,7 @@ from livevln.core.events import (
     Sense,
     Start,
     UnitDone,
+    UnitStarted,
 )
 from livevln.core.records import EpisodeRecord
 from livevln.core.runtime import HEDGE_MAX_OUTSTANDING, Runtime
@@ -58,6 +59,14 @@ class _Done:
 
 
 @dataclass(frozen=True, slots=True)
+class _Started:
+    """``robot.execute`` was entered for unit ``seq``: the Execute reached the robot."""
+
+    seq: int
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
 class _Sent:
     round: int
     t: float
@@ -85,8 +94,8 @@ class _Fault:
 
 
 _STOP = object()
-_RANKS = {_Fault: RANK_SENT, _Sent: RANK_SENT, _Replied: RANK_REPLY, _Streamed: RANK_REPLY,
-          _Done: RANK_DONE}
+_RANKS = {_Fault: RANK_SENT, _Sent: RANK_SENT, _Started: RANK_SENT, _Replied: RANK_REPLY,
+          _Streamed: RANK_REPLY, _Done: RANK_DONE}
 
 
 def interrupt_signal(exc: BaseException) -> signal.Signals:
@@ -198,6 +207,9 @@ class RealtimeDriver:
             seq, unit = item
             if self._ended:  # queued before the episode ended: never started
                 continue
+            # The Execute reaches the robot here, after the core issued it: the core learns
+            # when, and counts the hop as waiting (the robot stood still through it).
+            self._events.put(_Started(seq, self.now()))
             try:
                 self.robot.execute(unit)
             except Exception as exc:  # a robot fault ends the episode, it does not hang it
@@ -389,6 +401,9 @@ class RealtimeDriver:
                 return
             self._steps_done += self.runtime.record.units[item.seq].unit.steps
             self._feed(UnitDone(item.seq), item.t)
+        elif isinstance(item, _Started):
+            if self.runtime.executing == item.seq:  # not cut short by the episode's end
+                self._feed(UnitStarted(item.seq), item.t)
         elif isinstance(item, _Sent):
             if item.round in self.runtime.outstanding:
                 self._feed(RequestSent(item.round), item.t)
