@@ -62,9 +62,13 @@ def test_drive_the_core_traces_an_episode_and_its_metrics() -> None:
     trace = out.splitlines()
     assert trace[0].split() == ["0.00", "Sense", "round", "0,", "continue", "after", "[-]"]
     assert any("End      stopped: navigator reached STOP" in line for line in trace)
-    # The late round 3: a one-step backup from the previous tail, then a halt until its reply.
-    backup = next(i for i, line in enumerate(trace) if "(backup, round 2)" in line)
-    assert "Halt" in trace[backup + 1] and "reply    round 3" in trace[backup + 2]
+    # The late round 3 (3.0 s behind a 1 s guard): at the guard's end its request is already
+    # as old as the longest plausible latency (0.8 s + delta 0.2 s), so no backup covers the
+    # overrun: a halt until its reply. Round 8, still due, is covered by a backup.
+    sense = next(i for i, line in enumerate(trace) if "Sense    round 3" in line)
+    assert "Halt" in trace[sense + 1] and "reply    round 3" in trace[sense + 2]
+    backup = next(i for i, line in enumerate(trace) if "(backup, round 7)" in line)
+    assert "reply    round 8" in trace[backup + 1]
     executed = next(line for line in trace if line.startswith("executed:")).split()[1:]
     assert [s.rstrip("*") for s in executed] == [*"FFFFLLFFFFFRFFFF", "STOP"]
     lines = [line for line in trace if line.startswith("metrics ")]

@@ -58,9 +58,11 @@ def test_persistent_garbage_ends_in_error_with_the_robot_halted() -> None:
     commands = [c for _, c in driver.trace.commands]
     assert isinstance(commands[-1], End) and isinstance(commands[-2], Halt)
     backups = [c for c in commands if isinstance(c, Execute) and c.role is Role.BACKUP]
-    # Backup steps of one old tail, bounded by the cap, then HALT.
+    # Backup units of one old tail, whole as its reply gave them, bounded by the cap, then HALT.
     assert 1 <= len(backups) <= driver.runtime.config.max_backups
-    assert all(c.unit.steps == 1 for c in backups)
-    assert len({c.source_round for c in backups}) == 1
+    tail_round = backups[0].source_round
+    assert {c.source_round for c in backups} == {tail_round}
+    reply = [c.unit for c in commands if isinstance(c, Execute) and c.source_round == tail_round]
+    assert all(c.unit in reply for c in backups)
     assert robot.halts >= 1
     assert set(robot.executed) <= set(EPISODE.primitives)

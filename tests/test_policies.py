@@ -12,7 +12,7 @@ from livevln.core import Runtime, make_config
 from livevln.core.budget import DurationEstimate
 from livevln.core.events import ReplyReceived, ReplyStreamed, RequestSent, Sense, Start, UnitDone
 from livevln.core.policies import Policies, compose
-from livevln.core.policies.backup import NoBackup, StepBackup, UnitBackup
+from livevln.core.policies.backup import NoBackup, StepBackup, UnitBackup, reply_due
 from livevln.core.policies.economy import ECONOMY_MIN_REPLIES, Economy, LoadReports, NoEconomy
 from livevln.core.policies.guard import BudgetGuard, CountGuard, FrozenWindow, WholeGuard
 from livevln.core.policies.hedge import Hedge, NoHedge
@@ -50,18 +50,19 @@ def _running(name: str = "livevln", **overrides: object) -> Runtime:
 COMPOSITIONS = {
     "blocking": (AtEmpty, WholeGuard, CommittedPrefix, Hold, NoBackup),
     "blocking-more-rounds": (AtEmpty, CountGuard, CommittedPrefix, Hold, NoBackup),
-    "livevln": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-no-tail": (AtHandoff, WholeGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-fixed": (AtHandoff, CountGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-unit-backup": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-no-tail": (AtHandoff, WholeGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-fixed": (AtHandoff, CountGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-step-backup": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, StepBackup),
+    "livevln-no-backup": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, NoBackup),
     "lerobot-async": (AtQueueThreshold, WholeGuard, NoPrefix, Replace, NoBackup),
     "rtc-freeze": (EveryUnits, WholeGuard, FrozenPrefix, Replace, NoBackup),
     "lerobot-rtc": (EveryUnits, WholeGuard, FrozenPrefix, Replace, NoBackup),
-    "livevln-srtt": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-jit": (JustInTime, BudgetGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-ours": (JustInTime, BudgetGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-adaptive": (JustInTime, BudgetGuard, CommittedPrefix, Hold, StepBackup),
-    "livevln-fleet": (JustInTime, BudgetGuard, CommittedPrefix, Hold, StepBackup),
+    "livevln-srtt": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-jit": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-ours": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-adaptive": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
+    "livevln-fleet": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
 }
 EXTENSIONS = {  # hedge, refresh, economy, streaming
     "livevln-adaptive": (Hedge, Refresh, NoEconomy, IgnoreStreamed),
@@ -245,20 +246,32 @@ def test_step_backup_takes_one_step_of_the_tail_head() -> None:
     assert rt.tail == (FORWARD, LEFT)  # one step of the two is left
 
 
-def test_step_backup_stops_once_the_reply_is_later_than_plausible() -> None:
+@pytest.mark.parametrize("rule", [StepBackup, UnitBackup])
+@pytest.mark.parametrize("in_row", [0, 1])
+def test_every_backup_the_first_too_only_while_the_reply_is_due(
+        rule: type[StepBackup | UnitBackup], in_row: int) -> None:
+    """The paper's "still covers the overrun" (``reply_due``), checked at the first backup
+    of a miss as at the later ones; ``while_due`` off spends the tail whatever the lateness."""
     rt = _missing("livevln", (FORWARD, LEFT))
-    rt._backups_in_row = 1
-    late = 1.0 + rt.budget.latest_expected() + 1.0
-    assert StepBackup(max_backups=3).backup(rt, late) is None
-    assert StepBackup(max_backups=3, while_due=False).backup(rt, late) is not None
+    rt._backups_in_row = in_row
+    flight = rt._inflight
+    assert flight is not None
+    due = flight.t_sense + rt.budget.latest_expected() - 0.01
+    late = flight.t_sense + rt.budget.latest_expected() + 1.0
+    assert reply_due(rt, due) and not reply_due(rt, late)
+    assert rule(max_backups=3).backup(rt, late) is None
+    assert rt.tail == (FORWARD, LEFT)  # a refused backup takes nothing
+    assert rule(max_backups=3, while_due=False).backup(rt, late) is not None
+    assert rule(max_backups=3).backup(rt, due) is not None
     rt._backups_in_row = 3
-    assert StepBackup(max_backups=3, while_due=False).backup(rt, late) is None
+    assert rule(max_backups=3, while_due=False).backup(rt, late) is None  # the cap
 
 
 def test_unit_backup_takes_the_whole_unit_and_none_is_a_stop() -> None:
     rt = _missing("livevln", (ActionUnit(Kind.FORWARD, 2), LEFT))
     backup = UnitBackup(max_backups=1).backup(rt, 2.0)
     assert backup is not None and backup.unit == ActionUnit(Kind.FORWARD, 2)
+    assert rt.tail == (LEFT,)
     assert UnitBackup(max_backups=1).backup(_missing("livevln", (STOP,)), 2.0) is None
     assert NoBackup().backup(rt, 2.0) is None
 

@@ -72,11 +72,11 @@ def test_simulate_tables_fit_80_columns_and_keep_every_runtime_name(
 def test_piped_output_honours_columns(monkeypatch: pytest.MonkeyPatch,
                                       capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setenv("COLUMNS", "80")
-    assert main(["simulate", "--profile", "navida-g1", "--runtimes", "blocking,livevln-unit-backup",
+    assert main(["simulate", "--profile", "navida-g1", "--runtimes", "blocking,livevln-step-backup",
                  "--episodes", "2"]) == 0
     out = capsys.readouterr().out
     assert max(len(line) for line in out.splitlines()) <= 80
-    assert "livevln-unit-backup" in first_cells(out) and "…" not in out
+    assert "livevln-step-backup" in first_cells(out) and "…" not in out
 
 
 def test_console_width_rules() -> None:
@@ -99,7 +99,7 @@ def test_world_tables_fit_80_columns() -> None:
     pytest.importorskip("mujoco")
     from livevln.eval.bench import BenchConfig, run_bench
 
-    names = ("blocking", "livevln", "livevln-no-tail", "livevln-unit-backup")
+    names = ("blocking", "livevln", "livevln-no-tail", "livevln-step-backup")
     docs, _ = run_bench(BenchConfig(runtimes=names, profiles=("navida-g1",), episodes=1))
     tables = tables_for(docs["navida-g1"])
     assert [t.title.split(" (")[0].split(",")[0] for t in tables] == [

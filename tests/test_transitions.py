@@ -42,7 +42,9 @@ def _running() -> Runtime:
 
 def _backup() -> Runtime:
     rt = _running()
-    rt.handle(UnitDone(0), 1.6)  # guard exhausted before round 1 answered
+    # The guard ends early, before round 1 answered but while its reply is still due (0.6 s
+    # old, due until 0.7 s): a backup covers the overrun.
+    rt.handle(UnitDone(0), 1.1)
     return rt
 
 

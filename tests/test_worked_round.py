@@ -20,8 +20,10 @@ from livevln.core.events import Role
 from livevln.core.units import FORWARD, LEFT, RIGHT, Kind
 
 
-def test_worked_round_with_a_latency_spike() -> None:
-    rt = runtime("livevln", budget=BudgetConfig(delta_s=0.2))
+def _worked_round_until_the_spike(**overrides: object) -> Runtime:
+    """The worked round of DESIGN.md (section 3) up to round 2's request (sent at 1.66 s),
+    which a 1.5 s latency spike makes late."""
+    rt = runtime("livevln", budget=BudgetConfig(delta_s=0.2), **overrides)
     rt.handle(Start(), 0.0)
     (sense,) = rt.poll(0.0)
     assert sense == Sense(0, (), 0.0)  # the bootstrap round: nothing pending
@@ -45,7 +47,28 @@ def test_worked_round_with_a_latency_spike() -> None:
     assert cmds == [Execute(1, FORWARD, 1, Role.GUARD), Sense(2, (FORWARD,), 0.0)]
     assert rt.tail == (LEFT, FORWARD, FORWARD)
     rt.handle(RequestSent(2), 1.66)
+    return rt
 
+
+def test_worked_round_with_a_latency_spike_the_backup_would_not_cover() -> None:
+    """The paper's rule: at the guard's end (2.80 s) round 2's request is 1.14 s old, later
+    than the longest plausible latency (0.52 s seen + delta 0.2 s), so no backup covers the
+    overrun: HALT until the reply, which has nothing to drop."""
+    rt = _worked_round_until_the_spike()
+    rt.handle(UnitDone(1), 2.80)
+    assert rt.poll(2.80) == [Halt("no unit available: waiting for a reply")]
+    assert rt.tail == (LEFT, FORWARD, FORWARD)
+    rt.handle(ReplyReceived(2, (LEFT, FORWARD, FORWARD, RIGHT)), 3.16)
+    assert rt.poll(3.16)[0] == Execute(2, LEFT, 2, Role.GUARD)
+    r2 = rt.record.rounds[2]
+    assert r2.dropped_steps == 0 and r2.l_gap == pytest.approx(0.36)
+    assert rt.record.t_wait == pytest.approx(0.52 + 0.36)
+
+
+def test_worked_round_with_a_latency_spike_and_a_backup() -> None:
+    """The same spike for a runtime that backs up whatever the reply's lateness (the worked
+    round of DESIGN.md; ``backup_while_due`` off, as livevln-adaptive)."""
+    rt = _worked_round_until_the_spike(backup_while_due=False)
     # A 1.5 s spike: the guard ends first, so the first unit of the tail runs as a backup.
     rt.handle(UnitDone(1), 2.80)
     assert rt.poll(2.80) == [Execute(2, LEFT, 1, Role.BACKUP)]

@@ -37,8 +37,9 @@ class GuardRule(enum.Enum):
 class BackupRule(enum.Enum):
     """What the controller executes after a miss, before it halts."""
 
-    STEP = "step"  # the paper: one primitive step of the tail, more only while a reply is due
-    UNIT = "unit"  # the whole first unit of the tail, with no check that a reply is due
+    UNIT = "unit"  # the paper: the tail's first action unit, whole (a NaVIDA chunk, a StreamVLN
+    #                action), more only while a reply is due
+    STEP = "step"  # one primitive step of the tail's first unit (the rule before issue 25)
 
 
 class PrefixMode(enum.Enum):
@@ -157,9 +158,11 @@ class RuntimeConfig:
     guard_units: int = 1  # for GuardRule.COUNT
     keep_tail: bool = True  # hold the unreleased rest of a reply as the revisable tail
     prefix: PrefixMode = PrefixMode.FORCE
-    backup: BackupRule = BackupRule.STEP
-    max_backups: int = 3  # consecutive backups (steps, or units for UNIT) after a miss
-    backup_while_due: bool = True  # STEP: stop backing up once the reply is later than plausible
+    backup: BackupRule = BackupRule.UNIT
+    max_backups: int = 3  # consecutive backups (units, or steps for STEP) after a miss
+    # Every backup, the first too, only while the reply is still due (the paper's "covers the
+    # overrun": backup.reply_due); else HALT. Off: backups through the tail whatever the lateness.
+    backup_while_due: bool = True
     refresh: bool = False  # HOLD: sense again while a reply is held early; a newer one replaces it
     # HOLD with refresh: a round unanswered at the budget's hedge_level quantile is asked again
     # from a fresh observation; whichever reply comes first is the round's (The Tail at Scale).

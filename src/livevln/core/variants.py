@@ -91,15 +91,19 @@ REPLACE_FROZEN: Options = {"apply": ApplyMode.REPLACE, "keep_tail": False,
                           "prefix": PrefixMode.FROZEN}  # the max of the last 10 latencies
 REPLACE_FROZEN_SINCE_RESET: Options = {**REPLACE_FROZEN, "freeze_window": None}
 
-# What a miss does.
+# What a miss does. The paper: "a previously validated one-step backup action [that] still
+# covers the overrun", where for NaVIDA "each action unit is a native controller chunk": one
+# unit of the navigator's grammar, each one (the first too) only while the reply is due.
 HALT: Options = {"max_backups": 0}
-ONE_STEP_WHILE_DUE: Options = {}  # the defaults: one step, up to 3, while the reply is due
-WHOLE_UNIT: Options = {"backup": BackupRule.UNIT, "max_backups": 1}
+ONE_UNIT_WHILE_DUE: Options = {"backup": BackupRule.UNIT}  # up to 3 units, while due
+# The rule before issue 25: one primitive step of a unit (a NaVIDA chunk split), while due.
+ONE_STEP_WHILE_DUE: Options = {"backup": BackupRule.STEP}
 
 
 def through_tail(p: NavigatorPreset) -> Options:
-    """Backups may spend the whole tail: the units a native loop would run from that plan."""
-    return {"backup_while_due": False, "max_backups": p.horizon * p.max_merge}
+    """Backups may spend the whole tail, unit by unit, whatever the reply's lateness: the
+    units a native loop would run from that plan."""
+    return {"backup": BackupRule.UNIT, "backup_while_due": False, "max_backups": p.horizon}
 
 
 # Extensions.
@@ -136,16 +140,18 @@ TABLE: tuple[Variant, ...] = (
             AT_EMPTY, native, HOLD_NO_TAIL, HALT),
     Variant("blocking-more-rounds", "blocking, one unit per round (paper ablation)",
             AT_EMPTY, ONE_UNIT, HOLD_NO_TAIL, HALT),
-    Variant("livevln", "the paper: guard covers EMA latency + delta, revisable tail, one-step "
-                       "backups while the reply is due, then HALT",
-            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln", "the paper: guard covers EMA latency + delta, revisable tail, backups of "
+                       "one action unit while the reply is due, then HALT",
+            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-no-tail", "LiveVLN committing the whole continuation (paper ablation)",
-            AT_HANDOFF, WHOLE, HOLD_NO_TAIL, ONE_STEP_WHILE_DUE),
+            AT_HANDOFF, WHOLE, HOLD_NO_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-fixed", "LiveVLN with a fixed guard of k units (StreamVLN k=2, NaVIDA k=1)",
-            AT_HANDOFF, fixed_k, HOLD_TAIL, ONE_STEP_WHILE_DUE),
-    Variant("livevln-unit-backup", "LiveVLN whose backup is the whole first tail unit, "
-                                   "unchecked (before the paper's one-step rule)",
-            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, WHOLE_UNIT),
+            AT_HANDOFF, fixed_k, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
+    Variant("livevln-step-backup", "LiveVLN whose backup is one primitive step of the first "
+                                   "tail unit (a NaVIDA chunk split; the rule before issue 25)",
+            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+    Variant("livevln-no-backup", "LiveVLN that halts at every miss (no backup)",
+            AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, HALT),
     Variant("lerobot-async",
             "LeRobot async: send when queue/H <= 0.5, latest reply replaces the queue",
             AT_HALF_QUEUE, WHOLE, REPLACE_LATEST, HALT),
@@ -156,12 +162,12 @@ TABLE: tuple[Variant, ...] = (
                            "since the episode's start",
             every_half_chunk, WHOLE, REPLACE_FROZEN_SINCE_RESET, HALT),
     Variant("livevln-srtt", "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
-            AT_HANDOFF, SRTT_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+            AT_HANDOFF, SRTT_BUDGET, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-jit", "ours: just-in-time sensing at the last boundary that still leaves "
                            "psi",
-            JUST_IN_TIME, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+            JUST_IN_TIME, EMA_BUDGET, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-ours", "ours: SRTT budget and just-in-time sensing together",
-            JUST_IN_TIME, SRTT_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
+            JUST_IN_TIME, SRTT_BUDGET, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-adaptive",
             "ours: a latency model of frames and episode time, kept across episodes, its "
             "quantile held to 2% late rounds; just-in-time sensing, refreshes while a reply "

@@ -45,4 +45,4 @@ PAPER_PAIRS: dict[str, dict[str, tuple[str, str]]] = {
 }
 
 # Our ablation rows beside the paper's Table III (no paper numbers).
-OUR_ABLATIONS = ("livevln-unit-backup",)
+OUR_ABLATIONS = ("livevln-step-backup", "livevln-no-backup")

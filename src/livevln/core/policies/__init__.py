@@ -104,7 +104,7 @@ def compose(config: RuntimeConfig) -> Policies:
     if config.max_backups == 0:
         miss = NoBackup()
     elif config.backup is BackupRule.UNIT:
-        miss = UnitBackup(config.max_backups)
+        miss = UnitBackup(config.max_backups, config.backup_while_due)
     else:
         miss = StepBackup(config.max_backups, config.backup_while_due)
     economy: EconomyPolicy = NoEconomy()
