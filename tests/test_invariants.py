@@ -15,7 +15,7 @@ from livevln.adapters.timemodel.profile import Distribution, Profile, UnitTiming
 from livevln.core import BudgetConfig, Phase, Runtime, make_config
 from livevln.core.events import Outcome, Role
 from livevln.core.metrics import continuity_metrics
-from livevln.core.records import EpisodeRecord
+from livevln.core.records import EpisodeRecord, RoundRecord
 from livevln.core.units import FORWARD, STOP, ActionUnit, Kind
 from livevln.core.variants import PRESETS, VARIANTS
 from livevln.drivers.virtual import VirtualDriver
@@ -42,6 +42,16 @@ def profiles(draw: st.DrawFn) -> Profile:
         turn=UnitTiming(draw(st.floats(0.1, 2.0)), draw(st.floats(0.0, 0.5))),
         relative_noise=draw(st.floats(0.0, 0.3)),
     )
+
+
+def _dead_time(profile: Profile, record: EpisodeRecord, r: RoundRecord) -> float:
+    """What a round's gap holds beyond its latency: the profile's handoff dead time
+    ([motion] handoff_s, the command path's), paid when the round's first unit moves (a STOP
+    does not)."""
+    first = next(u for u in record.units if u.source_round == r.round)
+    if profile.motion is None or first.unit.is_stop:
+        return 0.0
+    return profile.motion.handoff_s
 
 
 def check_timeline(record: EpisodeRecord) -> None:
@@ -115,9 +125,13 @@ def test_latency_under_the_guard_means_no_gap_after_the_first_round(
     result = run_episode("livevln", profile, episode, seed=index,
                          budget=BudgetConfig(delta_s=delta))
     rounds = [r for r in result.record.rounds if r.t_issue is not None]
-    assert rounds[0].l_gap == pytest.approx(latency)
-    assert all(r.l_gap == 0.0 for r in rounds[1:])
-    assert result.metrics["n_backup"] == 0 and result.metrics["t_wait_after_boot"] == 0.0
+    # What is left of each gap is the profile's handoff dead time ([motion] handoff_s): the
+    # command path's, paid by every released continuation even with its reply there.
+    dead = [_dead_time(profile, result.record, r) for r in rounds]
+    assert rounds[0].l_gap == pytest.approx(latency + dead[0])
+    assert all(r.l_gap == pytest.approx(d) for r, d in zip(rounds[1:], dead[1:], strict=True))
+    assert result.metrics["n_backup"] == 0
+    assert result.metrics["t_wait_after_boot"] == pytest.approx(sum(dead[1:]))
 
 
 @settings(max_examples=100, deadline=None)
@@ -128,7 +142,7 @@ def test_blocking_gap_is_the_whole_exposed_latency(profile: Profile, index: int)
     for r in record.rounds:
         if r.t_issue is not None:
             assert r.t_empty == pytest.approx(r.t_sense)  # blocking senses when it runs dry
-            assert r.l_gap == pytest.approx(r.l_si)
+            assert r.l_gap == pytest.approx(r.l_si + _dead_time(profile, record, r))
 
 
 class ScriptedNavigator:
