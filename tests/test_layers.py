@@ -124,3 +124,23 @@ def test_serve_and_its_scale_out_import_without_ray_or_fastapi() -> None:
     modules = ("livevln.cli.main, livevln.cli.deploy, livevln.adapters.transport.server, "
                "livevln.adapters.transport.ray_serve")
     assert _heavy_imported(modules, {"ray", "fastapi", "starlette", "uvicorn"}) == []
+
+
+def test_learn_sits_under_the_cli_only() -> None:
+    """``livevln.learn`` (training the learned navigator) may import eval, the world and the
+    adapters; only the CLI may import it, and it imports neither the CLI nor deploy."""
+    for path in (SRC / "learn").rglob("*.py"):
+        for name in _imports(path):
+            assert not name.startswith(("livevln.cli", "livevln.deploy")), (
+                f"{path.relative_to(SRC)}: {name}")
+    for path in SRC.rglob("*.py"):
+        if path.parts[len(SRC.parts)] in ("learn", "cli"):
+            continue
+        for name in _imports(path):
+            assert not name.startswith("livevln.learn"), f"{path.relative_to(SRC)}: {name}"
+
+
+def test_learned_navigator_imports_without_torch() -> None:
+    """torch is loaded when a checkpoint is, not when the adapter is imported."""
+    heavy = {"torch", "mujoco", "skfmm"}
+    assert _heavy_imported("livevln.adapters.navigators.learned", heavy) == []

@@ -31,6 +31,7 @@ from livevln.deploy.motion import (
 from livevln.drivers.virtual import VirtualDriver
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics, path_deviation, resample
+from livevln.ports.navigator import Navigator
 from livevln.world.episodes import Episode, check_start
 from livevln.world.metrics import navigation_metrics
 from livevln.world.navmesh import GeodesicField, geodesic_field
@@ -130,12 +131,14 @@ def run_world_episode(
     motion: MotionMode = MotionMode.DISCRETE,
     base: str = "units",
     carried: Carried | None = None,
+    navigator: Navigator | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
     """One episode; returns its metrics (continuity, task and motion), rounds, units,
     trajectory and speed trace. ``base`` is one of ``BASES``; the velocity base needs a
     profile with ``[motion]`` and adds ``path_deviation`` to the metrics. ``carried``: the
-    session's latency models (``Carried``), for a runtime that keeps its own."""
+    session's latency models (``Carried``), for a runtime that keeps its own. ``navigator``:
+    one to run instead of the oracle (a learned one reads the frames ``cache`` renders)."""
     check_base(base)
     world = cache.world(episode)
     check_start(episode, world)
@@ -145,8 +148,9 @@ def run_world_episode(
     preset = PRESETS[profile.navigator]
     config = runtime_config(runtime_name, profile, motion, **overrides)
     runtime = Runtime(config, budget=carried_budget(carried, runtime_name, config))
-    navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
-                                seed=noise_seed, plan=plan)
+    if navigator is None:
+        navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
+                                    seed=noise_seed, plan=plan)
     timing = profile.for_episode(seed, index)
     if base == "velocity":
         return _on_velocity_base(runtime, navigator, timing, profile, episode, index, cache,
@@ -163,7 +167,7 @@ def run_world_episode(
     return entry
 
 
-def _on_velocity_base(runtime: Runtime, navigator: OracleNavigator, timing: ProfileTiming,
+def _on_velocity_base(runtime: Runtime, navigator: Navigator, timing: ProfileTiming,
                       profile: Profile, episode: Episode, index: int, cache: WorldCache,
                       motion: MotionMode, field: GeodesicField) -> dict[str, Any]:
     """The episode on the world's velocity base, stepped in virtual time: task metrics and
