@@ -114,24 +114,18 @@ def check_outputs(args: argparse.Namespace) -> None:
     if args.command in OUT_FOLDERS:
         check_links(args.out, "--out")
         check_folder(args.out, "--out")
-    elif args.command == "simulate":
+    elif args.command in ("simulate", "fleet"):
         if args.json is not None:
             check_file(args.json, "--json", "a JSON file", _is_json)
         if args.report is not None:
             from livevln.adapters.extras import require
 
-            require("matplotlib", "simulate --report")
+            require("matplotlib", f"{args.command} --report")
             check_links(args.report, "--report")
-            check_report_folder(args.report, "--report")
-    elif args.command == "fleet":
-        if args.json is not None:
-            check_file(args.json, "--json", "a JSON file", _is_json)
-        if args.report is not None:
-            from livevln.adapters.extras import require
-
-            require("matplotlib", "fleet --report")
-            check_links(args.report, "--report")
-            check_report_folder(args.report, "--report", FLEET_REPORT_MARK, "fleet")
+            if args.command == "fleet":
+                check_report_folder(args.report, "--report", FLEET_REPORT_MARK, "fleet")
+            else:
+                check_report_folder(args.report, "--report")
     elif args.command == "episodes":
         check_file(args.out, "--out", "a gzip episode file", _is_gzip)
     elif args.command == "report":
