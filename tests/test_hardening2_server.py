@@ -14,10 +14,8 @@ import asyncio.sslproto
 import contextlib
 import gc
 import io
-import shutil
 import signal
 import socket
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -26,6 +24,7 @@ from typing import Any
 
 import msgpack
 import pytest
+from helpers import make_certificate
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
@@ -49,7 +48,6 @@ from livevln.ports.navigator import NavRequest, Observation
 
 PRESET = PRESETS["navida"]
 TOKEN = "tok"
-OPENSSL = shutil.which("openssl")
 # A TLS record header announcing 512 bytes of handshake, a ClientHello's first bytes: the
 # server's TLS layer waits for the rest, which never comes.
 CLIENT_HELLO_START = bytes.fromhex("16030102000100" "01fc" "0303")
@@ -69,16 +67,7 @@ def _live_tls_layers() -> int:
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    if OPENSSL is None:
-        pytest.skip("needs the openssl command line")
-    folder = tmp_path_factory.mktemp("tls")
-    cert, key = folder / "server.crt", folder / "server.key"
-    subprocess.run([OPENSSL, "req", "-x509", "-newkey", "ec", "-pkeyopt",
-                    "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(key), "-out",
-                    str(cert), "-days", "2", "-subj", "/CN=livevln-test",
-                    "-addext", "subjectAltName=IP:127.0.0.1"],
-                   check=True, capture_output=True, timeout=30)
-    return cert, key
+    return make_certificate(tmp_path_factory.mktemp("tls"))
 
 
 def _wss_hello(url: str, cert: Path) -> Any:

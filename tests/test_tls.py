@@ -12,13 +12,13 @@ import contextlib
 import logging
 import shutil
 import socket
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from helpers import make_certificate
 
 from livevln.adapters.navigators.remote import RemoteConfig, RemoteNavigator, ServerError
 from livevln.adapters.navigators.served import null_factory
@@ -34,17 +34,6 @@ pytestmark = pytest.mark.skipif(OPENSSL is None, reason="needs the openssl comma
 PRESET = PRESETS["navida"]
 TOKEN = "s3cret-token-on-the-wire"
 REQUEST = NavRequest(0, Observation(0, 0.0, {"pose": [0.0, 0.0, 0.0]}, 0))
-
-
-def make_certificate(folder: Path, name: str = "server") -> tuple[Path, Path]:
-    """A self-signed EC certificate for 127.0.0.1 and localhost, valid for two days."""
-    cert, key = folder / f"{name}.crt", folder / f"{name}.key"
-    subprocess.run([str(OPENSSL), "req", "-x509", "-newkey", "ec", "-pkeyopt",
-                    "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(key), "-out",
-                    str(cert), "-days", "2", "-subj", "/CN=livevln-test",
-                    "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
-                   check=True, capture_output=True, timeout=30)
-    return cert, key
 
 
 @pytest.fixture(scope="module")

@@ -70,7 +70,7 @@ def test_a_wss_run_end_to_end_through_the_commands(tmp_path: Path) -> None:
 
     if shutil.which("openssl") is None:
         pytest.skip("needs the openssl command line")
-    from test_tls import make_certificate
+    from helpers import make_certificate
 
     cert, key = make_certificate(tmp_path)
     token_file = tmp_path / "token"
