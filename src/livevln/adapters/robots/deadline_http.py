@@ -64,10 +64,8 @@ def deadline_response(host: str, port: int, method: str, path: str, body: bytes 
     try:
         conn.request(method, path, body=body, headers=dict(headers))
         yield conn.getresponse()
-    except TimeoutError as exc:  # the reads' timeouts included: was the server sending?
-        if isinstance(exc, DeadlinePassed):
-            raise DeadlinePassed(conn.received > 0) from None
-        raise DeadlinePassed(conn.received > 0) from exc
+    except TimeoutError:  # the reads' timeouts included: was the server sending?
+        raise DeadlinePassed(conn.received > 0) from None
     finally:
         conn.release()
 
