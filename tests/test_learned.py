@@ -48,17 +48,42 @@ def test_train_split_is_disjoint_from_the_val_splits() -> None:
         assert set(TRAIN_SCENES).isdisjoint(scenes)
 
 
+def test_lunges_reach_walls_and_the_expert_labels_them_without_pushing_on() -> None:
+    """The expert keeps clear of walls; lunges drive into them, the next frame says ``bumped``,
+    and the expert's label there is never another forward step (nor with a forced prefix
+    into the wall)."""
+    from livevln.adapters.navigators.learned import FRAME_H, FRAME_W, PAD
+    from livevln.core.units import Kind
+    from livevln.learn.data import TRAIN_SCENES, roll_out, train_episodes
+    from livevln.world.sim import World
+
+    episodes = train_episodes(TRAIN_SCENES[:1], per_scene=3)
+    world = World.from_seed(episodes[0].scene_seed, width=FRAME_W, height=FRAME_H)
+    rng = random.Random(3)
+    try:
+        plain = [roll_out(world, ep, None, rng) for ep in episodes]
+        lunged = [roll_out(world, ep, None, rng, lunge=0.2) for ep in episodes]
+    finally:
+        world.close()
+    assert sum(sum(r.bumped) for r in plain) == 0
+    assert sum(sum(r.bumped) for r in lunged) > 0
+    for r in lunged:
+        for bumped, target in zip(r.bumped, r.target, strict=True):
+            if bumped and target[0, 0] != PAD:
+                assert token_unit(int(target[0, 0])).kind is not Kind.FORWARD
+
+
 def test_a_tiny_navigator_trains_in_seconds_and_beats_a_random_policy(tmp_path: Path) -> None:
-    """Expert roll-outs on 2 train scenes, 150 steps of behaviour cloning: the held-out units
-    agree with the expert far more often than chance, and in the world the policy gets closer
-    to the goal than a random one does."""
+    """Expert roll-outs on 2 train scenes, 200 steps of behaviour cloning; then, on the states
+    of episodes it was not trained on, its units (each predicted after the expert's previous
+    ones, under every conditioning) agree with the expert's far more often than a random
+    policy's do (1 in 10 unit tokens) and more often than the best constant answer does (the
+    train labels' most common unit), so it reads its frames. How far it gets in the world is
+    the bench's to measure, at full size."""
     pytest.importorskip("torch")
-    from livevln.adapters.navigators.learned import LearnedNavigator
+    from livevln.adapters.navigators.learned import FRAME_H, FRAME_W, N_TOKENS, PAD
     from livevln.learn.data import (
-        FRAME_H,
-        FRAME_W,
         TRAIN_SCENES,
-        Expert,
         read_shards,
         roll_out,
         train_episodes,
@@ -68,50 +93,30 @@ def test_a_tiny_navigator_trains_in_seconds_and_beats_a_random_policy(tmp_path: 
     from livevln.learn.train import evaluate_loss, fit
     from livevln.world.sim import World
 
-    episodes = train_episodes(TRAIN_SCENES[:2], per_scene=5)
-    vocab = vocabulary(episodes)
-    rng = random.Random(0)
-    train, held = [], []
-    for i, episode in enumerate(episodes):
-        world = World.from_seed(episode.scene_seed, width=FRAME_W, height=FRAME_H)
-        (held if i % 5 == 4 else train).append(roll_out(world, episode, None, rng, explore=0.1))
-        world.close()
+    per_scene = 6
+    episodes = train_episodes(TRAIN_SCENES[:2], per_scene=per_scene)
+    seen = [ep for i, ep in enumerate(episodes) if i % per_scene < 4]
+    unseen = [ep for i, ep in enumerate(episodes) if i % per_scene >= 4]
+    vocab = vocabulary(seen)
+    worlds = {ep.scene_seed: World.from_seed(ep.scene_seed, width=FRAME_W, height=FRAME_H)
+              for ep in episodes}
+    try:
+        rng = random.Random(0)
+        train = [roll_out(worlds[ep.scene_seed], ep, None, rng, explore=0.1) for ep in seen]
+        held = [roll_out(worlds[ep.scene_seed], ep, None, rng) for ep in unseen]
+    finally:
+        for world in worlds.values():
+            world.close()
     write_shard(tmp_path / "train.npz", train, vocab)
     write_shard(tmp_path / "held.npz", held, vocab)
     data = read_shards([tmp_path / "train.npz"], 32, 24, 1)
-    model, _ = fit(data, vocab, steps=150, batch=32, lr=3e-3, history=1, log_every=1000)
-    held_out = evaluate_loss(model, read_shards([tmp_path / "held.npz"], 32, 24, 1))
-    assert held_out["unit_acc"] > 0.3, held_out  # chance: 1 in 10 unit tokens
+    held_data = read_shards([tmp_path / "held.npz"], 32, 24, 1)
+    model, _ = fit(data, vocab, steps=200, batch=32, lr=3e-3, history=1, log_every=1000)
+    held_out = evaluate_loss(model, held_data)
 
-    def progress(act: str) -> float:
-        """Mean fraction of the geodesic distance covered in 40 units, over the episodes."""
-        navigator = LearnedNavigator(model, vocab, prefix=False)
-        from livevln.ports.navigator import NavRequest, Observation
+    counts = np.bincount(data.target[data.target != PAD], minlength=N_TOKENS)
+    labels = held_data.target[held_data.target != PAD]
+    constant = float((labels == counts.argmax()).mean())
+    assert held_out["unit_acc"] > 0.3, held_out  # random: 0.1
+    assert held_out["unit_acc"] > constant + 0.05, (held_out, constant)
 
-        covered = []
-        pick = random.Random(1)
-        for episode in episodes[:6]:
-            world = World.from_seed(episode.scene_seed, width=FRAME_W, height=FRAME_H)
-            world.place(episode.start)
-            expert = Expert(world, episode.goal)
-            start = expert.shortest(episode.start.x, episode.start.y)
-            navigator.reset()
-            for index in range(40):
-                if act == "learned":
-                    rgb, depth = world.render()
-                    request = NavRequest(index, Observation(index, 0.0, {"rgb": rgb,
-                                                                         "depth": depth}),
-                                         instruction=episode.instruction)
-                    units = navigator.infer(request).units
-                    unit = units[0] if units else UNITS[0]
-                else:
-                    unit = pick.choice(UNITS[:-1])
-                if unit.is_stop:
-                    break
-                world.execute(unit)
-            covered.append(1 - expert.shortest(world.pose.x, world.pose.y) / start)
-            world.close()
-        return sum(covered) / len(covered)
-
-    learned, randomly = progress("learned"), progress("random")
-    assert learned > randomly + 0.1, (learned, randomly)

@@ -1,8 +1,10 @@
 """Training data for the learned navigator: a train split, the noiseless geodesic expert that labels
 states, rolled-out episodes rendered small, and the .npz shards they are written to and read from.
 
-A state is one rendered frame (RGB and quantized depth at ``FRAME_W`` x ``FRAME_H``), its place in
-its episode (for the history frames before it), the instruction, and the expert's labels for
+A state is one rendered frame (RGB and quantized depth at ``FRAME_W`` x ``FRAME_H``), its
+``bumped`` flag (the last primitive step before it hit something, as ``SimRobot`` reports it),
+its place in its episode (for the history frames before it), the instruction, and the expert's
+labels for
 three conditionings: no prefix (skip mode), and a forced prefix of one and of two units (the
 behaviour policy's own next units: the expert's in behaviour cloning, the learner's in DAgger),
 each followed by the expert's ``horizon`` units from the pose that prefix leads to.
@@ -37,12 +39,23 @@ from livevln.world.episodes import SPLITS, Episode, generate_split
 from livevln.world.navmesh import geodesic_field
 from livevln.world.sim import Pose, World
 
-TRAIN_SCENES = range(5000, 5400)
+TRAIN_SCENES = range(5000, 5700)
 """The train split's scene ids: generated like val_seen (0-19) and val_unseen (1000-1019), and
 disjoint from both."""
 assert all(set(TRAIN_SCENES).isdisjoint(s) for s in SPLITS.values())
+BC_SCENES = TRAIN_SCENES[:400]
+"""The scenes behaviour cloning rolls the expert out on; DAgger's rounds get fresh ones."""
+DAGGER_ROUND_SCENES = 100
 
-FRAME_W, FRAME_H = 128, 96
+
+def dagger_scenes(round_: int) -> range:
+    """The fresh train scenes of DAgger round ``round_`` (1, 2, 3): 100 each, after BC's."""
+    first = len(BC_SCENES) + DAGGER_ROUND_SCENES * (round_ - 1)
+    if round_ < 1 or first + DAGGER_ROUND_SCENES > len(TRAIN_SCENES):
+        raise ValueError(f"DAgger round {round_} has no fresh train scenes (rounds 1 to "
+                         f"{(len(TRAIN_SCENES) - len(BC_SCENES)) // DAGGER_ROUND_SCENES})")
+    return TRAIN_SCENES[first:first + DAGGER_ROUND_SCENES]
+
 PREFIXES = (0, 1, 2)  # forced-prefix lengths labelled at every state
 HORIZON = PRESETS["navida"].horizon
 WORDS = 48
@@ -65,14 +78,16 @@ class Expert:
         self.oracle = OracleNavigator(world, shortest, PRESETS["navida"], NOISELESS, plan=clear)
         self.shortest = shortest
 
-    def answer(self, pose: Pose, prefix: Sequence[ActionUnit] = ()) -> tuple[ActionUnit, ...]:
-        request = NavRequest(round=0, observation=Observation(0, 0.0, {"pose": pose}),
+    def answer(self, pose: Pose, prefix: Sequence[ActionUnit] = (), bumped: bool = False
+               ) -> tuple[ActionUnit, ...]:
+        frame = {"pose": pose, "bumped": bumped}
+        request = NavRequest(round=0, observation=Observation(0, 0.0, frame),
                              pending=tuple(prefix))
         return self.oracle.infer(request).units
 
 
-# A behaviour policy: (state index in the episode, pose, rgb, depth) -> its next units.
-Behaviour = Callable[[int, Pose, npt.NDArray[np.uint8], npt.NDArray[np.float32]],
+# A behaviour policy: (state index in the episode, pose, rgb, depth, bumped) -> its next units.
+Behaviour = Callable[[int, Pose, npt.NDArray[np.uint8], npt.NDArray[np.float32], bool],
                      tuple[ActionUnit, ...]]
 
 
@@ -86,6 +101,7 @@ class Rollout:
     depth: list[npt.NDArray[np.uint8]] = field(default_factory=list)
     prefix: list[npt.NDArray[np.int8]] = field(default_factory=list)  # [len(PREFIXES), 3]
     target: list[npt.NDArray[np.int8]] = field(default_factory=list)  # [len(PREFIXES), H]
+    bumped: list[bool] = field(default_factory=list)
     stopped: bool = False
     success: bool = False
     steps: int = 0
@@ -102,27 +118,43 @@ RANDOM_UNITS = (ActionUnit(Kind.TURN_LEFT, 2), ActionUnit(Kind.TURN_RIGHT, 2),
                 ActionUnit(Kind.TURN_RIGHT, 1))
 
 
+def execute(world: World, unit: ActionUnit) -> bool:
+    """Run ``unit`` a primitive at a time; whether its last primitive hit something (what
+    ``SimRobot`` reports as ``bumped`` in the next frame)."""
+    bumped = False
+    for prim in unit.primitives():
+        before = world.collisions
+        world.execute(prim)
+        bumped = world.collisions > before
+    return bumped
+
+
 def roll_out(world: World, episode: Episode, behaviour: Behaviour | None, rng: random.Random,
-             *, explore: float = 0.0, beta: float = 0.0, max_units: int = 150) -> Rollout:
+             *, explore: float = 0.0, lunge: float = 0.0, beta: float = 0.0,
+             max_units: int = 150, max_stall: int = 6) -> Rollout:
     """Run one episode, one unit per state, labelling every state with the expert.
 
     ``behaviour`` None follows the expert; otherwise the expert still acts with probability
     ``beta`` (DAgger's mixture; the behaviour sees every frame either way). With probability
     ``explore`` the unit executed is a random one instead (the expert's labels still say how to
-    recover: DART-style noise)."""
+    recover: DART-style noise); with probability ``lunge`` the next units are forward steps until
+    one hits something (at most 8), so that states against walls, ``bumped`` set, get labels (the
+    expert keeps clear of walls and never reaches them itself). The episode ends after
+    ``max_stall`` bumped states in a row: a learner pushing into a wall adds nothing more."""
     expert = Expert(world, episode.goal)
     world.place(episode.start)
     world.reseed(rng.randrange(1 << 30))
     out = Rollout(episode.episode_id, episode.instruction)
+    bumped, stall, lunging = False, 0, 0
     for index in range(max_units):
         pose = world.pose
         t0 = time.perf_counter()
         rgb, depth = world.render(pose)
         assert depth is not None
         t1 = time.perf_counter()
-        own = expert.answer(pose)
+        own = expert.answer(pose, bumped=bumped)
         t2 = time.perf_counter()
-        plan = own if behaviour is None else behaviour(index, pose, rgb, depth)
+        plan = own if behaviour is None else behaviour(index, pose, rgb, depth, bumped)
         if behaviour is not None and rng.random() < beta:
             plan = own
         t3 = time.perf_counter()
@@ -131,7 +163,8 @@ def roll_out(world: World, episode: Episode, behaviour: Behaviour | None, rng: r
         for k in PREFIXES:
             forced = tuple(moving[:k])
             prefixes.append(_tokens(forced, max(PREFIXES) + 1))
-            targets.append(_tokens(own if not forced else expert.answer(pose, forced), HORIZON))
+            targets.append(_tokens(own if not forced else expert.answer(pose, forced, bumped),
+                                   HORIZON))
         t4 = time.perf_counter()
         out.seconds["render"] += t1 - t0
         out.seconds["label"] += (t2 - t1) + (t4 - t3)
@@ -139,13 +172,23 @@ def roll_out(world: World, episode: Episode, behaviour: Behaviour | None, rng: r
         out.depth.append(quantize_depth(depth))
         out.prefix.append(np.stack(prefixes))
         out.target.append(np.stack(targets))
+        out.bumped.append(bumped)
+        stall = stall + 1 if bumped else 0
+        if stall >= max_stall:
+            break
         unit = plan[0] if plan else own[0]
-        if rng.random() < explore:
+        if lunging == 0 and rng.random() < lunge:
+            lunging = 8
+        if lunging:
+            unit, lunging = ActionUnit(Kind.FORWARD), lunging - 1
+        elif rng.random() < explore:
             unit = rng.choice(RANDOM_UNITS)
         if unit.is_stop:
             out.stopped = True
             break
-        world.execute(unit)
+        bumped = execute(world, unit)
+        if bumped:
+            lunging = 0
         out.steps += unit.steps
     out.success = out.stopped and expert.shortest(world.pose.x, world.pose.y) <= episode.goal_radius
     return out
@@ -168,6 +211,7 @@ def write_shard(path: Path, rollouts: Sequence[Rollout], vocab: Sequence[str]) -
         depth=np.stack([f for r in rollouts for f in r.depth]),
         prefix=np.stack([p for r in rollouts for p in r.prefix]),
         target=np.stack([t for r in rollouts for t in r.target]),
+        bumped=np.array([b for r in rollouts for b in r.bumped], dtype=np.bool_),
         episode=np.array([i for i, r in enumerate(rollouts) for _ in r.rgb], dtype=np.int32),
         step=np.array([j for r in rollouts for j in range(len(r.rgb))], dtype=np.int32),
         words=np.stack([word_ids(r.instruction, vocab, WORDS) for r in rollouts]),
@@ -178,12 +222,14 @@ def write_shard(path: Path, rollouts: Sequence[Rollout], vocab: Sequence[str]) -
 
 @dataclass
 class Dataset:
-    """Shards loaded for training: model-sized planes, each state's history indices, words and
-    labels, all in memory."""
+    """Shards loaded for training: model-sized planes (uint8, as stored: a quarter of the
+    memory of floats), each state's history indices, bumped flags, words and labels, all in
+    memory."""
 
-    frames: npt.NDArray[np.float32]  # [N, 4, h, w]
+    frames: npt.NDArray[np.uint8]  # [N, 4, h, w]
     history: npt.NDArray[np.int64]  # [N, T]: indices into frames, oldest first, current last
     words: npt.NDArray[np.int64]  # [N, WORDS]
+    bumped: npt.NDArray[np.float32]  # [N]: 1 where the last step before the state hit something
     prefix: npt.NDArray[np.int64]  # [N, len(PREFIXES), 3]
     target: npt.NDArray[np.int64]  # [N, len(PREFIXES), H]
 
@@ -192,13 +238,15 @@ class Dataset:
 
 
 def read_shards(paths: Sequence[Path], width: int, height: int, history: int) -> Dataset:
-    frames, hist, words, prefix, target = [], [], [], [], []
+    frames, hist, words, bumped, prefix, target = [], [], [], [], [], []
     base = 0
     for path in paths:
         with np.load(path) as z:
             rgb, depth, step = z["rgb"], z["depth"], z["step"]
-            frames.append(np.stack([planes(rgb[i], depth[i], width, height)
-                                    for i in range(len(rgb))]))
+            frames.append(np.stack([
+                np.round(planes(rgb[i], depth[i], width, height) * 255).astype(np.uint8)
+                for i in range(len(rgb))]))
+            bumped.append(z["bumped"].astype(np.float32))
             offsets = np.arange(history, -1, -1)  # T-1 .. 0 states back
             back = np.minimum(step[:, None], offsets[None, :])
             hist.append(base + np.arange(len(rgb))[:, None] - back)
@@ -207,7 +255,7 @@ def read_shards(paths: Sequence[Path], width: int, height: int, history: int) ->
             target.append(z["target"].astype(np.int64))
             base += len(rgb)
     return Dataset(np.concatenate(frames), np.concatenate(hist), np.concatenate(words),
-                   np.concatenate(prefix), np.concatenate(target))
+                   np.concatenate(bumped), np.concatenate(prefix), np.concatenate(target))
 
 
 def vocabulary(episodes: Iterable[Episode]) -> list[str]:
@@ -224,4 +272,5 @@ def measure(rollouts: Sequence[Rollout]) -> dict[str, Any]:
     return {"episodes": len(rollouts), "states": states,
             "render_fps": states / render if render else math.inf,
             "label_per_s": states / label if label else math.inf,
-            "expert_sr": sum(r.success for r in rollouts) / max(1, len(rollouts))}
+            "expert_sr": sum(r.success for r in rollouts) / max(1, len(rollouts)),
+            "bumped_states": sum(sum(r.bumped) for r in rollouts)}

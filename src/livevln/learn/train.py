@@ -21,15 +21,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from livevln.adapters.navigators.learned import BOS, PAD, LearnedNavigator
+from livevln.adapters.navigators.learned import BOS, FRAME_H, FRAME_W, PAD, LearnedNavigator
 from livevln.core.units import ActionUnit
 from livevln.learn.data import (
-    FRAME_H,
-    FRAME_W,
+    BC_SCENES,
     PREFIXES,
-    TRAIN_SCENES,
     Dataset,
     Rollout,
+    dagger_scenes,
     measure,
     read_shards,
     roll_out,
@@ -43,7 +42,8 @@ from livevln.world.sim import Pose, World
 
 
 def collect(episodes: Sequence[Episode], out: Path, name: str, vocab: Sequence[str], *,
-            seed: int = 0, explore: float = 0.1, navigator: LearnedNavigator | None = None,
+            seed: int = 0, explore: float = 0.1, lunge: float = 0.0,
+            navigator: LearnedNavigator | None = None,
             beta: float = 0.0, shard_episodes: int = 100) -> dict[str, Any]:
     """Roll ``episodes`` out (the expert, or ``navigator`` mixed with the expert by ``beta``),
     label every state and write shards ``out/name-NNN.npz``."""
@@ -59,7 +59,8 @@ def collect(episodes: Sequence[Episode], out: Path, name: str, vocab: Sequence[s
                 world.close()
             world = World.from_seed(episode.scene_seed, width=FRAME_W, height=FRAME_H)
         behaviour = None if navigator is None else _behaviour(navigator, episode)
-        rollout = roll_out(world, episode, behaviour, rng, explore=explore, beta=beta)
+        rollout = roll_out(world, episode, behaviour, rng, explore=explore, lunge=lunge,
+                           beta=beta)
         rollouts.append(rollout)
         batch.append(rollout)
         if len(batch) == shard_episodes:
@@ -78,9 +79,10 @@ def _behaviour(navigator: LearnedNavigator, episode: Episode) -> Any:
     """The learner as a behaviour policy: skip mode, one frame per state."""
     navigator.reset()
 
-    def act(index: int, pose: Pose, rgb: Any, depth: Any) -> tuple[ActionUnit, ...]:
-        request = NavRequest(index, Observation(index, float(index), {"rgb": rgb,
-                                                                      "depth": depth}),
+    def act(index: int, pose: Pose, rgb: Any, depth: Any, bumped: bool
+            ) -> tuple[ActionUnit, ...]:
+        frame = {"rgb": rgb, "depth": depth, "bumped": bumped}
+        request = NavRequest(index, Observation(index, float(index), frame),
                              instruction=episode.instruction)
         reply = navigator.infer(request)
         return reply.units
@@ -89,8 +91,9 @@ def _behaviour(navigator: LearnedNavigator, episode: Episode) -> Any:
 
 
 def batch_tensors(data: Dataset, rows: npt.NDArray[np.int64], rng: np.random.Generator,
-                  skip_only: bool = False) -> tuple[Any, Any, Any, Any]:
-    """frames [B, T, 4, h, w], words, decoder inputs and targets (PAD where not scored)."""
+                  skip_only: bool = False) -> tuple[Any, Any, Any, Any, Any]:
+    """frames [B, T, 4, h, w] (0..1), words, bumped, decoder inputs and targets (PAD where
+    not scored)."""
     import torch
 
     k = np.zeros(len(rows), dtype=np.int64) if skip_only else rng.integers(
@@ -105,9 +108,9 @@ def batch_tensors(data: Dataset, rows: npt.NDArray[np.int64], rng: np.random.Gen
         inputs[i, :len(seq) - 1] = seq[:-1]
         start = len(prefix)  # logits at position j predict seq[j + 1]
         labels[i, start:start + len(target)] = target
-    frames = torch.from_numpy(data.frames[data.history[rows]])
-    return (frames, torch.from_numpy(data.words[rows]), torch.from_numpy(inputs),
-            torch.from_numpy(labels))
+    frames = torch.from_numpy(data.frames[data.history[rows]]).float().div_(255.0)
+    return (frames, torch.from_numpy(data.words[rows]), torch.from_numpy(data.bumped[rows]),
+            torch.from_numpy(inputs), torch.from_numpy(labels))
 
 
 def fit(data: Dataset, vocab: Sequence[str], *, steps: int, batch: int = 64, lr: float = 2e-3,
@@ -133,8 +136,8 @@ def fit(data: Dataset, vocab: Sequence[str], *, steps: int, batch: int = 64, lr:
     running, correct, scored = 0.0, 0, 0
     for step in range(steps):
         rows = rng.integers(0, len(data), batch)
-        frames, words, inputs, labels = batch_tensors(data, rows, rng)
-        logits = model(frames, words, inputs)
+        frames, words, bumped, inputs, labels = batch_tensors(data, rows, rng)
+        logits = model(frames, words, bumped, inputs)
         loss = loss_fn(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
         optimiser.zero_grad()
         loss.backward()
@@ -166,8 +169,8 @@ def evaluate_loss(model: Any, data: Dataset, batch: int = 256, seed: int = 1) ->
     with torch.no_grad():
         for start in range(0, len(data), batch):
             rows = np.arange(start, min(len(data), start + batch))
-            frames, words, inputs, labels = batch_tensors(data, rows, rng)
-            logits = model(frames, words, inputs)
+            frames, words, bumped, inputs, labels = batch_tensors(data, rows, rng)
+            logits = model(frames, words, bumped, inputs)
             total += float(loss_fn(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1)))
             mask = labels != PAD
             correct += int((logits.argmax(-1)[mask] == labels[mask]).sum())
@@ -216,7 +219,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     d.add_argument("--out", type=Path, required=True)
     d.add_argument("--scenes", type=int, default=100, help="the first N train scenes")
     d.add_argument("--per-scene", type=int, default=5)
-    d.add_argument("--explore", type=float, default=0.1)
+    d.add_argument("--explore", type=float, default=0.1,
+                   help="chance that a unit is a random one (DART-style noise)")
+    d.add_argument("--lunge", type=float, default=0.03,
+                   help="chance of driving forward until something is hit (wall states)")
     f = sub.add_parser("fit", help="behaviour cloning on every shard of --data")
     f.add_argument("--data", type=Path, required=True)
     f.add_argument("--out", type=Path, required=True, help="checkpoint (.pt)")
@@ -245,11 +251,12 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     torch.set_num_threads(1)
     if args.command == "data":
-        episodes = train_episodes(TRAIN_SCENES[:args.scenes], args.per_scene)
+        episodes = train_episodes(BC_SCENES[:args.scenes], args.per_scene)
         vocab = vocabulary(episodes)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "vocab.json").write_text(json.dumps(vocab))
-        stats = collect(episodes, args.out, "bc", vocab, explore=args.explore)
+        stats = collect(episodes, args.out, "bc", vocab, explore=args.explore,
+                        lunge=args.lunge)
         print(json.dumps(stats))
     elif args.command == "fit":
         vocab = json.loads((args.data / "vocab.json").read_text())
@@ -273,8 +280,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     elif args.command == "dagger":
         vocab = json.loads((args.data / "vocab.json").read_text())
         navigator = LearnedNavigator.from_checkpoint(args.model, prefix=False)
-        first = 100 * args.round  # fresh train scenes each round (BC takes the first 100)
-        episodes = train_episodes(TRAIN_SCENES[first:first + args.scenes], args.per_scene)
+        episodes = train_episodes(dagger_scenes(args.round)[:args.scenes], args.per_scene)
         stats = collect(episodes, args.data, f"dagger{args.round}", vocab, explore=0.0,
                         navigator=navigator, beta=args.beta)
         print(json.dumps(stats))

@@ -1,8 +1,9 @@
 """The learned navigator: a small NaVIDA-like network trained in the embedded world, behind the
 Navigator port (torch is imported only when a checkpoint is loaded).
 
-What it reads: ``frame["rgb"]`` (H, W, 3 uint8) and ``frame["depth"]`` (H, W metres), the
-instruction and the committed ``pending`` prefix, forced into its decoder. What it answers: the
+What it reads: ``frame["rgb"]`` (H, W, 3 uint8), ``frame["depth"]`` (H, W metres) and
+``frame["bumped"]`` (the last forward step hit something; False when absent), the instruction and
+the committed ``pending`` prefix, forced into its decoder. What it answers: the
 next units in NaVIDA's grammar (``forward 50 cm, turn left 30 degree``), parsed back by the
 grammar as any text model's answer is. The token layout, the instruction's words and the frame
 planes live here, without torch, because the trainer (``livevln.learn``) writes its data with them.
@@ -10,6 +11,7 @@ planes live here, without torch, because the trainer (``livevln.learn``) writes 
 
 from __future__ import annotations
 
+import pickle
 from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,6 +22,7 @@ import numpy.typing as npt
 
 from livevln.adapters.extras import missing_extra
 from livevln.adapters.grammars import grammar
+from livevln.core.errors import ConfigError
 from livevln.core.units import MAX_STEPS, STOP, ActionUnit, Kind
 from livevln.ports.navigator import NavReply, NavRequest
 
@@ -59,6 +62,8 @@ def word_ids(text: str, vocab: Sequence[str], length: int = 48) -> npt.NDArray[n
 
 # ---- frames --------------------------------------------------------------------------------------
 
+FRAME_W, FRAME_H = 128, 96
+"""The size the training data is rendered at, and so the frames a run should send it."""
 DEPTH_RANGE_M = 10.0
 
 
@@ -96,7 +101,12 @@ def load_policy(path: str | Path) -> tuple[Any, list[str], dict[str, Any]]:
         raise missing_extra("torch", "the learned navigator") from exc
     from livevln.adapters.navigators import learned_model
 
-    return learned_model.load(path)
+    try:
+        return learned_model.load(path)
+    except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, KeyError, TypeError,
+            ValueError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
+        raise ConfigError(f"{path}: not a learned navigator checkpoint ({first})") from exc
 
 
 class LearnedNavigator:
@@ -145,9 +155,10 @@ class LearnedNavigator:
         stack = self.observe(frame)
         pending = request.pending if self.supports_prefix else ()
         forced = [unit_token(u) for u in pending if u in _TOKEN_OF][-self.config.max_prefix:]
+        bumped = torch.tensor([1.0 if frame.get("bumped") else 0.0])
         torch.set_num_threads(1)
         answer = self.model.generate(torch.from_numpy(stack[None]),
-                                     torch.from_numpy(self._words[None]), [forced])[0]
+                                     torch.from_numpy(self._words[None]), bumped, [forced])[0]
         text = self.grammar.render(tuple(token_unit(t) for t in answer))
         parsed = self.grammar.parse(text)
         if not parsed.readable:

@@ -3,7 +3,8 @@
 Imported only when a learned navigator is built or trained (``learned.load_policy``), so that
 nothing else pays for torch. NaVIDA-like in its interface: the current frame plus a short history
 (RGB-D through one small shared CNN), the instruction through a GRU over the templated
-vocabulary, and an autoregressive unit decoder whose first inputs are the committed prefix
+vocabulary, the frame's ``bumped`` flag (the last forward step hit something), and an
+autoregressive unit decoder whose first inputs are the committed prefix
 (forced decoding: the prefix is fed, never predicted), then ``horizon`` units decoded greedily.
 """
 
@@ -57,8 +58,8 @@ class FrameEncoder(nn.Module):  # type: ignore[misc]
 
 
 class NavPolicy(nn.Module):  # type: ignore[misc]
-    """``forward(frames, words, tokens)``: logits over the unit tokens at every position of
-    ``tokens`` (BOS, the prefix, then the target units: teacher forcing)."""
+    """``forward(frames, words, bumped, tokens)``: logits over the unit tokens at every position
+    of ``tokens`` (BOS, the prefix, then the target units: teacher forcing)."""
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
@@ -68,20 +69,24 @@ class NavPolicy(nn.Module):  # type: ignore[misc]
         self.text = nn.GRU(64, config.text_dim, batch_first=True)
         n_frames = config.history + 1
         self.context = nn.Sequential(
-            nn.Linear(n_frames * config.frame_dim + config.text_dim, config.hidden), nn.ReLU())
+            nn.Linear(n_frames * config.frame_dim + config.text_dim + 1, config.hidden),
+            nn.ReLU())
         self.units = nn.Embedding(N_TOKENS, 32, padding_idx=PAD)
         self.decoder = nn.GRU(32 + config.hidden, config.hidden, batch_first=True)
         self.head = nn.Linear(config.hidden, N_TOKENS)
 
-    def encode(self, frames: torch.Tensor, words: torch.Tensor) -> torch.Tensor:
-        """frames [B, T, 4, H, W] (current last), words [B, L] -> context [B, hidden]."""
+    def encode(self, frames: torch.Tensor, words: torch.Tensor, bumped: torch.Tensor
+               ) -> torch.Tensor:
+        """frames [B, T, 4, H, W] (current last), words [B, L], bumped [B] (0 or 1) ->
+        context [B, hidden]."""
         b, t = frames.shape[:2]
         seen = self.frames(frames.reshape(b * t, *frames.shape[2:])).reshape(b, -1)
         lengths = (words != 0).sum(dim=1).clamp(min=1).cpu()
         packed = nn.utils.rnn.pack_padded_sequence(self.words(words), lengths, batch_first=True,
                                                    enforce_sorted=False)
         _, text = self.text(packed)
-        return self.context(torch.cat([seen, text[0]], dim=1))
+        flag = bumped.to(seen.dtype).reshape(b, 1)
+        return self.context(torch.cat([seen, text[0], flag], dim=1))
 
     def decode(self, context: torch.Tensor, tokens: torch.Tensor,
                state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,20 +98,21 @@ class NavPolicy(nn.Module):  # type: ignore[misc]
         out, state = self.decoder(inputs, h0)
         return self.head(out), state
 
-    def forward(self, frames: torch.Tensor, words: torch.Tensor, tokens: torch.Tensor
-                ) -> torch.Tensor:
-        return self.decode(self.encode(frames, words), tokens)[0]
+    def forward(self, frames: torch.Tensor, words: torch.Tensor, bumped: torch.Tensor,
+                tokens: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(frames, words, bumped), tokens)[0]
 
-    def generate(self, frames: torch.Tensor, words: torch.Tensor, prefix: list[list[int]],
-                 horizon: int | None = None) -> list[list[int]]:
+    def generate(self, frames: torch.Tensor, words: torch.Tensor, bumped: torch.Tensor,
+                 prefix: list[list[int]], horizon: int | None = None) -> list[list[int]]:
         """Greedy continuation of each row's forced ``prefix`` (unit tokens, maybe empty):
         ``horizon`` unit tokens per row, cut after STOP."""
         with torch.no_grad():
-            return self._generate(frames, words, prefix, horizon or self.config.horizon)
+            return self._generate(frames, words, bumped, prefix,
+                                  horizon or self.config.horizon)
 
-    def _generate(self, frames: torch.Tensor, words: torch.Tensor, prefix: list[list[int]],
-                  horizon: int) -> list[list[int]]:
-        context = self.encode(frames, words)
+    def _generate(self, frames: torch.Tensor, words: torch.Tensor, bumped: torch.Tensor,
+                  prefix: list[list[int]], horizon: int) -> list[list[int]]:
+        context = self.encode(frames, words, bumped)
         answers: list[list[int]] = []
         for row, forced in enumerate(prefix):
             ctx = context[row:row + 1]
