@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import random
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -120,3 +121,73 @@ def test_a_tiny_navigator_trains_in_seconds_and_beats_a_random_policy(tmp_path: 
     assert held_out["unit_acc"] > 0.3, held_out  # random: 0.1
     assert held_out["unit_acc"] > constant + 0.05, (held_out, constant)
 
+
+# ---- the bench drives with a learned checkpoint --------------------------------------------------
+
+
+def _untrained_checkpoint(path: Path) -> Path:
+    """A checkpoint of a network as built (seeded weights, never trained): what the bench's
+    wiring needs, at no training cost."""
+    import torch
+
+    from livevln.adapters.navigators.learned_model import PolicyConfig, build, save
+    from livevln.learn.data import TRAIN_SCENES, train_episodes, vocabulary
+
+    torch.manual_seed(0)
+    vocab = vocabulary(train_episodes(TRAIN_SCENES[:1], per_scene=2))
+    save(build(PolicyConfig(vocab=len(vocab))), path, vocab, {})
+    return path
+
+
+def test_the_bench_runs_a_learned_checkpoint_in_each_worker(tmp_path: Path) -> None:
+    """``navigator="learned:PATH"``: each worker loads the checkpoint and drives from rendered
+    frames; the units differ from the oracle's, the run is the same with one worker or two,
+    and the document says which navigator drove."""
+    pytest.importorskip("torch")
+    from livevln.eval.bench import BenchConfig, run_bench
+
+    spec = f"learned:{_untrained_checkpoint(tmp_path / 'net.pt')}"
+
+    def units(config: BenchConfig) -> tuple[list[list[list[Any]]], dict[str, Any]]:
+        docs, _ = run_bench(config)
+        doc = docs["navida-g1"]
+        episodes = list(doc["runtimes"]["blocking"]["episodes"])
+        return [[u[3:] for u in ep["units"]] for ep in episodes], doc["config"]
+
+    base = {"runtimes": ("blocking",), "profiles": ("navida-g1",), "episodes": 2}
+    one, settings = units(BenchConfig(**base, navigator=spec))
+    two, _ = units(BenchConfig(**base, navigator=spec, workers=2))
+    oracle, plain = units(BenchConfig(**base))
+    assert one == two
+    assert one != oracle
+    assert settings["navigator"] == spec and settings["world"]["render"] is True
+    assert (settings["world"]["width"], settings["world"]["height"]) == (128, 96)
+    assert plain["navigator"] == "oracle" and plain["world"]["render"] is False
+
+
+@pytest.mark.parametrize(("given", "says"), [
+    ("learned", "needs a checkpoint: learned:PATH"),
+    ("learned:/nonexistent/net.pt", "no checkpoint at /nonexistent/net.pt"),
+    ("planner", "unknown navigator 'planner'"),
+])
+def test_bench_refuses_a_bad_navigator_in_one_line(
+        given: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from livevln.cli.main import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "--navigator", given, "--out", str(tmp_path / "o")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_file_that_is_not_a_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from livevln.core.errors import ConfigError
+    from livevln.eval.navigators import navigator_for
+
+    bad = tmp_path / "net.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="not a learned navigator checkpoint"):
+        navigator_for(f"learned:{bad}")

@@ -31,9 +31,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="benchmark matrix on the embedded MuJoCo world (task and continuity metrics)",
         description=(
             "Run runtimes x profiles x episodes on the embedded world: generated apartments, "
-            "an oracle navigator with perception noise, actuation noise. The same episodes and "
-            "seeds for every runtime. Writes one JSON per profile, episodes.csv, tables.md, "
-            "manifest.json and report.html into --out."
+            "an oracle navigator with perception noise (or a learned one: --navigator), "
+            "actuation noise. The same episodes and seeds for every runtime. Writes one JSON "
+            "per profile, episodes.csv, tables.md, manifest.json and report.html into --out."
         ),
         epilog=_runtimes_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -72,6 +72,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _motion_options(bench, "committed units are crossed at speed; with --base velocity the "
                            "corner cut of --blend-turns and any collision are measured",
                     blend=True)
+    bench.add_argument("--navigator", type=_navigator, default="oracle",
+                       metavar="oracle|learned:PATH",
+                       help="oracle: the geodesic planner with perception and grounding noise, "
+                            "from poses (fast); learned:PATH: the learned navigator's "
+                            "checkpoint (.pt, needs torch; `python -m livevln.learn.train fit` "
+                            "writes one), driving from RGB-D frames rendered at 128x96, loaded "
+                            "once by each worker (with --ray, PATH must exist on every node) "
+                            "(default: oracle)")
     bench.add_argument("--base", choices=BASES, default="units",
                        help="units: each unit is timed by the motion model and applied to "
                             "the robot at its end; velocity: the robot is a velocity base "
@@ -80,17 +88,27 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                             "path_deviation; needs a profile with [motion]) (default: units)")
 
 
+def _navigator(text: str) -> str:
+    """``--navigator``: checked here, so that a bad one is a usage error before any work."""
+    from livevln.eval.navigators import parse_navigator
+
+    try:
+        return parse_navigator(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def dispatch(args: argparse.Namespace, command: str) -> int:
     return bench(args.runtimes, args.profiles, args.split, args.episodes, args.seed,
                  args.workers, args.out, args.report_episode, command, args.noise_scale,
-                 args.motion, args.base, args.blend_turns, args.fmt, args.ray)
+                 args.motion, args.base, args.blend_turns, args.fmt, args.ray, args.navigator)
 
 
 def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
           episodes: int | None, seed: int, workers: int | None, out: Path,
           report_episode: int, command: str, noise_scale: float = 1.0,
           motion: str = "discrete", base: str = "units", blend_turns: bool = False,
-          fmt: str = "table", ray: str | None = None) -> int:
+          fmt: str = "table", ray: str | None = None, navigator: str = "oracle") -> int:
     from rich.progress import Progress, TaskID
 
     from livevln.deploy.motion import parse_mode
@@ -115,7 +133,7 @@ def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
     config = BenchConfig(runtimes=runtimes, profiles=tuple(profiles), split=split,
                          episodes=episodes, seed=seed, workers=workers or 1,
                          blend_turns=blend_turns, world=scaled_noise(noise_scale),
-                         motion=parse_mode(motion), base=base, ray=ray)
+                         motion=parse_mode(motion), base=base, ray=ray, navigator=navigator)
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("bench", total=len(runtimes) * len(profiles) * n_eps)
 
@@ -127,7 +145,8 @@ def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
                 "config": {"runtimes": list(runtimes), "profiles": list(profiles),
                            "split": split, "episodes": n_eps, "seed": seed,
                            "workers": workers, "ray": ray, "noise_scale": noise_scale,
-                           "motion": motion, "blend_turns": blend_turns, "base": base}}
+                           "motion": motion, "blend_turns": blend_turns, "base": base,
+                           "navigator": navigator}}
     write_run(out, docs, timing, manifest)
     render_tables([t for doc in docs.values() for t in tables_for(doc)], fmt, make_console())
     html_path = build_report(out, docs, manifest, episode=report_episode)

@@ -21,6 +21,7 @@ from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.deploy.aggregate import MetricTable, document, summarize
 from livevln.deploy.client import unit_rows
 from livevln.deploy.motion import Carried, blended, runtime_config
+from livevln.eval.navigators import ORACLE, navigator_for, parse_navigator, world_for
 from livevln.eval.ray_tasks import LOCAL, ray_map
 from livevln.eval.spool import EpisodeSpool, SpooledEpisodes, iter_json
 from livevln.eval.world_runner import (
@@ -50,9 +51,13 @@ class BenchConfig:
     # started on this machine with `workers` CPUs; otherwise a running cluster's address
     # (auto, host:6379, ray://host:10001), whose CPUs decide (needs the [ray] extra)
     ray: str | None = None
+    # eval.navigators: "oracle", or "learned:PATH" (a checkpoint each worker loads once; the
+    # world then renders the frames it reads)
+    navigator: str = ORACLE
 
     def __post_init__(self) -> None:
         check_base(self.base)
+        parse_navigator(self.navigator)
         if self.ray is not None and not self.ray.strip():
             raise ConfigError("--ray: the address is empty (leave it out to start a local "
                               "Ray instance)")
@@ -66,7 +71,7 @@ _CACHE: WorldCache | None = None
 
 
 _Task = tuple[Profile, tuple[tuple[int, Episode], ...], tuple[str, ...], int, WorldConfig,
-              MotionMode, str]
+              MotionMode, str, str]
 _Done = tuple[str, list[tuple[int, dict[str, dict[str, Any]]]], float]
 
 
@@ -74,13 +79,14 @@ def _episodes(args: _Task) -> Iterator[tuple[int, dict[str, dict[str, Any]]]]:
     """Episodes under one profile, in order, every runtime of the task on each (the world is
     built once for all); a runtime that carries its latency model carries it through them."""
     global _CACHE
-    profile, episodes, runtimes, seed, world_config, motion, base = args
+    profile, episodes, runtimes, seed, world_config, motion, base, spec = args
     if _CACHE is None or _CACHE.config != world_config:
         _CACHE = WorldCache(world_config)
+    navigator = navigator_for(spec)
     carried: Carried = {}
     for index, episode in episodes:
         yield index, {name: run_world_episode(name, profile, episode, index, seed, _CACHE, motion,
-                                              base=base, carried=carried)
+                                              base=base, carried=carried, navigator=navigator)
                       for name in runtimes}
 
 
@@ -135,13 +141,13 @@ def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
     long: list[_Task] = []
     short: list[_Task] = []
     numbered = tuple(enumerate(episodes))
+    world = world_for(config.navigator, config.world)
+    rest = (config.seed, world, config.motion, config.base, config.navigator)
     for p in profiles:
         fresh = tuple(n for n in config.runtimes if not carries(n, p))
         if fresh:
-            short += [(p, (item,), fresh, config.seed, config.world, config.motion, config.base)
-                      for item in numbered]
-        long += [(p, numbered, (n,), config.seed, config.world, config.motion, config.base)
-                 for n in config.runtimes if carries(n, p)]
+            short += [(p, (item,), fresh, *rest) for item in numbered]
+        long += [(p, numbered, (n,), *rest) for n in config.runtimes if carries(n, p)]
     return long + short
 
 
@@ -225,8 +231,9 @@ def run_bench(config: BenchConfig, progress: Callable[[int], None] | None = None
                    for name, by_index in offsets[profile.name].items()}
         settings = {"runtimes": list(config.runtimes), "episodes": len(episodes),
                     "seed": config.seed, "split": config.split, "scenario": "world",
-                    "world": asdict(config.world), "motion": config.motion.value,
-                    "base": config.base}
+                    "world": asdict(world_for(config.navigator, config.world)),
+                    "motion": config.motion.value, "base": config.base,
+                    "navigator": config.navigator}
         docs[profile.name] = document(profile, settings, tables[profile.name], spooled)
     timing = {"wall_s": wall, "episodes": float(n_runs),
               "episodes_per_s": n_runs / wall if wall > 0 else 0.0,

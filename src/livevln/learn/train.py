@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import time
 from collections.abc import Sequence
@@ -116,7 +117,10 @@ def batch_tensors(data: Dataset, rows: npt.NDArray[np.int64], rng: np.random.Gen
 def fit(data: Dataset, vocab: Sequence[str], *, steps: int, batch: int = 64, lr: float = 2e-3,
         seed: int = 0, model: Any = None, history: int = 3, log_every: int = 100,
         time_limit_s: float | None = None) -> tuple[Any, dict[str, Any]]:
-    """Train (or go on training ``model``) for ``steps`` batches; returns it and its log."""
+    """Train (or go on training ``model``) for ``steps`` batches, or until ``time_limit_s`` has
+    passed, whichever comes first; returns it and its log. The learning rate follows one
+    cycle (30% warm-up, cosine down to 1/100) over whichever of the two budgets is further
+    along, so that a run cut by its time limit (a busy machine) still ends annealed."""
     import torch
 
     from livevln.adapters.navigators.learned_model import PolicyConfig, build
@@ -128,13 +132,18 @@ def fit(data: Dataset, vocab: Sequence[str], *, steps: int, batch: int = 64, lr:
         h, w = data.frames.shape[2:]
         model = build(PolicyConfig(width=w, height=h, history=history, vocab=len(vocab)))
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=lr, total_steps=steps)
     loss_fn = torch.nn.CrossEntropyLoss(ignore_index=PAD)
     model.train()
     log: list[dict[str, float]] = []
     started = time.perf_counter()
-    running, correct, scored = 0.0, 0, 0
+    running, correct, scored, taken = 0.0, 0, 0, 0
     for step in range(steps):
+        spent = time.perf_counter() - started
+        done = max(step / steps, spent / time_limit_s if time_limit_s else 0.0)
+        if done >= 1.0:
+            break
+        for group in optimiser.param_groups:
+            group["lr"] = one_cycle(lr, done)
         rows = rng.integers(0, len(data), batch)
         frames, words, bumped, inputs, labels = batch_tensors(data, rows, rng)
         logits = model(frames, words, bumped, inputs)
@@ -142,21 +151,33 @@ def fit(data: Dataset, vocab: Sequence[str], *, steps: int, batch: int = 64, lr:
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        schedule.step()
         running += float(loss.detach())
         mask = labels != PAD
         correct += int((logits.argmax(-1)[mask] == labels[mask]).sum())
         scored += int(mask.sum())
-        if (step + 1) % log_every == 0 or step + 1 == steps:
-            n = log_every if (step + 1) % log_every == 0 else (step + 1) % log_every
-            log.append({"step": step + 1, "loss": running / n, "unit_acc": correct / scored,
-                        "wall_s": time.perf_counter() - started})
-            print(json.dumps(log[-1]), flush=True)
+        taken += 1
+        if taken % log_every == 0:
+            _log(log, taken, running / log_every, correct / scored, started)
             running, correct, scored = 0.0, 0, 0
-        if time_limit_s is not None and time.perf_counter() - started > time_limit_s:
-            break
+    if scored:
+        _log(log, taken, running / (taken % log_every), correct / scored, started)
     model.eval()
-    return model, {"log": log, "wall_s": time.perf_counter() - started}
+    return model, {"log": log, "wall_s": time.perf_counter() - started, "steps": taken}
+
+
+def _log(log: list[dict[str, float]], step: int, loss: float, acc: float, started: float
+         ) -> None:
+    log.append({"step": step, "loss": loss, "unit_acc": acc,
+                "wall_s": time.perf_counter() - started})
+    print(json.dumps(log[-1]), flush=True)
+
+
+def one_cycle(peak: float, done: float) -> float:
+    """The learning rate at fraction ``done`` of training: linear warm-up from peak/25 over
+    the first 30%, then cosine down to peak/100."""
+    if done < 0.3:
+        return peak / 25 + (peak - peak / 25) * done / 0.3
+    return peak / 100 + (peak - peak / 100) * 0.5 * (1 + math.cos(math.pi * (done - 0.3) / 0.7))
 
 
 def evaluate_loss(model: Any, data: Dataset, batch: int = 256, seed: int = 1) -> dict[str, float]:
@@ -230,6 +251,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     f.add_argument("--batch", type=int, default=64)
     f.add_argument("--lr", type=float, default=2e-3)
     f.add_argument("--init", type=Path, help="go on from this checkpoint")
+    f.add_argument("--minutes", type=float, default=None,
+                   help="stop after this many minutes of training if --steps are not done "
+                        "(the learning-rate cycle follows whichever is further along)")
     g = sub.add_parser("dagger", help="one DAgger round: roll the checkpoint out, label, add")
     g.add_argument("--data", type=Path, required=True)
     g.add_argument("--model", type=Path, required=True)
@@ -270,11 +294,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                           "load_s": time.perf_counter() - t0}), flush=True)
         init = learned_model.load(args.init)[0] if args.init else None
         model, info = fit(data, vocab, steps=args.steps, batch=args.batch, lr=args.lr,
-                          model=init)
+                          model=init, time_limit_s=None if args.minutes is None
+                          else 60 * args.minutes)
         info["held_out"] = evaluate_loss(model, val)
         info["states"] = len(data)
         print(json.dumps({"held_out": info["held_out"], "wall_s": info["wall_s"]}))
-        learned_model.save(model, args.out, vocab, {"states": len(data), "steps": args.steps,
+        learned_model.save(model, args.out, vocab, {"states": len(data), "steps": info["steps"],
                                                     "held_out": info["held_out"],
                                                     "train_s": info["wall_s"]})
     elif args.command == "dagger":
