@@ -237,23 +237,39 @@ class Dataset:
         return len(self.frames)
 
 
+def pooled(path: Path, shard: Any, width: int, height: int) -> npt.NDArray[np.uint8]:
+    """A shard's frames as model-sized uint8 planes, kept beside it (``NAME.WxH.npy``, newer
+    than the shard) so that the next fit on the same data does not pool them again."""
+    cache = path.with_name(f"{path.stem}.{width}x{height}.npy")
+    if cache.exists() and cache.stat().st_mtime >= path.stat().st_mtime:
+        kept: npt.NDArray[np.uint8] = np.load(cache)
+        if kept.shape == (len(shard["step"]), 4, height, width):
+            return kept
+    rgb, depth = shard["rgb"], shard["depth"]
+    out = np.stack([np.round(planes(rgb[i], depth[i], width, height) * 255).astype(np.uint8)
+                    for i in range(len(rgb))])
+    tmp = cache.with_name(cache.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.save(fh, out)
+    tmp.replace(cache)
+    return out
+
+
 def read_shards(paths: Sequence[Path], width: int, height: int, history: int) -> Dataset:
     frames, hist, words, bumped, prefix, target = [], [], [], [], [], []
     base = 0
     for path in paths:
         with np.load(path) as z:
-            rgb, depth, step = z["rgb"], z["depth"], z["step"]
-            frames.append(np.stack([
-                np.round(planes(rgb[i], depth[i], width, height) * 255).astype(np.uint8)
-                for i in range(len(rgb))]))
+            step = z["step"]
+            frames.append(pooled(path, z, width, height))
             bumped.append(z["bumped"].astype(np.float32))
             offsets = np.arange(history, -1, -1)  # T-1 .. 0 states back
             back = np.minimum(step[:, None], offsets[None, :])
-            hist.append(base + np.arange(len(rgb))[:, None] - back)
+            hist.append(base + np.arange(len(step))[:, None] - back)
             words.append(z["words"][z["episode"]])
             prefix.append(z["prefix"].astype(np.int64))
             target.append(z["target"].astype(np.int64))
-            base += len(rgb)
+            base += len(step)
     return Dataset(np.concatenate(frames), np.concatenate(hist), np.concatenate(words),
                    np.concatenate(bumped), np.concatenate(prefix), np.concatenate(target))
 
