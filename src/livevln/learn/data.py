@@ -139,7 +139,10 @@ def roll_out(world: World, episode: Episode, behaviour: Behaviour | None, rng: r
     ``explore`` the unit executed is a random one instead (the expert's labels still say how to
     recover: DART-style noise); with probability ``lunge`` the next units are forward steps until
     one hits something (at most 8), so that states against walls, ``bumped`` set, get labels (the
-    expert keeps clear of walls and never reaches them itself). The episode ends after
+    expert keeps clear of walls and never reaches them itself). At half the bumped states the
+    forced prefixes are forward units instead of the behaviour's (a runtime that commits units
+    sends a stalled robot's pending forward steps: the expert's continuation says to turn
+    away). The episode ends after
     ``max_stall`` bumped states in a row: a learner pushing into a wall adds nothing more."""
     expert = Expert(world, episode.goal)
     world.place(episode.start)
@@ -159,6 +162,9 @@ def roll_out(world: World, episode: Episode, behaviour: Behaviour | None, rng: r
             plan = own
         t3 = time.perf_counter()
         moving = [u for u in plan if not u.is_stop]
+        if bumped and rng.random() < 0.5:
+            # what LiveVLN sends from a stall: its own committed forward units, still pending
+            moving = [ActionUnit(Kind.FORWARD, rng.randint(1, 3)) for _ in PREFIXES]
         prefixes, targets = [], []
         for k in PREFIXES:
             forced = tuple(moving[:k])

@@ -261,6 +261,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     g.add_argument("--scenes", type=int, default=60)
     g.add_argument("--per-scene", type=int, default=5)
     g.add_argument("--beta", type=float, default=0.3)
+    g.add_argument("--lunge", type=float, default=0.03,
+                   help="chance of driving forward until something is hit (wall states)")
     e = sub.add_parser("eval", help="SR on the world bench's episodes")
     e.add_argument("--model", type=Path, required=True)
     e.add_argument("--split", default="val_unseen")
@@ -307,7 +309,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         navigator = LearnedNavigator.from_checkpoint(args.model, prefix=False)
         episodes = train_episodes(dagger_scenes(args.round)[:args.scenes], args.per_scene)
         stats = collect(episodes, args.data, f"dagger{args.round}", vocab, explore=0.0,
-                        navigator=navigator, beta=args.beta)
+                        lunge=args.lunge, navigator=navigator, beta=args.beta)
         print(json.dumps(stats))
     elif args.command == "eval":
         navigator = LearnedNavigator.from_checkpoint(args.model, prefix=not args.skip)
