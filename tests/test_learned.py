@@ -167,6 +167,7 @@ def test_the_bench_runs_a_learned_checkpoint_in_each_worker(tmp_path: Path) -> N
 
 @pytest.mark.parametrize(("given", "says"), [
     ("learned", "needs a checkpoint: learned:PATH"),
+    ("learned-skip", "needs a checkpoint: learned-skip:PATH"),
     ("learned:/nonexistent/net.pt", "no checkpoint at /nonexistent/net.pt"),
     ("planner", "unknown navigator 'planner'"),
 ])
@@ -180,6 +181,18 @@ def test_bench_refuses_a_bad_navigator_in_one_line(
     err = capsys.readouterr().err
     assert says in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_learned_skip_is_the_same_checkpoint_told_no_prefix(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from livevln.eval.navigators import navigator_for
+    from livevln.ports.navigator import supports_prefix
+
+    path = _untrained_checkpoint(tmp_path / "net.pt")
+    forced, skip = navigator_for(f"learned:{path}"), navigator_for(f"learned-skip:{path}")
+    assert supports_prefix(forced) and not supports_prefix(skip)
+    assert navigator_for(f"learned:{path}") is forced  # loaded once per process
+    assert navigator_for("oracle") is None
 
 
 def test_a_file_that_is_not_a_checkpoint_is_a_one_line_error(tmp_path: Path) -> None:

@@ -73,12 +73,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                            "corner cut of --blend-turns and any collision are measured",
                     blend=True)
     bench.add_argument("--navigator", type=_navigator, default="oracle",
-                       metavar="oracle|learned:PATH",
+                       metavar="oracle|learned:PATH|learned-skip:PATH",
                        help="oracle: the geodesic planner with perception and grounding noise, "
                             "from poses (fast); learned:PATH: the learned navigator's "
                             "checkpoint (.pt, needs torch; `python -m livevln.learn.train fit` "
                             "writes one), driving from RGB-D frames rendered at 128x96, loaded "
-                            "once by each worker (with --ray, PATH must exist on every node) "
+                            "once by each worker (with --ray, PATH must exist on every node), "
+                            "the committed prefix forced into its decoder; learned-skip:PATH: "
+                            "the same without the prefix (the runtimes' skip mode) "
                             "(default: oracle)")
     bench.add_argument("--base", choices=BASES, default="units",
                        help="units: each unit is timed by the motion model and applied to "

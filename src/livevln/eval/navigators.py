@@ -1,5 +1,6 @@
 """Which navigator a world run drives with: the oracle (the default) or a learned checkpoint
-(``learned:PATH``), and the learned one built once per process from its path."""
+(``learned:PATH``; ``learned-skip:PATH`` runs it in skip mode, no forced prefix), and the
+learned one built once per process from its path."""
 
 from __future__ import annotations
 
@@ -12,19 +13,20 @@ from livevln.eval.world_runner import WorldConfig
 
 ORACLE = "oracle"
 LEARNED = "learned"
-NAVIGATORS = (ORACLE, f"{LEARNED}[:PATH]")
+LEARNED_SKIP = "learned-skip"  # the same network, told no prefix: the runtime's skip mode
+NAVIGATORS = (ORACLE, f"{LEARNED}:PATH", f"{LEARNED_SKIP}:PATH")
 
 
 def parse_navigator(text: str) -> str:
-    """``oracle`` or ``learned:PATH`` (a checkpoint that exists), as given; anything else is a
-    one-line error."""
+    """``oracle``, ``learned:PATH`` or ``learned-skip:PATH`` (a checkpoint that exists), as
+    given; anything else is a one-line error."""
     name, _, path = text.partition(":")
     if text == ORACLE:
         return text
-    if name != LEARNED:
+    if name not in (LEARNED, LEARNED_SKIP):
         raise ConfigError(f"unknown navigator {text!r}; known: {', '.join(NAVIGATORS)}")
     if not path:
-        raise ConfigError("--navigator learned needs a checkpoint: learned:PATH (this version "
+        raise ConfigError(f"--navigator {name} needs a checkpoint: {name}:PATH (this version "
                           "ships no weights; `python -m livevln.learn.train fit` writes one)")
     if not Path(path).is_file():
         raise ConfigError(f"--navigator {text}: no checkpoint at {path}")
@@ -32,9 +34,10 @@ def parse_navigator(text: str) -> str:
 
 
 def checkpoint(spec: str) -> Path | None:
-    """The checkpoint of a ``learned:PATH`` spec; None for the oracle."""
+    """The checkpoint of a ``learned:PATH`` or ``learned-skip:PATH`` spec; None for the
+    oracle."""
     name, _, path = spec.partition(":")
-    return Path(path) if name == LEARNED and path else None
+    return Path(path) if name in (LEARNED, LEARNED_SKIP) and path else None
 
 
 def world_for(spec: str, world: WorldConfig) -> WorldConfig:
@@ -55,5 +58,6 @@ def navigator_for(spec: str) -> LearnedNavigator | None:
     if path is None:
         return None
     if spec not in _BUILT:
-        _BUILT[spec] = LearnedNavigator.from_checkpoint(path)
+        skip = spec.partition(":")[0] == LEARNED_SKIP
+        _BUILT[spec] = LearnedNavigator.from_checkpoint(path, prefix=not skip)
     return _BUILT[spec]
