@@ -59,8 +59,11 @@ def test_bench_writes_results_and_report_rebuilds_them(
     assert len(live["episodes"]) == 3 and live["episodes"][0]["trajectory"]
     assert "paired_vs_blocking" in live
     rows = list(csv.DictReader((out / "episodes.csv").open()))
-    assert len(rows) == 6 and {"sr", "t_wait", "runtime", "staleness_m", "staleness_deg"} <= set(
+    # the floor (livevln, every latency zero) runs beside the runtimes asked for
+    assert len(rows) == 9 and {"sr", "t_wait", "runtime", "staleness_m", "staleness_deg"} <= set(
         rows[0])
+    assert {r["runtime"] for r in rows} == {"blocking", "livevln", "floor"}
+    assert "/ floor" in (out / "tables.md").read_text()
     html = (out / "report.html").read_text()
     for image in ("waiting_ratio.png", "timeline_navida-g1_ep0.png",
                   "trajectory_navida-g1_ep0.png", "pareto-navida-g1.png"):

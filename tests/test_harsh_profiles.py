@@ -131,7 +131,7 @@ def test_outage_profile_in_the_virtual_driver(tmp_path: Path) -> None:
     the request in flight when it starts is answered after it, plus its own latency."""
     out = tmp_path / "outage.json"
     assert main(["simulate", "--profiles", "outage", "--runtimes", "blocking,livevln",
-                 "--episodes", "4", "--json", str(out)]) == 0
+                 "--episodes", "4", "--json", str(out), "--no-floor"]) == 0
     doc = json.loads(out.read_text())
     profile = load_profile("outage")
     start, end = profile.outage_at_s, profile.outage_at_s + profile.outage_duration_s

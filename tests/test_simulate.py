@@ -24,7 +24,7 @@ def test_json_document_has_the_documented_schema(tmp_path: Path) -> None:
     doc = json.loads(out.read_text())
     assert doc["config"]["episodes"] == 4 and doc["config"]["seed"] == 3
     assert doc["config"]["profile"]["name"] == "navida-g1"
-    assert set(doc["runtimes"]) == {"blocking", "livevln"}
+    assert set(doc["runtimes"]) == {"blocking", "livevln", "floor"}
     for entry in doc["runtimes"].values():
         assert set(CONTINUITY_METRICS) <= set(entry["episode_mean"])
         assert len(entry["episodes"]) == 4
@@ -116,3 +116,35 @@ def test_episodes_that_do_not_stop_are_named() -> None:
     lines = unfinished([simulate_profile(slow, config)])
     assert lines == ["navida-g1, blocking: 2 of 2 episodes did not stop (2 time_limit)"]
     assert unfinished([simulate_profile(base, config)]) == []
+
+
+# ---- the floor ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["navida-g1", "streamvln-g1", "spiky"])
+def test_the_floor_is_a_bound_in_continuous_motion(name: str) -> None:
+    """With every latency zero no runtime finishes a continuous episode sooner than the floor
+    (the same route, the same unit durations), and the floor never waits after its boot
+    round beyond the handoff a start from rest pays."""
+    from livevln.core.variants import VARIANTS
+    from livevln.eval.floor import FLOOR
+    from livevln.eval.runner import episodes_for, run_episode
+    from livevln.motion.chain import MotionMode
+
+    profile = load_profile(name)
+    for episode in episodes_for(profile, 4, 1):
+        floor = run_episode(FLOOR, profile, episode, 1, MotionMode.CONTINUOUS).metrics
+        assert floor["l_infer"] == 0.0
+        for runtime in VARIANTS:
+            ours = run_episode(runtime, profile, episode, 1, MotionMode.CONTINUOUS).metrics
+            assert ours["t_episode"] >= floor["t_episode"] - 1e-9, (runtime, episode.index)
+
+
+def test_the_instant_profile_keeps_the_robot_and_drops_every_latency() -> None:
+    profile = load_profile("outage")
+    instant = profile.instant()
+    assert instant.name == profile.name and instant.motion == profile.motion
+    assert instant.relative_noise == profile.relative_noise
+    timing = instant.for_episode(0, 0)
+    assert timing.sense_s() == 0.0
+    assert [timing.inference_s(frames=9, units=3, t=t) for t in (0.0, 12.0, 60.0)] == [0.0] * 3

@@ -11,6 +11,7 @@ from livevln import __version__
 from livevln.cli.console import make_console
 from livevln.cli.options import (
     BASES,
+    _floor_option,
     _format_option,
     _index,
     _motion_options,
@@ -19,6 +20,7 @@ from livevln.cli.options import (
     _runtime_list,
     _runtimes_epilog,
     _scale,
+    with_floor,
 )
 from livevln.core.errors import ConfigError
 from livevln.core.variants import VARIANTS
@@ -78,12 +80,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                             "whose control loop and physics run in virtual time (sliding "
                             "along walls, collisions from the physics; reports "
                             "path_deviation; needs a profile with [motion]) (default: units)")
+    _floor_option(bench)
 
 
 def dispatch(args: argparse.Namespace, command: str) -> int:
-    return bench(args.runtimes, args.profiles, args.split, args.episodes, args.seed,
-                 args.workers, args.out, args.report_episode, command, args.noise_scale,
-                 args.motion, args.base, args.blend_turns, args.fmt, args.ray)
+    return bench(with_floor(args.runtimes, args.floor), args.profiles, args.split,
+                 args.episodes, args.seed, args.workers, args.out, args.report_episode,
+                 command, args.noise_scale, args.motion, args.base, args.blend_turns, args.fmt,
+                 args.ray)
 
 
 def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,

@@ -24,6 +24,7 @@ from livevln.motion.chain import MotionMode
 MOTION_MODES = tuple(m.value for m in MotionMode)
 BASES = ("units", "velocity")  # eval.world_runner.BASES, without importing the world
 FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # deploy.field.ROBOTS
+FLOOR = "floor"  # eval.floor.FLOOR, without importing eval
 
 
 # ---- option types: argparse refuses a bad value in one line that names the option ----
@@ -31,12 +32,29 @@ FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # deploy.field.ROBOTS
 
 def _runtime_list(text: str) -> tuple[str, ...]:
     names = tuple(VARIANTS) if text.strip() == "all" else _names("runtime")(text)
-    unknown = [n for n in names if n not in VARIANTS]
+    unknown = [n for n in names if n not in VARIANTS and n != FLOOR]
     if unknown:
         raise argparse.ArgumentTypeError(
-            f"unknown runtime(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}"
+            f"unknown runtime(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)} "
+            f"(and {FLOOR})"
         )
     return names
+
+
+def _floor_option(parser: argparse.ArgumentParser) -> None:
+    """``--no-floor``: the floor row (instant inference) is added to every run unless asked."""
+    parser.add_argument("--no-floor", dest="floor", action="store_false",
+                        help=f"leave out the '{FLOOR}' row: livevln on the same episodes with "
+                             "every latency zero (the physical floor of this robot and "
+                             "navigator), run by default so that every table shows each "
+                             "runtime's T_episode / floor")
+
+
+def with_floor(runtimes: tuple[str, ...], floor: bool) -> tuple[str, ...]:
+    """``runtimes`` with the floor last (once) when ``floor``; without it, as given."""
+    if not floor:
+        return runtimes
+    return (*(n for n in runtimes if n != FLOOR), FLOOR)
 
 
 def _names(what: str) -> Callable[[str], tuple[str, ...]]:
@@ -231,6 +249,8 @@ def _runtimes_epilog() -> str:
 
     lines = ["runtimes:"]
     lines += [f"  {name:22s} {VARIANT_HELP[name]}" for name in VARIANTS]
+    lines += [f"  {FLOOR:22s} livevln on the profile with every latency zero (same robot, same "
+              "episodes): the episode time no scheduler can beat; added unless --no-floor"]
     lines += ["", "shipped profiles: " + ", ".join(builtin_profiles()),
               "(or a path to your own .toml; format in docs/profiles.md)"]
     return "\n".join(lines)

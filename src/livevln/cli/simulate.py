@@ -11,12 +11,14 @@ from typing import Any
 
 from livevln.cli.console import make_console
 from livevln.cli.options import (
+    _floor_option,
     _format_option,
     _motion_options,
     _names,
     _positive,
     _runtime_list,
     _runtimes_epilog,
+    with_floor,
 )
 from livevln.core.variants import VARIANTS
 
@@ -60,11 +62,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                           "[report] extra: matplotlib)")
     _motion_options(sim, "committed units are crossed at speed (needs a profile with [motion])",
                     blend=True)
+    _floor_option(sim)
 
 
 def dispatch(args: argparse.Namespace, command: str) -> int:
-    return simulate(args.profile, args.runtimes, args.episodes, args.seed, args.lengths,
-                    args.json, args.motion, args.blend_turns, args.fmt, args.report, command)
+    return simulate(args.profile, with_floor(args.runtimes, args.floor), args.episodes,
+                    args.seed, args.lengths, args.json, args.motion, args.blend_turns,
+                    args.fmt, args.report, command)
 
 
 def simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,

@@ -21,6 +21,7 @@ from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.deploy.aggregate import MetricTable, document, summarize
 from livevln.deploy.client import unit_rows
 from livevln.deploy.motion import Carried, blended, runtime_config
+from livevln.eval.floor import resolve
 from livevln.eval.ray_tasks import LOCAL, ray_map
 from livevln.eval.spool import EpisodeSpool, SpooledEpisodes, iter_json
 from livevln.eval.world_runner import (
@@ -130,7 +131,7 @@ def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
     processes or on Ray). The long tasks, a profile's episodes each, come first: started last,
     one would run alone after the others (the documents do not depend on the order)."""
     def carries(name: str, profile: Profile) -> bool:
-        return runtime_config(name, profile, config.motion).budget.carry
+        return runtime_config(*resolve(name, profile), config.motion).budget.carry
 
     long: list[_Task] = []
     short: list[_Task] = []

@@ -21,6 +21,7 @@ from livevln.deploy.motion import (
     trace_metrics,
 )
 from livevln.drivers.virtual import ReplyRoute, VirtualDriver
+from livevln.eval.floor import resolve
 from livevln.eval.routes import RouteEpisode, generate_route
 from livevln.motion.chain import ChainMotion, MotionMode
 
@@ -63,9 +64,11 @@ def episode_driver(
     **overrides: Any,
 ) -> tuple[VirtualDriver, RouteRobot, ChainMotion | None]:
     """The driver of one timing-only episode (not started), its robot and its motion chain;
-    ``route``: replies come from a shared server (a fleet) instead of the profile's timing."""
+    ``route``: replies come from a shared server (a fleet) instead of the profile's timing;
+    ``floor`` runs the floor (``floor.py``)."""
+    name, profile = resolve(runtime_name, profile)
     preset = PRESETS[profile.navigator]
-    config = runtime_config(runtime_name, profile, motion, **overrides)
+    config = runtime_config(name, profile, motion, **overrides)
     runtime = Runtime(config, budget=carried_budget(carried, runtime_name, config))
     robot = RouteRobot()
     timing = profile.for_episode(seed, episode.index)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from livevln.core.errors import ConfigError
+from livevln.eval.floor import FLOOR, floor_ratio
 from livevln.eval.paper import (
     CALIBRATED_PROFILES,
     CALIBRATION_METRICS,
@@ -90,9 +91,14 @@ def continuity_table(doc: dict[str, Any]) -> TableData:
     """Table II: one row per runtime, the paper's rows first for the calibrated profiles."""
     has_task = any("stop_within_2m" in e["episode_mean"] for e in doc["runtimes"].values())
     columns = [c for c in TABLE2_COLUMNS if has_task or c[0] != "stop_within_2m"]
+    floored = FLOOR in doc["runtimes"]  # T_episode / floor beside T_episode
+    at = [k for k, _, _ in columns].index("t_episode") + 1
+    headers = [h for _, h, _ in columns]
+    if floored:
+        headers.insert(at, "/ floor")
     table = TableData(f"Continuity (Table II layout), profile {_name(doc)}, "
                       f"{doc['config']['episodes']} episodes ({provenance(doc)}; paper rows: "
-                      "Unitree G1)", ["runtime", *(h for _, h, _ in columns)])
+                      "Unitree G1)", ["runtime", *headers])
     navigator = CALIBRATED_PROFILES.get(_name(doc))
     # Each paper row goes just above the runtime it is comparable to (at the top if absent).
     beside: dict[str, list[list[str]]] = {}
@@ -100,6 +106,8 @@ def continuity_table(doc: dict[str, Any]) -> TableData:
         for key, (runtime, label) in PAPER_PAIRS[navigator].items():
             row = PAPER_ROWS[navigator][key]
             cells = [f"paper {navigator} {label}", *(_fmt(f, row.get(k)) for k, _, f in columns)]
+            if floored:
+                cells.insert(at + 1, "-")
             beside.setdefault(runtime if runtime in doc["runtimes"] else "", []).append(cells)
 
     def add_paper(runtime: str) -> None:
@@ -111,7 +119,10 @@ def continuity_table(doc: dict[str, Any]) -> TableData:
     for name, entry in doc["runtimes"].items():
         add_paper(name)
         means = entry["episode_mean"]
-        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in columns)])
+        cells = [name, *(_fmt(f, means.get(k)) for k, _, f in columns)]
+        if floored:
+            cells.insert(at + 1, _fmt("{:.3f}", floor_ratio(doc, name)))
+        table.rows.append(cells)
     return table
 
 

@@ -29,6 +29,7 @@ from livevln.deploy.motion import (
     trace_metrics,
 )
 from livevln.drivers.virtual import VirtualDriver
+from livevln.eval.floor import resolve
 from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics, path_deviation, resample
 from livevln.world.episodes import Episode, check_start
@@ -137,13 +138,14 @@ def run_world_episode(
     profile with ``[motion]`` and adds ``path_deviation`` to the metrics. ``carried``: the
     session's latency models (``Carried``), for a runtime that keeps its own."""
     check_base(base)
+    name, profile = resolve(runtime_name, profile)  # the floor: a runtime on a profile
     world = cache.world(episode)
     check_start(episode, world)
     noise_seed = episode_seed(seed, index)
     field, belief, plan = cache.fields(episode, noise_seed)
     world.reseed(noise_seed)
     preset = PRESETS[profile.navigator]
-    config = runtime_config(runtime_name, profile, motion, **overrides)
+    config = runtime_config(name, profile, motion, **overrides)
     runtime = Runtime(config, budget=carried_budget(carried, runtime_name, config))
     navigator = OracleNavigator(world, belief, preset, cache.config.oracle,
                                 seed=noise_seed, plan=plan)

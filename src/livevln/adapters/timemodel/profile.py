@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import random
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -130,6 +130,18 @@ class Profile:
             forward_overhead_s=self.forward.overhead_s,
             turn_overhead_s=self.turn.overhead_s,
         )
+
+    def instant(self) -> Profile:
+        """This profile with every latency zero (sensing, network, model time, spikes,
+        warm-up, drift, outages, a shared server) and the same robot: its motion, actuation
+        noise and handoff dead time, and its name, so that an episode draws the same unit
+        durations. What a runtime does on it is the physical floor of this base and this
+        navigator: the episode time no scheduler can beat."""
+        zero = Distribution("constant", 0.0)
+        return replace(self, sense=zero, network=zero, inference=zero, per_frame_s=0.0,
+                       per_unit_s=0.0, spike_probability=0.0, spike_extra_s=0.0,
+                       drift_per_minute_s=0.0, warmup_extra_s=0.0, outage_duration_s=0.0,
+                       server=None)
 
     def require_motion(self) -> MotionModel:
         if self.motion is None:
