@@ -169,7 +169,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
         fmt: str = "table", quiet: bool = False, ca: Path | None = None,
-        reconnect_s: float = 0.0) -> int:
+        reconnect_s: float = 0.0, record_mcap: Path | None = None) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.motion import parse_mode
@@ -187,7 +187,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
                            seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                            robot_url=robot_url, step_limit=step_limit,
                            motion=parse_mode(motion), observer=live, ca_file=ca,
-                           reconnect_s=reconnect_s)
+                           reconnect_s=reconnect_s, record_mcap=record_mcap)
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
     write_tables(out, {profile.name: doc})
@@ -203,6 +203,8 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         for fault in doc.get("faults", []):
             print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
+        if record_mcap is not None:
+            console.print(f"MCAP recording of the episodes in {record_mcap}")
     return _exit_code(doc, 1 if failed or doc.get("faults") else 0)
 
 
@@ -249,7 +251,8 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
               step_limit: int = 500, motion: str = "discrete", fmt: str = "table",
-              quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0) -> int:
+              quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0,
+              record_mcap: Path | None = None) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.field import FieldConfig, failed
@@ -265,7 +268,7 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
                              robot=robot, robot_url=robot_url, ros2=ros2, seed=seed,
                              time_scale=time_scale, token=token, out=out,
                              step_limit=step_limit, motion=parse_mode(motion), observer=live,
-                             ca_file=ca, reconnect_s=reconnect_s)
+                             ca_file=ca, reconnect_s=reconnect_s, record_mcap=record_mcap)
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
     write_tables(out, {config.profile.name: doc})
@@ -278,6 +281,8 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
         for fault in doc.get("faults", []):
             print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
+        if record_mcap is not None:
+            console.print(f"MCAP recording of the episodes in {record_mcap}")
     return _exit_code(doc, 1 if bad or doc.get("faults") else 0)
 
 

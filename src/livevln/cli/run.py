@@ -145,6 +145,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _quiet_option(run)
     run.add_argument("--out", type=Path, default=Path("runs/run"),
                      help="run folder: JSON, tables and logs/ (default: runs/run)")
+    run.add_argument("--record-mcap", type=Path, default=None, metavar="FILE",
+                     help="also record every episode into this MCAP file, on the wall clock "
+                          "(Foxglove; the [mcap] extra): rounds and units as timeline "
+                          "events, every sensed pose and camera frame (--robot sim: rendered "
+                          "where the robot was when the navigator takes none), a velocity "
+                          "robot's odometry, speeds and commands (channels: `livevln export "
+                          "--help`)")
     _motion_options(run, "a velocity robot crosses committed units at speed (needs a profile "
                          "with [motion]; --robot sim, velocity-http or ros2)")
 
@@ -154,6 +161,10 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
     from livevln.cli import deploy
 
     given = bool(args.instruction or args.instructions)
+    if args.record_mcap is not None:
+        from livevln.cli.export import check_mcap
+
+        check_mcap(args.record_mcap, "--record-mcap", "livevln run --record-mcap")
     if args.robot == "sim":
         if given:
             raise ConfigError("--instruction and --instructions are for real robots (--robot "
@@ -162,7 +173,8 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
-                          quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s)
+                          quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s,
+                          record_mcap=args.record_mcap)
     from livevln.deploy.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -180,4 +192,4 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             _token(args), args.out, command, args.step_limit, args.motion,
                             fmt=args.fmt, quiet=args.quiet, ca=args.ca,
-                            reconnect_s=args.reconnect_s)
+                            reconnect_s=args.reconnect_s, record_mcap=args.record_mcap)

@@ -148,13 +148,15 @@ class Driven:
     driver: RealtimeDriver
     wall_s: float
     reconnects: int  # this episode's, not the run's
+    t0_unix: float  # the episode's time 0 on the wall clock (seconds since 1970)
     interrupt: KeyboardInterrupt | None = None  # Ctrl-C or a signal cut it short: the robot
     # is halted; the caller keeps the episode, then raises it again (``raise_if_interrupted``)
 
     def client_fields(self) -> dict[str, Any]:
         """The client-side entries of a bench document's episode."""
         fields = {"server_timing": {str(k): v for k, v in self.driver.reply_timing.items()},
-                  "wall_s": self.wall_s, "reconnects": self.reconnects,
+                  "wall_s": self.wall_s, "t0_unix": self.t0_unix,
+                  "reconnects": self.reconnects,
                   "prefix_mode": prefix_mode(self.driver.runtime)}
         if self.interrupt is not None:
             fields["interrupted"] = interrupt_signal(self.interrupt).name
@@ -172,6 +174,7 @@ def drive(runtime: Runtime, navigator: ClientNavigator, robot: Any, log: EventLo
     if observer is not None:
         observer.start_episode(label, driver)
     reconnects = getattr(navigator, "reconnects", 0)  # the run's so far
+    wall_minus_monotonic = time.time() - time.monotonic()
     started = time.perf_counter()
     interrupt = None
     try:
@@ -182,7 +185,7 @@ def drive(runtime: Runtime, navigator: ClientNavigator, robot: Any, log: EventLo
     if observer is not None:
         observer.end_episode(record)
     return Driven(record, driver, wall, getattr(navigator, "reconnects", 0) - reconnects,
-                  interrupt)
+                  wall_minus_monotonic + driver.started_at, interrupt)
 
 
 def raise_if_interrupted(entry: dict[str, Any]) -> None:

@@ -14,6 +14,7 @@ from websockets.exceptions import ConnectionClosed
 from livevln.adapters.extras import require
 from livevln.adapters.navigators.remote import RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
+from livevln.adapters.robots.recorder import Recording, RecordingBase, RecordingRobot
 from livevln.adapters.robots.trail import OdometryTrail
 from livevln.adapters.robots.velocity_units import VelocityUnitRobot
 from livevln.adapters.timemodel.profile import Profile
@@ -34,8 +35,10 @@ from livevln.deploy.client import (
     raise_if_interrupted,
     unit_rows,
 )
+from livevln.deploy.mcap_file import McapFile
 from livevln.deploy.motion import TRACE_HZ, Carried
-from livevln.drivers.eventlog import EventLog
+from livevln.deploy.timeline import add_recording, tape_from_log, write_tape
+from livevln.drivers.eventlog import EventLog, read_log
 from livevln.drivers.realtime import interrupt_signal
 from livevln.files.atomic import run_folder, write_text
 from livevln.files.bounded import read_bounded
@@ -71,6 +74,7 @@ class FieldConfig:
     ca_file: Path | None = None  # wss://: the CA to verify the server against
     reconnect_s: float = 0.0  # a lost livevln server is waited for this long (RemoteConfig)
     motion: MotionMode = MotionMode.DISCRETE
+    record_mcap: Path | None = None  # an MCAP recording of every episode (deploy.timeline)
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
@@ -130,8 +134,10 @@ def load_instructions(path: Path) -> tuple[str, ...]:
 FieldRobot = HttpRobot | VelocityUnitRobot
 
 
-def open_robot(config: FieldConfig) -> tuple[FieldRobot, HttpRobot | OdometryTrail]:
-    """The robot of the run, and who keeps its trajectory (its odometry)."""
+def open_robot(config: FieldConfig, recording: Recording | None = None
+               ) -> tuple[FieldRobot, HttpRobot | OdometryTrail]:
+    """The robot of the run, and who keeps its trajectory (its odometry); with a
+    ``recording``, a velocity base's commands and odometry are kept in it."""
     if config.robot == "http":
         http = HttpRobot(HttpRobotConfig(config.robot_url))
         return http, http
@@ -146,7 +152,8 @@ def open_robot(config: FieldConfig) -> tuple[FieldRobot, HttpRobot | OdometryTra
         limits = {"max_v": model.forward.max_velocity, "max_omega": model.turn.max_velocity}
         base = Ros2VelocityRobot(Ros2Config(**{**limits, **config.ros2}))
     trail = OdometryTrail(base, 1.0 / TRACE_HZ)
-    return VelocityUnitRobot(trail, model, config.motion, time_scale=config.time_scale), trail
+    driven = trail if recording is None else RecordingBase(trail, recording)
+    return VelocityUnitRobot(driven, model, config.motion, time_scale=config.time_scale), trail
 
 
 def path_length(points: list[tuple[float, float]]) -> float:
@@ -155,10 +162,11 @@ def path_length(points: list[tuple[float, float]]) -> float:
 
 def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instruction: str,
                       navigator: ClientNavigator, robot: FieldRobot,
-                      trail: HttpRobot | OdometryTrail, carried: Carried | None = None
-                      ) -> dict[str, Any]:
+                      trail: HttpRobot | OdometryTrail, carried: Carried | None = None,
+                      mcap: tuple[McapFile, Recording] | None = None) -> dict[str, Any]:
     """One episode (the server already told of it); its event log and summary are written
-    next to the run's JSON. ``carried``: the session's latency models (see ``Carried``)."""
+    next to the run's JSON. ``carried``: the session's latency models (see ``Carried``);
+    ``mcap``: the run's recording, and what the robot's wrappers keep for it."""
     runtime = episode_runtime(runtime_name, config.profile, config.motion, config.step_limit,
                               supports_prefix(navigator), carried)
     episode_id = f"field-{index}"
@@ -169,7 +177,8 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
                               "server": config.server, "robot": config.robot,
                               "motion": config.motion.value})
     label = episode_label(runtime_name, index, len(config.instructions))
-    driven = drive(runtime, navigator, robot, log, label, instruction, config.time_scale,
+    sensed = robot if mcap is None else RecordingRobot(robot, mcap[1])
+    driven = drive(runtime, navigator, sensed, log, label, instruction, config.time_scale,
                    config.observer)
     record = driven.record
     faults = list(dict.fromkeys(driven.driver.halt_failures))  # the robot may not be at rest
@@ -199,10 +208,14 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
     }
     extra = {"metrics": metrics, "reconnects": entry["reconnects"],
              "prefix_mode": entry["prefix_mode"], "wall_s": entry["wall_s"],
-             "robot_faults": faults}
+             "t0_unix": entry["t0_unix"], "robot_faults": faults}
     close_log(log, log_path, record, extra, {"episode": index, "episode_id": episode_id,
                                              "runtime": runtime_name,
                                              "profile": config.profile.name})
+    if mcap is not None:
+        tape = tape_from_log(read_log(log_path), label)
+        add_recording(tape, mcap[1], driven.driver.started_at, config.time_scale)
+        write_tape(mcap[0], tape, driven.t0_unix)
     return entry
 
 
@@ -215,27 +228,36 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     one started, the robot failing to close) is in the document's ``"faults"``; the episodes
     that ran are kept either way. An interrupt (Ctrl-C, SIGTERM, SIGHUP) during the episodes
     ends the run too, the robot halted, its episode kept (``"interrupted"`` in the episode and
-    the document: the signal's name)."""
-    navigator = open_navigator(config.server, config.token, config.request_timeout_s,
-                               config.observer.connection if config.observer else None,
-                               config.ca_file, config.reconnect_s, config.time_scale)
+    the document: the signal's name). With ``record_mcap``, every episode that ran is in
+    that MCAP file."""
+    mcap = None if config.record_mcap is None else (McapFile(config.record_mcap), Recording())
+    try:
+        navigator = open_navigator(config.server, config.token, config.request_timeout_s,
+                                   config.observer.connection if config.observer else None,
+                                   config.ca_file, config.reconnect_s, config.time_scale)
+    except BaseException:
+        if mcap is not None:
+            mcap[0].discard()
+        raise
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     faults: list[str] = []
     interrupted: str | None = None
     try:
-        robot, trail = open_robot(config)
+        robot, trail = open_robot(config, None if mcap is None else mcap[1])
         if needs_images(navigator) and not has_camera(config):
             raise ConfigError(f"the server's navigator needs camera frames and --robot "
                               f"{config.robot} sends none (velocity-http frames carry the pose "
                               "only; ros2 needs --ros2-image)")
         try:
             reach(config, robot)
-            _episodes(config, navigator, robot, trail, entries, faults)
+            _episodes(config, navigator, robot, trail, entries, faults, mcap)
         except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
             interrupted = interrupt_signal(exc).name
         finally:
             faults += _closed(robot, trail)
     finally:
+        if mcap is not None:
+            mcap[0].close()
         if isinstance(navigator, RemoteNavigator):
             navigator.close()
     ran = {k: v for k, v in entries.items() if v}
@@ -273,7 +295,7 @@ def has_camera(config: FieldConfig) -> bool:
 
 def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot,
               trail: HttpRobot | OdometryTrail, entries: dict[str, list[dict[str, Any]]],
-              faults: list[str]) -> None:
+              faults: list[str], mcap: tuple[McapFile, Recording] | None = None) -> None:
     carried: Carried = {}  # the latency models of the runtimes that keep theirs
     for name in config.runtimes:
         for index, instruction in enumerate(config.instructions):
@@ -286,7 +308,7 @@ def _episodes(config: FieldConfig, navigator: ClientNavigator, robot: FieldRobot
                               f"{type(exc).__name__}: {exc}")
                 return
             entry = run_field_episode(config, name, index, instruction, navigator, robot,
-                                      trail, carried)
+                                      trail, carried, mcap)
             entries[name].append(entry)
             raise_if_interrupted(entry)
             if failed(entry):

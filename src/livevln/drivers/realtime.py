@@ -190,6 +190,11 @@ class RealtimeDriver:
     def now(self) -> float:
         return (self.clock() - self._t0) / self.time_scale
 
+    @property
+    def started_at(self) -> float:
+        """The clock's reading at the episode's time 0 (set when ``run`` starts it)."""
+        return self._t0
+
     def status(self) -> Status | None:
         """The latest snapshot, its clock and open wait advanced to now (thread-safe); None
         before the episode starts."""

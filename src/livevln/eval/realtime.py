@@ -12,6 +12,7 @@ from websockets.exceptions import ConnectionClosed
 
 from livevln.adapters.navigators.remote import RemoteNavigator
 from livevln.adapters.robots.http import HttpRobot, HttpRobotConfig
+from livevln.adapters.robots.recorder import Recording, RecordingBase, RecordingRobot
 from livevln.adapters.robots.sim import SimRobot
 from livevln.adapters.robots.timed import TimedRobot
 from livevln.adapters.robots.velocity_sim import SimVelocityRobot
@@ -23,6 +24,7 @@ from livevln.core.metrics import CONTINUITY_METRICS, continuity_metrics
 from livevln.deploy.aggregate import summarize
 from livevln.deploy.client import (
     ClientNavigator,
+    Driven,
     Observer,
     close_log,
     drive,
@@ -34,7 +36,9 @@ from livevln.deploy.client import (
     open_navigator,
     raise_if_interrupted,
 )
+from livevln.deploy.mcap_file import McapFile
 from livevln.deploy.motion import TRACE_HZ, Carried
+from livevln.deploy.timeline import add_recording, tape_from_log, write_tape
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.drivers.realtime import interrupt_signal
 from livevln.eval.world_runner import (
@@ -48,7 +52,7 @@ from livevln.motion.chain import MotionMode
 from livevln.motion.trace import motion_metrics
 from livevln.ports.navigator import supports_prefix
 from livevln.world.episodes import Episode, check_start, to_vlnce
-from livevln.world.sim import World
+from livevln.world.sim import Pose, World
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +73,7 @@ class RunConfig:
     ca_file: Path | None = None  # wss://: the CA to verify the server against
     reconnect_s: float = 0.0  # a lost livevln server is waited for this long (RemoteConfig)
     motion: MotionMode = MotionMode.DISCRETE  # continuous: the sim robot as a velocity base
+    record_mcap: Path | None = None  # an MCAP recording of every episode (deploy.timeline)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_scale) and self.time_scale > 0):  # NaN would hang
@@ -109,7 +114,8 @@ class NotStarted(Exception):
 
 def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episode: Episode,
                          navigator: ClientNavigator, cache: WorldCache,
-                         carried: Carried | None = None) -> dict[str, Any]:
+                         carried: Carried | None = None, mcap: McapFile | None = None
+                         ) -> dict[str, Any]:
     world = cache.world(episode)
     check_start(episode, world)
     noise_seed = episode_seed(config.seed, index)
@@ -131,11 +137,14 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                               "episode": index, "episode_id": episode.episode_id,
                               "time_scale": config.time_scale, "server": config.server,
                               "motion": config.motion.value})
-    robot, source = episode_robot(config, index, episode, world, needs_images(navigator))
+    recording = Recording() if mcap is not None else None
+    robot, source = episode_robot(config, index, episode, world, needs_images(navigator),
+                                  recording)
     label = episode_label(runtime_name, index, len(config.episodes))
     try:
-        driven = drive(runtime, navigator, robot, log, label, episode.instruction,
-                       config.time_scale, config.observer)
+        driven = drive(runtime, navigator,
+                       robot if recording is None else RecordingRobot(robot, recording), log,
+                       label, episode.instruction, config.time_scale, config.observer)
     finally:
         close_robot(robot, source)
     record = driven.record
@@ -146,19 +155,41 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
         metrics.update(speed_metrics(source, config.profile))
     entry.update(driven.client_fields())
     extra = {"metrics": metrics, "reconnects": entry["reconnects"],
-             "prefix_mode": entry["prefix_mode"], "wall_s": entry["wall_s"]}
+             "prefix_mode": entry["prefix_mode"], "wall_s": entry["wall_s"],
+             "t0_unix": entry["t0_unix"]}
     close_log(log, log_path, record, extra, {"episode": entry["episode"],
                                              "episode_id": entry["episode_id"],
                                              "runtime": runtime_name,
                                              "profile": config.profile.name})
+    if mcap is not None and recording is not None:
+        record_episode(mcap, log_path, recording, driven, label, config.time_scale, world)
     return entry
 
 
-def episode_robot(config: RunConfig, index: int, episode: Episode, world: World, render: bool
+def record_episode(mcap: McapFile, log_path: Path, recording: Recording, driven: Driven,
+                   label: str, time_scale: float, world: World) -> None:
+    """The episode into the run's MCAP recording, on the wall clock: its event log's rounds
+    and units, what the robot's wrappers saw and, where the navigator took no images, the
+    camera frame of every sense rendered where the robot was."""
+    tape = tape_from_log(read_log(log_path), label)
+    add_recording(tape, recording, driven.driver.started_at, time_scale)
+    if not tape.frames:
+        from livevln.adapters.transport.codec import jpeg_encode
+
+        sensed = [((t - driven.driver.started_at) / time_scale, x, y, yaw)
+                  for t, x, y, yaw in recording.sensed]
+        tape.frames = [(t, jpeg_encode(world.render(Pose(x, y, yaw), depth=False)[0]))
+                       for t, x, y, yaw in sensed]
+    write_tape(mcap, tape, driven.t0_unix)
+
+
+def episode_robot(config: RunConfig, index: int, episode: Episode, world: World, render: bool,
+                  recording: Recording | None = None
                   ) -> tuple[EpisodeRobot, TrajectorySource]:
     """The robot of one episode, and who knows its trajectory (an HTTP robot: its odometry).
     ``render``: a proxy sends images to a model that needs them; the oracle reads the pose.
-    Continuous motion runs the world's agent as a velocity base on the wall clock."""
+    Continuous motion runs the world's agent as a velocity base on the wall clock. With a
+    ``recording``, a velocity base's commands and odometry are kept in it."""
     timing = config.profile.for_episode(config.seed, index)
     if config.robot == "http":
         http = HttpRobot(HttpRobotConfig(config.robot_url))
@@ -168,8 +199,9 @@ def episode_robot(config: RunConfig, index: int, episode: Episode, world: World,
         base = SimVelocityRobot(world, episode.start, velocity_limits(model), cmd_timeout_s=0.5,
                                 render=render)
         base.start_realtime(config.time_scale)
-        return VelocityUnitRobot(base, model, config.motion, time_scale=config.time_scale,
-                                 capture_s=timing.sense_s), base
+        driven_base = base if recording is None else RecordingBase(base, recording)
+        return VelocityUnitRobot(driven_base, model, config.motion,
+                                 time_scale=config.time_scale, capture_s=timing.sense_s), base
     sim = SimRobot(world, episode, render=render)
     return TimedRobot(sim, timing, config.time_scale), sim
 
@@ -195,9 +227,15 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
     """Every runtime on every episode in real time; returns the bench-schema document. An
     interrupt (Ctrl-C, SIGTERM, SIGHUP) ends the run, the robot halted, the episodes that ran
     kept (``"interrupted"`` in the document and the episode cut: the signal's name)."""
-    navigator = open_navigator(config.server, config.token, config.request_timeout_s,
-                               config.observer.connection if config.observer else None,
-                               config.ca_file, config.reconnect_s, config.time_scale)
+    mcap = None if config.record_mcap is None else McapFile(config.record_mcap)
+    try:
+        navigator = open_navigator(config.server, config.token, config.request_timeout_s,
+                                   config.observer.connection if config.observer else None,
+                                   config.ca_file, config.reconnect_s, config.time_scale)
+    except BaseException:
+        if mcap is not None:
+            mcap.discard()
+        raise
     cache = WorldCache(WorldConfig())
     entries: dict[str, list[dict[str, Any]]] = {name: [] for name in config.runtimes}
     carried: Carried = {}  # the latency models of the runtimes that keep theirs
@@ -207,13 +245,15 @@ def run_realtime(config: RunConfig) -> dict[str, Any]:
         for name in config.runtimes:
             for index, episode in enumerate(config.episodes):
                 entries[name].append(run_realtime_episode(config, name, index, episode,
-                                                          navigator, cache, carried))
+                                                          navigator, cache, carried, mcap))
                 raise_if_interrupted(entries[name][-1])
     except NotStarted as exc:
         faults.append(str(exc))
     except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
         interrupted = interrupt_signal(exc).name
     finally:
+        if mcap is not None:  # the episodes that ran, even when the run ended in a fault
+            mcap.close()
         cache.close()
         if isinstance(navigator, RemoteNavigator):
             navigator.close()
