@@ -215,7 +215,7 @@ def run_field_episode(config: FieldConfig, runtime_name: str, index: int, instru
     if mcap is not None:
         tape = tape_from_log(read_log(log_path), label)
         add_recording(tape, mcap[1], driven.driver.started_at, config.time_scale)
-        write_tape(mcap[0], tape, driven.t0_unix)
+        write_tape(mcap[0], tape, driven.t0_unix, config.time_scale)
     return entry
 
 

@@ -3,7 +3,7 @@ speeds and commanded velocities, and its camera frames, written to an ``McapFile
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,7 +58,8 @@ class Tape:
 def tape_from_log(contents: LogContents, label: str) -> Tape:
     """The tape of an event log: its rounds, units, halts and end (no poses: a log has none)."""
     tape = Tape(label, rounds=sorted(contents.rounds, key=lambda r: int(r["round"])),
-                units=list(contents.units), meta=dict(contents.meta))
+                units=sorted(contents.units, key=lambda u: int(u["seq"])),
+                meta=dict(contents.meta))
     for line in contents.events:
         command = line.get("command")
         if command == "Halt":
@@ -102,63 +103,68 @@ def timed_points(units: list[dict[str, Any]], points: list[Any]) -> list[tuple[f
     return times if len(times) == len(points) else []
 
 
-def write_tape(out: McapFile, tape: Tape, t0: float = 0.0) -> None:
-    """Every part of ``tape`` into ``out``, at ``t0`` (seconds since 1970; 0 for virtual
-    time) plus the episode's times."""
-    _rounds(out, tape, t0)
-    _units(out, tape, t0)
+def write_tape(out: McapFile, tape: Tape, t0: float = 0.0, scale: float = 1.0) -> None:
+    """Every part of ``tape`` into ``out``: an episode time t is logged at ``t0 + t *
+    scale``, ``t0`` the episode's start in seconds since 1970 (0 for virtual time) and
+    ``scale`` a real-time run's time scale (wall seconds per profile second), so that a
+    recording is on the wall clock; the messages' own fields keep the episode's times."""
+    def at(t: float) -> float:
+        return t0 + t * scale
+
+    _rounds(out, tape, at)
+    _units(out, tape, at)
     for t, level, text in tape.notes:
-        out.log(TOPICS["log"], t0 + t, level, text, tape.label)
+        out.log(TOPICS["log"], at(t), level, text, tape.label)
     for t, x, y, yaw in tape.poses:
-        out.pose(TOPICS["pose"], t0 + t, x, y, yaw)
-        out.transform(TOPICS["tf"], t0 + t, x, y, yaw)
+        out.pose(TOPICS["pose"], at(t), x, y, yaw)
+        out.transform(TOPICS["tf"], at(t), x, y, yaw)
     if tape.path:
-        out.path(TOPICS["path"], t0 + tape.t_end, tape.path)
+        out.path(TOPICS["path"], at(tape.t_end), tape.path)
     for topic, samples in (("speed", tape.speeds), ("cmd_vel", tape.commands)):
         for t, v, omega in samples:
-            out.message(TOPICS[topic], "livevln.Velocity", t0 + t, {"v": v, "omega": omega})
+            out.message(TOPICS[topic], "livevln.Velocity", at(t), {"v": v, "omega": omega})
     for t, jpeg in tape.frames:
-        out.image(TOPICS["camera"], t0 + t, jpeg)
+        out.image(TOPICS["camera"], at(t), jpeg)
     if tape.meta:
-        out.metadata(f"livevln {tape.label}", {"t0": t0, **tape.meta})
+        out.metadata(f"episode {tape.label}", {"t0": t0, "scale": scale, **tape.meta})
 
 
-def _rounds(out: McapFile, tape: Tape, t0: float) -> None:
+def _rounds(out: McapFile, tape: Tape, at: Callable[[float], float]) -> None:
     """A round's record at its reply (at its request if none came), and its lines: sensed,
     answered, handed off (a warning when the gap was a pause)."""
     for r in tape.rounds:
         n = r["round"]
         times = [r[k] for k in ("t_recv", "t_send", "t_sense", "t_empty")
                  if r.get(k) is not None]
-        at = float(times[0]) if times else 0.0
-        out.message(TOPICS["rounds"], "livevln.Round", t0 + at, r)
+        out.message(TOPICS["rounds"], "livevln.Round", at(float(times[0]) if times else 0.0),
+                    r)
         if r.get("t_sense") is not None:
-            out.log(TOPICS["log"], t0 + r["t_sense"], "debug",
+            out.log(TOPICS["log"], at(r["t_sense"]), "debug",
                     f"round {n}: sensed, {r.get('pending', 0)} unit(s) pending", tape.label)
         if r.get("t_recv") is not None and r.get("applied", True):
-            out.log(TOPICS["log"], t0 + r["t_recv"], "info",
+            out.log(TOPICS["log"], at(r["t_recv"]), "info",
                     f"round {n}: reply after {r.get('l_infer') or 0.0:.2f} s: "
                     f"{r.get('n_units', 0)} unit(s), guard {r.get('guard', 0)}, "
                     f"tail {r.get('tail', 0)}", tape.label)
         elif r.get("t_send") is not None:
             why = "failed" if r.get("failed") else "not applied"
-            out.log(TOPICS["log"], t0 + (r.get("t_recv") or r["t_send"]), "warning",
+            out.log(TOPICS["log"], at(r.get("t_recv") or r["t_send"]), "warning",
                     f"round {n}: reply {why}", tape.label)
         if r.get("t_issue") is not None and r.get("l_gap") is not None:
             gap = float(r["l_gap"])
-            out.log(TOPICS["log"], t0 + r["t_issue"], "warning" if gap > PAUSE_S else "info",
+            out.log(TOPICS["log"], at(r["t_issue"]), "warning" if gap > PAUSE_S else "info",
                     f"round {n}: handoff after a {gap:.2f} s gap"
                     + (" (a pause)" if gap > PAUSE_S else ""), tape.label)
 
 
-def _units(out: McapFile, tape: Tape, t0: float) -> None:
+def _units(out: McapFile, tape: Tape, at: Callable[[float], float]) -> None:
     for u in tape.units:
         t_issue, t_done = u["t_issue"], u.get("t_done")
         duration = None if t_done is None else t_done - t_issue
-        out.message(TOPICS["units"], "livevln.Unit", t0 + t_issue,
+        out.message(TOPICS["units"], "livevln.Unit", at(t_issue),
                     {**u, "duration_s": duration})
         source = "" if u.get("source_round") is None else f" of round {u['source_round']}"
-        out.log(TOPICS["log"], t0 + t_issue, "warning" if u["role"] == "backup" else "info",
+        out.log(TOPICS["log"], at(t_issue), "warning" if u["role"] == "backup" else "info",
                 f"unit {u['seq']}: {u['unit']} ({u['role']}{source})", tape.label)
 
 

@@ -48,9 +48,9 @@ def export_mcap(run: Path, out: Path, *, profile: str | None = None,
     source = find_source(run, profile, runtime, episode)
     notes: list[str] = []
     tape = episode_tape(source, frames, notes)
-    t0 = _t0(source)
+    t0, scale = _t0(source)
     with McapFile(out) as mcap:
-        write_tape(mcap, tape, t0)
+        write_tape(mcap, tape, t0, scale)
         counts = dict(mcap.counts)
     return Exported(tape.label, counts, tape.t_end, t0, notes)
 
@@ -121,7 +121,6 @@ def episode_tape(source: Source, frames: bool, notes: list[str]) -> Tape:
     if source.log is not None:
         contents = read_log(source.log)
         tape = tape_from_log(contents, label)
-        tape.units.sort(key=lambda u: int(u["seq"]))
     elif entry is not None:
         tape = Tape(label, rounds=list(entry.get("rounds", [])),
                     units=units_from_rows(entry.get("units", [])),
@@ -178,13 +177,17 @@ def headed(points: list[Any]) -> list[tuple[float, float, float]]:
     return out
 
 
-def _t0(source: Source) -> float:
-    """Where the episode starts on the wall clock: a real-time run's ``t0_unix`` (summary
-    line or bench entry); 0 for virtual time."""
+def _t0(source: Source) -> tuple[float, float]:
+    """Where the episode starts on the wall clock, and the wall seconds of its profile
+    second: a real-time run's ``t0_unix`` (summary line or bench entry) and time scale; (0,
+    1) for virtual time."""
+    scale = float(source.config.get("time_scale", 1.0) or 1.0)
     if source.log is not None:
-        summary = read_log(source.log).summary or {}
+        contents = read_log(source.log)
+        scale = float(contents.meta.get("time_scale", scale) or 1.0)
+        summary = contents.summary or {}
         if isinstance(summary.get("t0_unix"), int | float):
-            return float(summary["t0_unix"])
+            return float(summary["t0_unix"]), scale
     if source.entry is not None and isinstance(source.entry.get("t0_unix"), int | float):
-        return float(source.entry["t0_unix"])
-    return 0.0
+        return float(source.entry["t0_unix"]), scale
+    return 0.0, 1.0

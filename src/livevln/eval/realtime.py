@@ -38,9 +38,10 @@ from livevln.deploy.client import (
 )
 from livevln.deploy.mcap_file import McapFile
 from livevln.deploy.motion import TRACE_HZ, Carried
-from livevln.deploy.timeline import add_recording, tape_from_log, write_tape
+from livevln.deploy.timeline import Tape, add_recording, tape_from_log, write_tape
 from livevln.drivers.eventlog import EventLog, read_log, record_from_log
 from livevln.drivers.realtime import interrupt_signal
+from livevln.eval.replay import replay_poses
 from livevln.eval.world_runner import (
     WorldCache,
     WorldConfig,
@@ -162,17 +163,20 @@ def run_realtime_episode(config: RunConfig, runtime_name: str, index: int, episo
                                              "runtime": runtime_name,
                                              "profile": config.profile.name})
     if mcap is not None and recording is not None:
-        record_episode(mcap, log_path, recording, driven, label, config.time_scale, world)
+        tape = tape_from_log(read_log(log_path), label)
+        add_recording(tape, recording, driven.driver.started_at, config.time_scale)
+        if isinstance(source, SimRobot):  # units applied whole: the world replays them
+            poses = replay_poses(world, episode, noise_seed, tape.units, entry["trajectory"])
+            if poses is not None:
+                tape.poses, tape.path = poses, [(x, y, yaw) for _, x, y, yaw in poses]
+        record_episode(mcap, tape, recording, driven, config.time_scale, world)
     return entry
 
 
-def record_episode(mcap: McapFile, log_path: Path, recording: Recording, driven: Driven,
-                   label: str, time_scale: float, world: World) -> None:
-    """The episode into the run's MCAP recording, on the wall clock: its event log's rounds
-    and units, what the robot's wrappers saw and, where the navigator took no images, the
-    camera frame of every sense rendered where the robot was."""
-    tape = tape_from_log(read_log(log_path), label)
-    add_recording(tape, recording, driven.driver.started_at, time_scale)
+def record_episode(mcap: McapFile, tape: Tape, recording: Recording, driven: Driven,
+                   time_scale: float, world: World) -> None:
+    """The episode into the run's MCAP recording, on the wall clock; where the navigator took
+    no images, the camera frame of every sense is rendered where the robot was."""
     if not tape.frames:
         from livevln.adapters.transport.codec import jpeg_encode
 
@@ -180,7 +184,7 @@ def record_episode(mcap: McapFile, log_path: Path, recording: Recording, driven:
                   for t, x, y, yaw in recording.sensed]
         tape.frames = [(t, jpeg_encode(world.render(Pose(x, y, yaw), depth=False)[0]))
                        for t, x, y, yaw in sensed]
-    write_tape(mcap, tape, driven.t0_unix)
+    write_tape(mcap, tape, driven.t0_unix, time_scale)
 
 
 def episode_robot(config: RunConfig, index: int, episode: Episode, world: World, render: bool,

@@ -53,7 +53,21 @@ def replay(config: dict[str, Any], entry: dict[str, Any], units: list[dict[str, 
     noise = Noise(**world_config.get("actuation", {}))
     world = World.from_seed(episode.scene_seed, width=int(world_config.get("width", 640)),
                             height=int(world_config.get("height", 480)), noise=noise)
-    world.reseed(episode_seed(int(config.get("seed", 0)), int(entry["episode"])))
+    poses = replay_poses(world, episode, episode_seed(int(config.get("seed", 0)),
+                                                      int(entry["episode"])),
+                         units, entry.get("trajectory", []))
+    if poses is None:
+        world.close()
+        return None
+    return Replayed(poses, world)
+
+
+def replay_poses(world: World, episode: Episode, noise_seed: int, units: list[dict[str, Any]],
+                 kept: list[Any]) -> list[tuple[float, float, float, float]] | None:
+    """The episode's units replayed in ``world`` (its scene) from the start, on the
+    actuation noise stream ``noise_seed``: (t, x, y, yaw) after every primitive step, or None
+    when a point strays from the ``kept`` trajectory's."""
+    world.reseed(noise_seed)
     world.place(episode.start)
     points = [world.pose]
     for u in units:
@@ -62,14 +76,12 @@ def replay(config: dict[str, Any], entry: dict[str, Any], units: list[dict[str, 
         for prim in ActionUnit(Kind(u["kind"]), int(u["steps"])).primitives():
             world.execute(prim)
             points.append(world.pose)
-    kept = entry.get("trajectory", [])
     times = timed_points(units, points)
     if not times or len(kept) != len(points) or any(
             math.hypot(p.x - k[0], p.y - k[1]) > TOLERANCE_M for p, k in zip(points, kept,
                                                                                strict=True)):
-        world.close()
         return None
-    return Replayed([(t, points[i].x, points[i].y, points[i].yaw) for t, i in times], world)
+    return [(t, points[i].x, points[i].y, points[i].yaw) for t, i in times]
 
 
 def pose_at(poses: list[tuple[float, float, float, float]], t: float) -> Pose:
