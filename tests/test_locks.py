@@ -95,8 +95,8 @@ def test_an_unlocked_dependency_is_caught() -> None:
     """The check above finds a new dependency, a new extra's, and a range the pin left."""
     text = (ROOT / "pyproject.toml").read_text()
     full = (LOCKS / "full.txt").read_text()
-    added = text.replace('"msgpack>=1.0",', '"msgpack>=1.0",\n    "zstandard>=0.23",', 1)
-    assert uncovered(load_pyproject(added), full) == ["zstandard>=0.23 is not in the lock"]
+    added = text.replace('"msgpack>=1.0",', '"msgpack>=1.0",\n    "crcmod>=1.7",', 1)
+    assert uncovered(load_pyproject(added), full) == ["crcmod>=1.7 is not in the lock"]
     raised = text.replace('"msgpack>=1.0"', '"msgpack>=99"', 1)
     assert uncovered(load_pyproject(raised), full)[0].startswith("msgpack>=99 is locked at")
     extra = text.replace('"Pillow>=10.0",\n    "cyclonedds', '"Pillow>=10.0",\n    "pyserial>=3.5",'
