@@ -18,8 +18,11 @@ import pytest
 pytest.importorskip("mujoco")
 pytest.importorskip("mcap")
 
+from helpers import null_server
 from mcap.reader import make_reader
 from PIL import Image
+from test_field import SCALE as FIELD_SCALE
+from test_field import _calls, _motion_api
 
 from livevln.cli.deploy import start_server_process
 from livevln.cli.main import main
@@ -173,6 +176,46 @@ def test_a_velocity_robots_recording_has_its_commands_and_ends_at_rest(
     assert (commands[-1][1]["v"], commands[-1][1]["omega"]) == (0.0, 0.0)  # left at rest
     # Odometry poses and sensed poses both: more poses than frames.
     assert counts(rec)["/livevln/pose"] > counts(rec)["/livevln/camera"] > 0
+
+
+@pytest.fixture(scope="module")
+def null_navigator() -> Iterator[str]:
+    yield from null_server(FIELD_SCALE)
+
+
+def test_a_real_robots_run_records_its_frames_and_its_log_exports_without_poses(
+        tmp_path: Path, null_navigator: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """A real robot (the unit-level HTTP motion API of examples/, a camera and odometry):
+    the recording has every frame sensed and the pose it carried; the event log alone, the
+    rounds, units and the odometry's path."""
+    out, recorded, exported = tmp_path / "run", tmp_path / "run.mcap", tmp_path / "log.mcap"
+    api, url = _motion_api()
+    try:
+        assert main(["run", "--server", null_navigator, "--robot", "http", "--robot-url", url,
+                     "--instruction", "walk down the hall", "--step-limit", "6",
+                     "--time-scale", str(FIELD_SCALE), "--out", str(out), "--quiet",
+                     "--record-mcap", str(recorded)]) == 0
+    finally:
+        _calls(api)
+    log = out / "logs" / "navida-g1_livevln_ep0.jsonl"
+    capsys.readouterr()
+    assert main(["export", str(log), "--mcap", str(exported)]) == 0
+    assert "no timed poses: a real robot's trajectory" in capsys.readouterr().out
+    contents = read_log(log)
+    senses = sum(e.get("command") == "Sense" for e in contents.events)
+    rec, exp = read_mcap(recorded), read_mcap(exported)
+    check_schemas(rec)
+    check_schemas(exp)
+    n = counts(rec)
+    assert n["/livevln/camera"] == n["/livevln/pose"] == senses > 0
+    assert "/livevln/cmd_vel" not in n  # a unit-level robot takes no velocity commands
+    assert set(counts(exp)) == {"/livevln/rounds", "/livevln/units", "/livevln/log",
+                                "/livevln/path"}
+    for name in ("/livevln/rounds", "/livevln/units"):
+        assert counts(exp)[name] == n[name]
+    for recording in (rec, exp):
+        assert lines(recording, "episode ended: step_limit")
+        assert recording["start"] == pytest.approx(contents.summary["t0_unix"] * 1e9, abs=1e6)
 
 
 def test_export_refuses_bad_input_and_writes_nothing(tmp_path: Path,
