@@ -232,6 +232,11 @@ def test_export_refuses_bad_input_and_writes_nothing(tmp_path: Path,
     assert "--runtime blocking: the run has livevln" in capsys.readouterr().err
     assert main(["export", str(out), "--mcap", str(file), "--episode", "3"]) == 2
     assert "--episode must be one of livevln's episodes (0), got 3" in capsys.readouterr().err
+    binary = tmp_path / "frame.jpg"
+    binary.write_bytes(b"\xff\xd8\xff\xe0 not text")
+    assert main(["export", str(binary), "--mcap", str(file)]) == 2
+    assert "is not a livevln event log" in capsys.readouterr().err
+    binary.unlink()
     notes = tmp_path / "notes.txt"
     notes.write_text("mine")
     assert main(["export", str(out), "--mcap", str(notes)]) == 2

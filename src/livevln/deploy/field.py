@@ -152,7 +152,8 @@ def open_robot(config: FieldConfig, recording: Recording | None = None
         limits = {"max_v": model.forward.max_velocity, "max_omega": model.turn.max_velocity}
         base = Ros2VelocityRobot(Ros2Config(**{**limits, **config.ros2}))
     trail = OdometryTrail(base, 1.0 / TRACE_HZ)
-    driven = trail if recording is None else RecordingBase(trail, recording)
+    driven = trail if recording is None else RecordingBase(
+        trail, recording, sample_s=config.time_scale / TRACE_HZ)
     return VelocityUnitRobot(driven, model, config.motion, time_scale=config.time_scale), trail
 
 

@@ -83,7 +83,10 @@ def find_source(run: Path, profile: str | None, runtime: str | None, episode: in
 def _from_log(path: Path, profile: str | None, runtime: str | None, episode: int | None
               ) -> Source:
     """An event log; its run folder's document too when it sits in one (``RUN/logs/``)."""
-    meta = read_log(path).meta
+    try:
+        meta = read_log(path).meta
+    except (UnicodeDecodeError, AttributeError, TypeError):  # text that is not JSON objects
+        meta = {}
     if not meta:
         raise ConfigError(f"{path} is not a livevln event log (no episode line)")
     asked = {"--profile": (profile, meta.get("profile")), "--runtime": (runtime,

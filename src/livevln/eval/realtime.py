@@ -203,7 +203,8 @@ def episode_robot(config: RunConfig, index: int, episode: Episode, world: World,
         base = SimVelocityRobot(world, episode.start, velocity_limits(model), cmd_timeout_s=0.5,
                                 render=render)
         base.start_realtime(config.time_scale)
-        driven_base = base if recording is None else RecordingBase(base, recording)
+        driven_base = base if recording is None else RecordingBase(
+            base, recording, sample_s=config.time_scale / TRACE_HZ)
         return VelocityUnitRobot(driven_base, model, config.motion,
                                  time_scale=config.time_scale, capture_s=timing.sense_s), base
     sim = SimRobot(world, episode, render=render)

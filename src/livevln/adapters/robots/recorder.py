@@ -92,7 +92,8 @@ class RecordingRobot:
 
 class RecordingBase:
     """The ``VelocityRobot`` port around ``base``, keeping every command sent and, at most
-    every ``sample_s`` of the clock, the odometry read (pose and measured speeds)."""
+    every ``sample_s`` of the clock (wall seconds: a run at a time scale passes the scaled
+    interval), the odometry read (pose and measured speeds)."""
 
     def __init__(self, base: VelocityRobot, recording: Recording, sample_s: float = 0.05,
                  clock: Callable[[], float] = time.monotonic) -> None:
