@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -18,7 +19,7 @@ import pytest
 pytest.importorskip("mujoco")
 pytest.importorskip("mcap")
 
-from helpers import null_server
+from helpers import null_server, poll
 from mcap.reader import make_reader
 from PIL import Image
 from test_field import SCALE as FIELD_SCALE
@@ -176,6 +177,35 @@ def test_a_velocity_robots_recording_has_its_commands_and_ends_at_rest(
     assert (commands[-1][1]["v"], commands[-1][1]["omega"]) == (0.0, 0.0)  # left at rest
     # Odometry poses and sensed poses both: more poses than frames.
     assert counts(rec)["/livevln/pose"] > counts(rec)["/livevln/camera"] > 0
+
+
+def test_a_run_interrupted_mid_episode_keeps_a_whole_recording(tmp_path: Path,
+                                                                server: str) -> None:
+    """Ctrl-C in the first of two episodes: the robot halted, the file is complete and holds
+    that episode up to the interrupt, as its event log does."""
+    out, recorded = tmp_path / "run", tmp_path / "run.mcap"
+    log = out / "logs" / "navida-g1_livevln_ep0.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "livevln.cli.main", "run", "--server", server,
+                             "--episodes", "2", "--time-scale", str(SCALE), "--out", str(out),
+                             "--quiet", "--record-mcap", str(recorded)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        poll(lambda: log.read_text().count('"line": "round"') if log.exists() else 0,
+             lambda n: n >= 3, 60, "three rounds in the first episode's log")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    contents = read_log(log)
+    rec = read_mcap(recorded)
+    check_schemas(rec)
+    assert counts(rec)["/livevln/rounds"] == len(contents.rounds) >= 3
+    assert counts(rec)["/livevln/units"] == len(contents.units)
+    assert lines(rec, "episode ended: error (interrupted by the operator (SIGINT))")
+    assert list(rec["metadata"]) == ["episode livevln ep 1/2"]  # the second never started
+    assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".part")] == []
 
 
 @pytest.fixture(scope="module")
