@@ -24,6 +24,13 @@ from livevln.cli import (
     simulate,
     tiny_model,
 )
+from livevln.cli.config import (
+    CONFIG_COMMANDS,
+    add_config_options,
+    apply_config,
+    effective_config,
+    settle_appends,
+)
 from livevln.cli.options import BASES
 from livevln.cli.outputs import check_outputs
 from livevln.core.errors import LiveVLNError
@@ -62,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 parser_class=_NoAbbrevParser)
     for module in COMMANDS:
         module.add_parser(sub)
+    for name in CONFIG_COMMANDS:
+        add_config_options(sub.choices[name])
     return parser
 
 
@@ -86,7 +95,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     from livevln.cli.signals import stop_signals
 
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        from_file = apply_config(parser, argv)  # --config FILE: the command's defaults
+    except LiveVLNError as exc:
+        print(f"livevln: error: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
+    settle_appends(parser, args, from_file)
+    if getattr(args, "print_config", False):
+        sys.stdout.write(effective_config(parser, args))
+        _settle_streams()
+        return 0
     with contextlib.nullcontext() if args.command == "serve" else stop_signals():
         code = _dispatch(parser, args, argv)
     _settle_streams()
