@@ -89,7 +89,7 @@ LOCK_VENV := .venv-lock
 FIND_LINKS ?= $(PIP_FIND_LINKS)
 UV_COMPILE = $(LOCK_VENV)/bin/uv pip compile --quiet --generate-hashes --python-version 3.11 \
 	--python-platform x86_64-manylinux_2_28 $(if $(FIND_LINKS),--find-links $(FIND_LINKS))
-FULL_EXTRAS := dev sim report hf robot ray serve
+FULL_EXTRAS := dev sim report hf robot ray serve metrics
 
 lock:
 	@test -x $(LOCK_VENV)/bin/uv || { $(PYTHON) -m venv $(LOCK_VENV) && \

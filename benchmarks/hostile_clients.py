@@ -1261,7 +1261,7 @@ class HealthPoller(threading.Thread):
                                                    context=self.context)
                 conn.request("GET", "/healthz")
                 answer = conn.getresponse()
-                ok = answer.status == 200 and answer.read().startswith(b"ok ")
+                ok = answer.status == 200 and json.loads(answer.read()).get("ok") is True
                 conn.close()
             except Exception as exc:
                 self.failure = f"{type(exc).__name__}: {exc}"[:120]

@@ -9,6 +9,7 @@ comes back as a fresh session; the session's typed errors and frame limits are t
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 import urllib.request
@@ -128,7 +129,9 @@ def test_two_robots_through_one_endpoint_each_on_one_replica(deployment: Deploym
                     assert session not in replica["sessions"]
         with urllib.request.urlopen(deployment.url.replace("ws://", "http://") + "/healthz",
                                     timeout=5) as answer:
-            assert answer.status == 200 and answer.read().startswith(b"ok oracle replica=")
+            health = json.loads(answer.read())
+        assert answer.status == 200 and health["ok"] and health["navigator"] == "oracle"
+        assert health["replica"] in stats
     finally:
         for robot in robots:
             robot.close()

@@ -70,7 +70,9 @@ def _session(url: str, token: str = "t0k"):
 def test_healthz_and_handshake(server: ServerThread) -> None:
     port = server.server.bound_port
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as reply:
-        assert reply.status == 200 and reply.read().startswith(b"ok oracle")
+        assert reply.status == 200 and reply.headers["Content-Type"] == "application/json"
+        health = json.loads(reply.read())
+    assert (health["ok"], health["navigator"], health["sessions"]) == (True, "oracle", 0)
     ws, welcome = _session(server.url)
     assert isinstance(welcome, Welcome)
     assert (welcome.navigator, welcome.grammar, welcome.horizon) == ("oracle", "navida", 3)

@@ -8,7 +8,8 @@ from livevln.core.errors import ConfigError
 
 EXTRAS = {"PIL": "robot", "cyclonedds": "robot", "mujoco": "sim", "skfmm": "sim",
           "matplotlib": "report", "torch": "hf", "transformers": "hf", "ray": "ray",
-          "fastapi": "serve", "starlette": "serve", "uvicorn": "serve"}
+          "fastapi": "serve", "starlette": "serve", "uvicorn": "serve",
+          "prometheus_client": "metrics"}
 """Which extra of the package (``pip install '.[EXTRA]'``) brings each optional top-level module."""
 
 

@@ -32,9 +32,9 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
           profile: str | None, time_scale: float, max_frame_bytes: int, workers: int,
           model: str | None = None, cert: Path | None = None, key: Path | None = None,
           batch_window_s: float = 0.0, max_batch: int = 1,
-          scale_out: ScaleOut | None = None) -> int:
+          scale_out: ScaleOut | None = None, log_level: str = "info") -> int:
     """``livevln serve``: one server in this process, or with ``scale_out`` replicas on Ray
-    Serve behind one endpoint (``serve_on_ray``)."""
+    Serve behind one endpoint (``serve_on_ray``); logs on stderr from ``log_level`` up."""
     import asyncio
 
     import livevln.eval.served  # noqa: F401  (registers the world's oracle; no simulator yet)
@@ -67,6 +67,7 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
               "model's server (pass --profile navida-g1 to simulate one)", file=sys.stderr)
     delay = None if profile is None else profile_delay(load_profile(profile), time_scale)
 
+    logging.basicConfig(level=log_level.upper(), format=LOG_FORMAT)
     if scale_out is not None:  # the replicas build the navigator (and load a model) there
         from livevln.adapters.transport.ray_serve import ReplicaSpec, serve_on_ray
 
@@ -87,7 +88,6 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                           inputs=INPUTS[navigator],
                                           batch_window_s=batch_window_s,
                                           max_batch=max_batch))
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         asyncio.run(server.serve())
     except OSError as exc:  # the port was taken since check_listen
@@ -95,6 +95,10 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                           f"({_bind_error(exc, port)})") from None
     print("livevln serve: stopped", file=sys.stderr)
     return 0
+
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"
+"""``livevln serve``'s log lines: time, level name, logger, message."""
 
 
 def check_listen(host: str, port: int) -> None:

@@ -18,6 +18,8 @@ from livevln.cli.options import (
 )
 from livevln.core.errors import ConfigError
 
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """``serve``'s options."""
@@ -26,7 +28,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         help="host a navigator behind a WebSocket server (msgpack frames)",
         description=(
             "Serve a navigator to robot clients: versioned handshake, one navigator state per "
-            "session, inference in worker threads, server timing in every reply, GET /healthz, "
+            "session, inference in worker threads, server timing in every reply, GET /healthz "
+            "(JSON), GET /metrics (Prometheus; the [metrics] extra), "
             "graceful shutdown on SIGINT/SIGTERM. Binds 127.0.0.1 unless told otherwise."
         ),
     )
@@ -69,6 +72,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                      help="with --max-batch > 1: a request waits at most N ms (0..1000) for "
                           "others to share its pass; requests that arrive while a pass runs "
                           "join the next one anyway (default: 0)")
+    srv.add_argument("--log-level", choices=LOG_LEVELS, default="info",
+                     help="the lowest level logged on stderr, each line '<time> <LEVEL> "
+                          "livevln.server <message>': debug adds every request's timing "
+                          "(round, queue, inference, total ms, batch, units); info sessions "
+                          "opened and closed, episodes, a summary of busy sessions a minute; "
+                          "warning errors sent to clients; error server bugs (default: info)")
     scale = srv.add_argument_group(
         "scale-out on Ray Serve (needs the [serve] extra)",
         "N replicas of the navigator behind one WebSocket endpoint on --host/--port (Serve's "
@@ -98,7 +107,8 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
                         args.profile, args.time_scale, args.max_frame_bytes, args.workers,
                         args.model, cert=args.cert, key=args.key,
                         batch_window_s=args.batch_window_ms / 1000,
-                        max_batch=args.max_batch, scale_out=_scale_out(args))
+                        max_batch=args.max_batch, scale_out=_scale_out(args),
+                        log_level=args.log_level)
 
 
 def _scale_out(args: argparse.Namespace) -> Any:

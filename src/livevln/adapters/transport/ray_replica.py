@@ -19,7 +19,6 @@ import os
 from typing import Any
 
 from fastapi import FastAPI, WebSocket
-from fastapi.responses import PlainTextResponse
 from ray import serve
 from starlette.websockets import WebSocketDisconnect
 
@@ -117,11 +116,9 @@ class NavigatorReplica:
             # As websockets does when a handler returns: a normal close, not a dropped TCP.
             await channel.close(1000, "")
 
-    @app.get("/healthz", response_class=PlainTextResponse)
-    def healthz(self) -> str:
-        stats = self.server.stats
-        return (f"ok {self.name} replica={self.replica} sessions={stats.sessions_active} "
-                f"requests={stats.requests}\n")
+    @app.get("/healthz")
+    def healthz(self) -> dict[str, Any]:
+        return {**self.server.health(), "replica": self.replica}
 
     async def stats(self, hold_s: float = 0.0) -> dict[str, Any]:
         """This replica's name, process, open sessions (id -> requests) and totals, after

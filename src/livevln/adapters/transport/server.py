@@ -35,7 +35,9 @@ The server's parts, one job each: ``channel`` (a connection as a session sees it
 ``server_config`` (settings and limits, checked), ``auth`` (the token), ``limits`` (rates,
 connection counts, authentication backoff), ``tls`` (wss://: the context and our own accept
 loop), ``resources`` (descriptors, memory reclaimed); here the sessions, the batching and the
-health check. Their public names are importable from here too.
+health check (``GET /healthz``: JSON); ``metrics`` (``GET /metrics``: Prometheus, with the
+[metrics] extra; 501 and a one-line hint without it). Their public names are importable from
+here too.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ import asyncio
 import contextlib
 import errno
 import http
+import json
 import logging
 import math
 import secrets
@@ -53,7 +56,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from websockets.asyncio.server import Server as WsServer
 from websockets.asyncio.server import ServerConnection, serve
@@ -62,6 +65,7 @@ from websockets.http11 import SERVER
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
+from livevln import __version__
 from livevln.adapters.transport.auth import about_token, token_matches
 from livevln.adapters.transport.channel import Channel, ChannelClosed, Droppable, WebsocketsChannel
 from livevln.adapters.transport.codec import jpeg_size, printable
@@ -96,6 +100,9 @@ from livevln.ports.navigator import (
     Observation,
     batch_entry,
 )
+
+if TYPE_CHECKING:
+    from livevln.adapters.transport.metrics import ServerMetrics
 
 log = logging.getLogger("livevln.server")
 
@@ -234,14 +241,28 @@ class NavigatorServer:
         self._tracked = self._connection_class()
         self._tls: TlsListener | None = None  # wss://: our own accept loop, while serving
         self.bound_port: int | None = None
+        self._started = time.monotonic()
+        self._metrics = _server_metrics(self.stats, config.name)
 
     # ---- HTTP side -----------------------------------------------------------------------
 
+    def health(self) -> dict[str, Any]:
+        """What ``GET /healthz`` answers (as JSON)."""
+        return {"ok": True, "navigator": self.config.name, "grammar": self.config.preset.name,
+                "sessions": self.stats.sessions_active, "requests": self.stats.requests,
+                "errors": sum(self.stats.errors.values()), "version": __version__,
+                "uptime_s": round(time.monotonic() - self._started, 3)}
+
     def _process_request(self, connection: ServerConnection, request: Any) -> Any:
-        if request.path == "/healthz":
-            body = (f"ok {self.config.name} sessions={self.stats.sessions_active} "
-                    f"requests={self.stats.requests}\n")
-            return connection.respond(http.HTTPStatus.OK, body)
+        path = request.path.split("?", 1)[0]
+        if path == "/healthz":
+            return _respond(connection, http.HTTPStatus.OK, json.dumps(self.health()) + "\n",
+                            "application/json")
+        if path == "/metrics":
+            if self._metrics is None:
+                return connection.respond(http.HTTPStatus.NOT_IMPLEMENTED, METRICS_HINT + "\n")
+            return _respond(connection, http.HTTPStatus.OK, self._metrics.exposition(),
+                            self._metrics.content_type)
         return None
 
     # ---- connections and descriptors -----------------------------------------------------
@@ -659,6 +680,8 @@ class NavigatorServer:
                   1000 * timing["infer_s"], 1000 * timing["server_s"], timing["batch"],
                   len(reply.units))
         session.window.add(timing["server_s"])
+        if self._metrics is not None:
+            self._metrics.observe(timing)
         every = self.config.summary_every_s
         now = time.monotonic()
         if every is not None and now - session.window_start >= every:
@@ -924,6 +947,33 @@ class NavigatorServer:
         self._halt.set()
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._decoder.shutdown(wait=False, cancel_futures=True)
+
+
+METRICS_HINT = ("GET /metrics needs the prometheus-client package, which is not installed: "
+                "pip install '.[metrics]' in a livevln checkout")
+
+
+def _server_metrics(stats: ServerStats, name: str) -> ServerMetrics | None:
+    """The server's Prometheus metrics, or None without prometheus-client (``/metrics``
+    then answers 501 with ``METRICS_HINT``)."""
+    try:
+        from livevln.adapters.transport.metrics import ServerMetrics
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] != "prometheus_client":
+            raise
+        return None
+    return ServerMetrics(lambda: stats, name)
+
+
+def _respond(connection: ServerConnection, status: http.HTTPStatus, body: str | bytes,
+             content_type: str) -> Any:
+    """An HTTP answer to a plain GET, with its content type."""
+    response = connection.respond(status, "")
+    response.body = body.encode() if isinstance(body, str) else body
+    del response.headers["Content-Type"], response.headers["Content-Length"]
+    response.headers["Content-Type"] = content_type
+    response.headers["Content-Length"] = str(len(response.body))
+    return response
 
 
 def _settle(future: asyncio.Future[Reply | Error], answer: Reply | Error) -> None:
