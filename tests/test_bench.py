@@ -96,3 +96,38 @@ def test_render_writes_rgb_and_depth(tmp_path: Path) -> None:
                  "--out", str(tmp_path)]) == 0
     assert Image.open(tmp_path / "rgb.png").size == (96, 72)
     assert Image.open(tmp_path / "depth.png").size == (96, 72)
+
+
+def test_bench_refuses_a_folder_it_did_not_write(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.tex").write_text("my own work")
+    assert main(["bench", "--runtimes", "livevln", "--profiles", "navida-g1", "--episodes",
+                 "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not a bench run" in err and "refusing" in err
+    assert sorted(p.name for p in out.iterdir()) == ["thesis.tex"]
+
+
+def test_bench_replaces_its_own_run_only_with_force(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    common = ["bench", "--runtimes", "blocking,livevln", "--profiles", "navida-g1", "--out",
+              str(out)]
+    assert main([*common, "--episodes", "2", "--report-episode", "1"]) == 0
+    first = sorted(p.name for p in (out / "img").iterdir())
+    assert "timeline_navida-g1_ep1.png" in first
+    (out / "notes.txt").write_text("kept")
+    capsys.readouterr()
+    assert main([*common, "--episodes", "1"]) == 2  # an earlier run: only with --force
+    err = capsys.readouterr().err
+    assert "holds an earlier bench run; pass --force" in err
+    assert sorted(p.name for p in (out / "img").iterdir()) == first
+    assert main([*common, "--episodes", "1", "--force"]) == 0
+    images = sorted(p.name for p in (out / "img").iterdir())
+    assert "timeline_navida-g1_ep0.png" in images
+    assert not [name for name in images if "_ep1" in name]  # no old episode's figure left
+    assert (out / "notes.txt").read_text() == "kept"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["episodes"] == 1

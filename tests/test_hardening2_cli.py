@@ -85,9 +85,9 @@ def _linked(folder: Path, names: tuple[str, ...], victims: Path) -> dict[Path, s
     return held
 
 
-def _bench(out: Path) -> subprocess.CompletedProcess[str]:
+def _bench(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     return _cli("bench", "--episodes", "1", "--runtimes", "livevln", "--profile", "navida-g1",
-                "--out", str(out))
+                "--out", str(out), *extra)
 
 
 WRITERS = ("bench", "report", "simulate", "fleet", "run")
@@ -98,10 +98,11 @@ def test_a_writer_replaces_links_in_its_folder_and_leaves_their_targets_alone(
         writer: str, server: str, tmp_path: Path) -> None:
     out, victims = tmp_path / "out", tmp_path / "victims"
     if writer == "bench":
-        out.mkdir()
-        held = _linked(out, ("report.html", "tables.md", "manifest.json", "episodes.csv",
-                             "navida-g1.json", "img/waiting_ratio.png"), victims)
-        done = _bench(out)
+        assert _bench(out).returncode == 0
+        # manifest.json stays real: it is what lets bench --force write into the folder again
+        held = _linked(out, ("report.html", "tables.md", "episodes.csv", "navida-g1.json",
+                             "img/waiting_ratio.png"), victims)
+        done = _bench(out, "--force")
     elif writer == "report":
         assert _bench(out).returncode == 0
         held = _linked(out, ("report.html", "tables.md", "img/waiting_ratio.png"), victims)

@@ -20,6 +20,7 @@ from livevln.cli.options import (
     _runtimes_epilog,
     _scale,
 )
+from livevln.cli.progress import progress
 from livevln.core.errors import ConfigError
 from livevln.core.variants import VARIANTS
 
@@ -62,7 +63,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                             "livevln[sim] installed. The results are those of a run without "
                             "--ray; only the manifest's timing, workers and ray differ")
     bench.add_argument("--out", type=Path, default=Path("runs/bench"),
-                       help="run folder (default: runs/bench)")
+                       help="run folder: new or empty, or an earlier bench run's with --force "
+                            "(any other folder is refused) (default: runs/bench)")
+    bench.add_argument("--force", action="store_true",
+                       help="replace the earlier bench run in --out: the files it wrote (its "
+                            "JSON, episodes.csv, tables.md, report.html, img/*.png) are "
+                            "removed once the new run is done, before its files are written; "
+                            "files bench did not write stay")
     bench.add_argument("--noise-scale", type=_scale, default=1.0, metavar="F",
                        help="multiply every noise (pose estimate, goal grounding, actuation) by "
                             "F >= 0; 0 is a noiseless oracle (default: 1)")
@@ -83,18 +90,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def dispatch(args: argparse.Namespace, command: str) -> int:
     return bench(args.runtimes, args.profiles, args.split, args.episodes, args.seed,
                  args.workers, args.out, args.report_episode, command, args.noise_scale,
-                 args.motion, args.base, args.blend_turns, args.fmt, args.ray)
+                 args.motion, args.base, args.blend_turns, args.fmt, args.ray, args.force)
 
 
 def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
           episodes: int | None, seed: int, workers: int | None, out: Path,
           report_episode: int, command: str, noise_scale: float = 1.0,
           motion: str = "discrete", base: str = "units", blend_turns: bool = False,
-          fmt: str = "table", ray: str | None = None) -> int:
-    from rich.progress import Progress, TaskID
-
+          fmt: str = "table", ray: str | None = None, force: bool = True) -> int:
+    """Run the matrix and write its folder; ``force``: an earlier bench run there is replaced
+    (its files removed first; ``bench`` refuses one without --force before this runs)."""
+    from livevln.cli.outputs import bench_manifest
     from livevln.deploy.motion import parse_mode
-    from livevln.eval.bench import BenchConfig, run_bench, write_run
+    from livevln.eval.bench import BenchConfig, clear_run, run_bench, write_run
     from livevln.eval.report import build_report
     from livevln.eval.tables import render_tables, tables_for
     from livevln.eval.world_runner import scaled_noise
@@ -116,18 +124,17 @@ def bench(runtimes: tuple[str, ...], profiles: Sequence[str], split: str,
                          episodes=episodes, seed=seed, workers=workers or 1,
                          blend_turns=blend_turns, world=scaled_noise(noise_scale),
                          motion=parse_mode(motion), base=base, ray=ray)
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("bench", total=len(runtimes) * len(profiles) * n_eps)
-
-        def advance(n: int, task: TaskID = task) -> None:
-            bar.advance(task, n)
-
+    with progress("bench") as shown:
+        advance = shown.task(",".join(profiles), len(runtimes) * len(profiles) * n_eps)
         docs, timing = run_bench(config, advance)
     manifest = {"command": command, "livevln_version": __version__,
                 "config": {"runtimes": list(runtimes), "profiles": list(profiles),
                            "split": split, "episodes": n_eps, "seed": seed,
                            "workers": workers, "ray": ray, "noise_scale": noise_scale,
                            "motion": motion, "blend_turns": blend_turns, "base": base}}
+    earlier = bench_manifest(out) if force else None
+    if earlier is not None:
+        clear_run(out, earlier)
     write_run(out, docs, timing, manifest)
     render_tables([t for doc in docs.values() for t in tables_for(doc)], fmt, make_console())
     html_path = build_report(out, docs, manifest, episode=report_episode)

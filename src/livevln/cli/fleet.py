@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ from livevln.cli.options import (
     _runtimes_epilog,
     _seconds,
 )
+from livevln.cli.progress import progress
 
 FLEET_RUNTIMES = ("blocking", "livevln", "rtc-freeze", "lerobot-async", "livevln-adaptive",
                   "livevln-fleet")
@@ -97,8 +99,6 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def dispatch(args: argparse.Namespace, command: str) -> int:
-    from rich.progress import Progress, TaskID
-
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.eval.fleet import ROBOTS, FleetConfig, fleet_json, fleet_tables, run_fleet
     from livevln.eval.tables import render_tables
@@ -115,14 +115,14 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
     profiles = [load_profile(p) for p in args.profile]
     docs: list[dict[str, Any]] = []
     started = time.perf_counter()
-    with Progress(console=console, transient=True) as bar:
+    with progress("fleet", "robot runs") as shown:
         for profile in profiles:
-            # Refined sizes are not known ahead: the bar counts the sizes asked for.
-            task = bar.add_task(profile.name, total=len(config.runtimes)
-                                * sum(set(config.robots)) * config.seeds)
+            # Refined sizes are not known ahead: the total counts the sizes asked for.
+            step = shown.task(profile.name, len(config.runtimes) * sum(set(config.robots))
+                              * config.seeds)
 
-            def advance(n: int, task: TaskID = task) -> None:
-                bar.advance(task, n * config.seeds)
+            def advance(n: int, step: Callable[[int], None] = step) -> None:
+                step(n * config.seeds)
 
             docs.append(run_fleet(profile, config, advance))
     elapsed = time.perf_counter() - started

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from livevln.core.errors import ConfigError
 
@@ -96,6 +98,45 @@ def check_report_folder(path: Path, option: str, mark_name: str = SIMULATE_REPOR
                           "overwrite it")
 
 
+BENCH_COMMANDS = ("livevln bench", "livevln demo")
+"""How the command line in a bench folder's manifest.json starts (demo runs a bench too)."""
+
+
+def bench_manifest(path: Path) -> dict[str, Any] | None:
+    """The manifest.json of an earlier bench (or demo) run in ``path``, or None when the folder
+    holds none (no manifest, not one bench wrote, or a symbolic link)."""
+    mark = path / "manifest.json"
+    if mark.is_symlink() or not mark.is_file():
+        return None
+    try:
+        with mark.open("rb") as fh:
+            raw = fh.read(1 << 20)
+        manifest = json.loads(raw)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict):
+        return None
+    command = manifest.get("command")
+    if not (isinstance(command, str) and command.startswith(BENCH_COMMANDS)):
+        return None
+    return dict(manifest)
+
+
+def check_bench_folder(path: Path, force: bool) -> None:
+    """``bench --out``: new, empty, or an earlier bench run's folder that ``--force`` lets it
+    replace; any other folder is refused rather than written into."""
+    check_folder(path, "--out")
+    if not path.is_dir() or not any(path.iterdir()):
+        return
+    if bench_manifest(path) is None:
+        raise ConfigError(f"--out {path}: exists and is not a bench run (no manifest.json "
+                          "written by `livevln bench`); refusing to write into it: pass a new "
+                          "or empty folder")
+    if not force:
+        raise ConfigError(f"--out {path}: holds an earlier bench run; pass --force to replace "
+                          "it (its files are removed first) or a new --out")
+
+
 OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
 
 
@@ -113,7 +154,10 @@ def check_outputs(args: argparse.Namespace) -> None:
     """Every path a command writes, checked at once: a bad one fails before any work."""
     if args.command in OUT_FOLDERS:
         check_links(args.out, "--out")
-        check_folder(args.out, "--out")
+        if args.command == "bench":
+            check_bench_folder(args.out, args.force)
+        else:
+            check_folder(args.out, "--out")
     elif args.command in ("simulate", "fleet"):
         if args.json is not None:
             check_file(args.json, "--json", "a JSON file", _is_json)

@@ -18,6 +18,7 @@ from livevln.cli.options import (
     _runtime_list,
     _runtimes_epilog,
 )
+from livevln.cli.progress import progress
 from livevln.core.variants import VARIANTS
 
 
@@ -71,8 +72,6 @@ def simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, 
              lengths: str, json_path: Path | None, motion: str = "discrete",
              blend_turns: bool = False, fmt: str = "table", report: Path | None = None,
              command: str = "livevln simulate") -> int:
-    from rich.progress import Progress, TaskID
-
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.motion import blended, parse_mode
     from livevln.eval.simulate import (
@@ -89,13 +88,9 @@ def simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, 
                             motion=parse_mode(motion))
     docs: list[dict[str, Any]] = []
     started = time.perf_counter()
-    with Progress(console=console, transient=True) as bar:
+    with progress("simulate") as shown:
         for profile in loaded:
-            task = bar.add_task(profile.name, total=len(runtimes) * episodes)
-
-            def advance(n: int, task: TaskID = task) -> None:
-                bar.advance(task, n)
-
+            advance = shown.task(profile.name, len(runtimes) * episodes)
             docs.append(simulate_profile(profile, config, advance))
     elapsed = time.perf_counter() - started
     render_tables([t for doc in docs for t in tables_for(doc)], fmt, make_console())

@@ -287,6 +287,29 @@ def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, floa
     return written
 
 
+RUN_FILES = ("manifest.json", "episodes.csv", "tables.md", "report.html")
+"""What a bench run writes into its folder besides ``<profile>.json`` and ``img/*.png``."""
+
+
+def clear_run(out: Path, manifest: dict[str, Any]) -> list[Path]:
+    """Remove what an earlier bench run (its ``manifest``) wrote into ``out``: its profiles'
+    JSON, ``RUN_FILES`` and the images of ``img/``, so that none is left beside a new run's
+    (``bench --force``); files it did not write stay. The paths removed."""
+    profiles = manifest.get("profiles")
+    names = [n for n in profiles if isinstance(n, str)] if isinstance(profiles, list) else []
+    doomed = [out / f"{n}.json" for n in names if n and Path(n).name == n and n[0] != "."]
+    doomed += [out / name for name in RUN_FILES]
+    img = out / "img"
+    if img.is_dir() and not img.is_symlink():
+        doomed += sorted(img.glob("*.png"))
+    removed = []
+    for path in doomed:
+        if path.is_symlink() or path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 REPORT_METRICS = ("t_wait", "eta_wait", "n_round", "n_pause")
 """Episode means every table and the report's waiting figure read: a document without them is
 not one."""

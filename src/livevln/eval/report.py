@@ -93,6 +93,10 @@ def _episode(doc: dict[str, Any], runtime: str, index: int) -> dict[str, Any] | 
     return None
 
 
+EPISODE_FIGURES = ("timeline", "trajectory", "speed")
+"""The report's figures of one episode, ``img/<kind>_<profile>_ep<N>.png``."""
+
+
 def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[str, Any],
                  episode: int = 0, runtimes: tuple[str, ...] | None = None,
                  notes: list[str] | None = None) -> Path:
@@ -110,6 +114,9 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
     if not draw:
         left_out.append(no_figures())
     img = subfolder(run_dir, "img") if draw else run_dir / "img"
+    if draw:  # an earlier report's episode figures (another --episode): not left beside these
+        for stale in (p for kind in EPISODE_FIGURES for p in img.glob(f"{kind}_*_ep*.png")):
+            stale.unlink()
     first = next(iter(docs.values()))
     names = runtimes or tuple(n for n in ("blocking", "livevln", "livevln-ours")
                               if n in first["runtimes"]) or tuple(first["runtimes"])[:3]
