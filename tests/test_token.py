@@ -75,6 +75,7 @@ def test_a_wss_run_end_to_end_through_the_commands(tmp_path: Path) -> None:
     cert, key = make_certificate(tmp_path)
     token_file = tmp_path / "token"
     token_file.write_text(SECRET + "\n")
+    token_file.chmod(0o600)  # as docs/deployment.md says: no warning about its mode
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

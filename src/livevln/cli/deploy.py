@@ -59,8 +59,8 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     if scale_out is None or scale_out.address == "local":
         check_listen(host, port)  # a cluster's proxies listen on its nodes, not here
     if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"livevln serve: listening on {host}: every host that reaches it can drive "
-              "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
+        print(f"livevln serve: {exposure(host, bool(token), cert is not None)}",
+              file=sys.stderr)
     if profile is None and navigator in ("oracle", "null"):
         print(f"livevln serve: the {navigator} navigator answers at once and no --profile "
               "adds model time: robots will see no inference latency, unlike any real "
@@ -95,6 +95,21 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                           f"({_bind_error(exc, port)})") from None
     print("livevln serve: stopped", file=sys.stderr)
     return 0
+
+
+def exposure(host: str, token: bool, tls: bool) -> str:
+    """What listening on ``host`` (not loopback) lets other hosts do, with or without a token
+    and TLS: the line ``serve`` prints at start."""
+    if not token:
+        return (f"warning: listening on {host} without --token: every host that reaches it "
+                "can drive the navigator" + ("" if tls else ", and frames cross the network "
+                                              "unencrypted"))
+    if not tls:
+        return (f"warning: listening on {host}: sessions need the token, but without "
+                "--cert/--key the token and the frames cross the network unencrypted "
+                "(anyone on the path can read and reuse it)")
+    return (f"listening on {host} with TLS (wss://): only clients that send the token open "
+            "sessions; GET /healthz and /metrics answer every host that reaches it")
 
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"

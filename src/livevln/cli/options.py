@@ -285,6 +285,7 @@ def _token(args: argparse.Namespace) -> str:
         token = lines[0].strip() if lines else ""
         if not token:
             raise ConfigError(f"--token-file {args.token_file}: its first line is empty")
+        warn_if_readable(args.token_file)
         return token
     env = os.environ.get(TOKEN_ENV, "").strip()
     if env:
@@ -293,6 +294,18 @@ def _token(args: argparse.Namespace) -> str:
         print(f"livevln: warning: --token is visible to every user of this machine in `ps`; "
               f"pass it with --token-file or ${TOKEN_ENV}", file=sys.stderr)
     return str(args.token)
+
+
+def warn_if_readable(path: Path) -> None:
+    """One line on stderr when other users may read ``path`` (a token, a key): its mode lets
+    its group or others read or write it, as ssh warns of a private key."""
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        return
+    if mode & 0o077:
+        print(f"livevln: warning: {path} is mode {mode:03o}: other users of this machine may "
+              f"read the token in it; chmod 600 {path}", file=sys.stderr)
 
 
 def _quiet_option(parser: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
 from livevln.adapters.extras import require
+from livevln.adapters.ray_address import check_ray_address
 from livevln.core.errors import ConfigError
 
 T = TypeVar("T")
@@ -41,6 +42,8 @@ def ray_map(fn: Callable[[T], R], items: Sequence[T], address: str,
     import ray
 
     started = not ray.is_initialized()
+    if started:
+        check_ray_address(address)  # an unknown host says so, not as Ray's error for it
     if started:
         options: dict[str, Any] = {"logging_level": logging.WARNING}
         if address == LOCAL:

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from livevln.adapters.extras import require
+from livevln.adapters.ray_address import check_ray_address
 from livevln.adapters.transport.protocol import MAX_FRAME_BYTES, Infer, Reset
 from livevln.adapters.transport.server import ServerConfig
 from livevln.core.errors import ConfigError
@@ -171,6 +172,7 @@ def deployed(spec: ReplicaSpec, options: ScaleOut,
     t0 = time.perf_counter()
     started = not ray.is_initialized()
     if started:
+        check_ray_address(options.address)  # an unknown host says so, not as Ray's error
         init: dict[str, Any] = {"logging_level": logging.WARNING}
         if options.address == LOCAL:
             os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
