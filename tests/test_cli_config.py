@@ -121,6 +121,18 @@ def test_a_missing_file_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert err.count("\n") == 1 and "cannot read it" in err and "none.toml" in err
 
 
+def test_a_run_from_a_file_records_what_the_file_held(tmp_path: Path) -> None:
+    path = tmp_path / "bench.toml"
+    path.write_text('runtimes = "livevln"\nprofile = "navida-g1"\nepisodes = 1\n'
+                    f'out = "{tmp_path / "out"}"\nformat = "json"\n')
+    assert main(["bench", "--config", str(path)]) == 0
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["command"] == (f"livevln bench --config {path}  # {path}: runtimes = "
+                                   f'"livevln", profile = "navida-g1", episodes = 1, out = '
+                                   f'"{tmp_path / "out"}", format = "json"')
+    assert manifest["config"]["episodes"] == 1 and manifest["config"]["runtimes"] == ["livevln"]
+
+
 def test_the_token_is_never_printed(capsys: pytest.CaptureFixture[str]) -> None:
     text = _printed(["serve", "--token", "s3cret-value", "--print-config"], capsys)
     assert "s3cret-value" not in text and "token-file or $LIVEVLN_TOKEN" in text

@@ -20,6 +20,7 @@ import difflib
 import math
 import tomllib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -166,15 +167,31 @@ def _typed(parser: argparse.ArgumentParser, action: argparse.Action, text: str,
     return value
 
 
-def apply_config(parser: argparse.ArgumentParser, argv: Sequence[str]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ConfigFile:
+    """A ``--config`` file as read: its path, its table as written, and the parsed option
+    values it set (by ``dest``)."""
+
+    path: Path
+    table: dict[str, Any]
+    values: dict[str, Any]
+
+    def describe(self) -> str:
+        """``PATH: key = value, ...`` for the command line a manifest records, so that a run
+        driven from a file says what the file held (it never holds the token)."""
+        items = (f"{key} = {_toml_value(value) or '?'}" for key, value in self.table.items())
+        return f"{self.path}: {', '.join(items)}"
+
+
+def apply_config(parser: argparse.ArgumentParser, argv: Sequence[str]) -> ConfigFile | None:
     """Make ``--config FILE``'s values the defaults of its command's parser (before parsing
-    ``argv``); the values set, by ``dest`` (empty without ``--config``)."""
+    ``argv``); the file as read (None without ``--config``)."""
     found = _command_of(parser, argv)
     if found is None:
-        return {}
+        return None
     path = _config_path(argv)
     if path is None:
-        return {}
+        return None
     command, sub = found
     table = read_config(path)
     options = _options(sub)
@@ -205,20 +222,20 @@ def apply_config(parser: argparse.ArgumentParser, argv: Sequence[str]) -> dict[s
         if action.dest in values:
             action.required = False  # supplied by the file
     sub.set_defaults(**values)
-    return values
+    return ConfigFile(path, table, values)
 
 
 def settle_appends(parser: argparse.ArgumentParser, args: argparse.Namespace,
-                   from_file: dict[str, Any]) -> None:
+                   from_file: ConfigFile | None) -> None:
     """A repeatable option given on the command line replaces the file's list (argparse
     would append to it)."""
     found = _command_of(parser, [args.command])
-    if found is None:
+    if found is None or from_file is None:
         return
     for action in found[1]._actions:
-        if isinstance(action, argparse._AppendAction) and action.dest in from_file:
+        if isinstance(action, argparse._AppendAction) and action.dest in from_file.values:
             value = getattr(args, action.dest)
-            given = len(from_file[action.dest])
+            given = len(from_file.values[action.dest])
             if value is not None and len(value) > given:
                 setattr(args, action.dest, value[given:])
 

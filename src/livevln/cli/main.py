@@ -26,6 +26,7 @@ from livevln.cli import (
 )
 from livevln.cli.config import (
     CONFIG_COMMANDS,
+    ConfigFile,
     add_config_options,
     apply_config,
     effective_config,
@@ -108,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _settle_streams()
         return 0
     with contextlib.nullcontext() if args.command == "serve" else stop_signals():
-        code = _dispatch(parser, args, argv)
+        code = _dispatch(parser, args, argv, from_file)
     _settle_streams()
     return code
 
@@ -130,8 +131,10 @@ def _settle_streams() -> None:
 
 
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace,
-              argv: Sequence[str] | None) -> int:
+              argv: Sequence[str] | None, from_file: ConfigFile | None = None) -> int:
     command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
+    if from_file is not None:  # what the file held, after a shell comment's mark
+        command += f"  # {from_file.describe()}"
     try:
         check_outputs(args)
         handler = HANDLERS.get(args.command)
