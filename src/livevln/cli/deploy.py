@@ -67,7 +67,10 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
               "model's server (pass --profile navida-g1 to simulate one)", file=sys.stderr)
     delay = None if profile is None else profile_delay(load_profile(profile), time_scale)
 
-    logging.basicConfig(level=log_level.upper(), format=LOG_FORMAT)
+    level = logging.getLevelName(log_level.upper())
+    # debug is livevln's own: the libraries' debug lines (every frame of websockets) stay out
+    logging.basicConfig(level=max(level, logging.INFO), format=LOG_FORMAT)
+    logging.getLogger("livevln").setLevel(level)
     if scale_out is not None:  # the replicas build the navigator (and load a model) there
         from livevln.adapters.transport.ray_serve import ReplicaSpec, serve_on_ray
 
