@@ -137,8 +137,10 @@ def test_metrics_are_scraped_during_an_episode_of_a_configured_run(tmp_path: Pat
                for line in lines)
     assert any(" WARNING livevln.server " in line and "error malformed" in line
                for line in lines)
-    # debug is livevln's: no library's debug lines (websockets logs every frame at DEBUG)
+    # debug is livevln's: no library's debug lines (websockets logs every frame at DEBUG),
+    # nor a line per scrape (websockets' INFO "HTTP response sent")
     assert [line for line in lines if " DEBUG " in line and " DEBUG livevln." not in line] == []
+    assert not [line for line in lines if "HTTP response sent" in line]
 
 
 def test_log_level_warning_leaves_out_info_and_debug(tmp_path: Path) -> None:

@@ -71,6 +71,9 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     # debug is livevln's own: the libraries' debug lines (every frame of websockets) stay out
     logging.basicConfig(level=max(level, logging.INFO), format=LOG_FORMAT)
     logging.getLogger("livevln").setLevel(level)
+    # websockets says at INFO each plain HTTP answer (every /healthz probe, every scrape):
+    # from warning up only, its failures; livevln logs its own listening and sessions
+    logging.getLogger("websockets").setLevel(max(level, logging.WARNING))
     if scale_out is not None:  # the replicas build the navigator (and load a model) there
         from livevln.adapters.transport.ray_serve import ReplicaSpec, serve_on_ray
 
