@@ -134,7 +134,8 @@ def check_bench_folder(path: Path, force: bool) -> None:
                           "or empty folder")
     if not force:
         raise ConfigError(f"--out {path}: holds an earlier bench run; pass --force to replace "
-                          "it (its files are removed first) or a new --out")
+                          "it (the files it wrote are removed once the new run is done) or a "
+                          "new --out")
 
 
 OUT_FOLDERS = ("bench", "demo", "run", "loopback", "render", "tiny-model")
