@@ -32,9 +32,9 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
           profile: str | None, time_scale: float, max_frame_bytes: int, workers: int,
           model: str | None = None, cert: Path | None = None, key: Path | None = None,
           batch_window_s: float = 0.0, max_batch: int = 1,
-          scale_out: ScaleOut | None = None) -> int:
+          scale_out: ScaleOut | None = None, log_level: str = "info") -> int:
     """``livevln serve``: one server in this process, or with ``scale_out`` replicas on Ray
-    Serve behind one endpoint (``serve_on_ray``)."""
+    Serve behind one endpoint (``serve_on_ray``); logs on stderr from ``log_level`` up."""
     import asyncio
 
     import livevln.eval.served  # noqa: F401  (registers the world's oracle; no simulator yet)
@@ -59,14 +59,21 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     if scale_out is None or scale_out.address == "local":
         check_listen(host, port)  # a cluster's proxies listen on its nodes, not here
     if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"livevln serve: listening on {host}: every host that reaches it can drive "
-              "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
+        print(f"livevln serve: {exposure(host, bool(token), cert is not None)}",
+              file=sys.stderr)
     if profile is None and navigator in ("oracle", "null"):
         print(f"livevln serve: the {navigator} navigator answers at once and no --profile "
               "adds model time: robots will see no inference latency, unlike any real "
               "model's server (pass --profile navida-g1 to simulate one)", file=sys.stderr)
     delay = None if profile is None else profile_delay(load_profile(profile), time_scale)
 
+    level = logging.getLevelName(log_level.upper())
+    # debug is livevln's own: the libraries' debug lines (every frame of websockets) stay out
+    logging.basicConfig(level=max(level, logging.INFO), format=LOG_FORMAT)
+    logging.getLogger("livevln").setLevel(level)
+    # websockets says at INFO each plain HTTP answer (every /healthz probe, every scrape):
+    # from warning up only, its failures; livevln logs its own listening and sessions
+    logging.getLogger("websockets").setLevel(max(level, logging.WARNING))
     if scale_out is not None:  # the replicas build the navigator (and load a model) there
         from livevln.adapters.transport.ray_serve import ReplicaSpec, serve_on_ray
 
@@ -87,7 +94,6 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                           inputs=INPUTS[navigator],
                                           batch_window_s=batch_window_s,
                                           max_batch=max_batch))
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         asyncio.run(server.serve())
     except OSError as exc:  # the port was taken since check_listen
@@ -95,6 +101,25 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                           f"({_bind_error(exc, port)})") from None
     print("livevln serve: stopped", file=sys.stderr)
     return 0
+
+
+def exposure(host: str, token: bool, tls: bool) -> str:
+    """What listening on ``host`` (not loopback) lets other hosts do, with or without a token
+    and TLS: the line ``serve`` prints at start."""
+    if not token:
+        return (f"warning: listening on {host} without --token: every host that reaches it "
+                "can drive the navigator" + ("" if tls else ", and frames cross the network "
+                                              "unencrypted"))
+    if not tls:
+        return (f"warning: listening on {host}: sessions need the token, but without "
+                "--cert/--key the token and the frames cross the network unencrypted "
+                "(anyone on the path can read and reuse it)")
+    return (f"listening on {host} with TLS (wss://): only clients that send the token open "
+            "sessions; GET /healthz and /metrics answer every host that reaches it")
+
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"
+"""``livevln serve``'s log lines: time, level name, logger, message."""
 
 
 def check_listen(host: str, port: int) -> None:

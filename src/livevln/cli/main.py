@@ -25,6 +25,14 @@ from livevln.cli import (
     simulate,
     tiny_model,
 )
+from livevln.cli.config import (
+    CONFIG_COMMANDS,
+    ConfigFile,
+    add_config_options,
+    apply_config,
+    effective_config,
+    settle_appends,
+)
 from livevln.cli.options import BASES
 from livevln.cli.outputs import check_outputs
 from livevln.core.errors import LiveVLNError
@@ -63,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 parser_class=_NoAbbrevParser)
     for module in COMMANDS:
         module.add_parser(sub)
+    for name in CONFIG_COMMANDS:
+        add_config_options(sub.choices[name])
     return parser
 
 
@@ -87,9 +97,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     from livevln.cli.signals import stop_signals
 
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        from_file = apply_config(parser, argv)  # --config FILE: the command's defaults
+    except LiveVLNError as exc:
+        print(f"livevln: error: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
+    settle_appends(parser, args, from_file)
+    if getattr(args, "print_config", False):
+        sys.stdout.write(effective_config(parser, args))
+        _settle_streams()
+        return 0
     with contextlib.nullcontext() if args.command == "serve" else stop_signals():
-        code = _dispatch(parser, args, argv)
+        code = _dispatch(parser, args, argv, from_file)
     _settle_streams()
     return code
 
@@ -111,8 +132,10 @@ def _settle_streams() -> None:
 
 
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace,
-              argv: Sequence[str] | None) -> int:
+              argv: Sequence[str] | None, from_file: ConfigFile | None = None) -> int:
     command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
+    if from_file is not None:  # what the file held, after a shell comment's mark
+        command += f"  # {from_file.describe()}"
     try:
         check_outputs(args)
         handler = HANDLERS.get(args.command)
