@@ -17,6 +17,7 @@ from livevln.cli import (
     episodes,
     fleet,
     loopback,
+    profile,
     render,
     report,
     run,
@@ -31,7 +32,7 @@ from livevln.core.errors import LiveVLNError
 __all__ = ["BASES", "build_parser", "main"]
 
 COMMANDS: tuple[ModuleType, ...] = (simulate, fleet, bench, report, episodes, serve, run,
-                                    loopback, tiny_model, render, demo)
+                                    loopback, profile, tiny_model, render, demo)
 """The command modules, in the order ``livevln --help`` lists them: each adds its parser
 (``add_parser``) and runs its command (``dispatch``)."""
 
@@ -39,7 +40,7 @@ HANDLERS: dict[str, Callable[[argparse.Namespace, str], int]] = {
     "simulate": simulate.dispatch, "fleet": fleet.dispatch, "bench": bench.dispatch,
     "report": report.dispatch, "episodes": episodes.dispatch, "serve": serve.dispatch,
     "run": run.dispatch, "loopback": loopback.dispatch, "tiny-model": tiny_model.dispatch,
-    "render": render.dispatch, "demo": demo.dispatch,
+    "render": render.dispatch, "demo": demo.dispatch, "profile": profile.dispatch,
 }
 """Each command's entry point: (its arguments, the redacted command line) -> exit code."""
 

@@ -18,8 +18,11 @@ from livevln.core.variants import PRESETS
 from livevln.motion.chain import MotionMode
 from livevln.motion.model import AxisLimits, Controller, MotionModel
 
-DISTRIBUTIONS = ("constant", "normal", "lognormal", "pareto")
+DISTRIBUTIONS = ("constant", "normal", "lognormal", "pareto", "empirical")
 PROFILE_VERSION = 1
+MAX_EMPIRICAL_VALUES = 10_000
+"""An empirical distribution holds at most this many measured values (a profile is at most
+1 MiB: 10,000 values of a few digits each fit in a tenth of it)."""
 
 # The paper's calibrated profiles (their `blocking` rows reproduce its native rows) and the
 # simulated harsh conditions a scheduler comparison adds to them (docs/profiles.md, "Shipped
@@ -34,14 +37,23 @@ class Distribution:
 
     spread means: normal, the standard deviation in seconds (truncated at 0); lognormal,
     sigma of log(x); pareto, the tail index (smaller is heavier; the median stays median_s);
-    constant, nothing.
+    empirical, the smoothing: one of ``values`` drawn uniformly, times exp(N(0, spread))
+    (0: the measured values themselves; median_s is their median); constant, nothing.
     """
 
     kind: str
     median_s: float
     spread: float = 0.0
+    values: tuple[float, ...] = ()  # empirical: the measured values it resamples
+
+    def __post_init__(self) -> None:
+        if self.kind == "empirical" and not self.values:
+            raise ProfileError("an empirical distribution needs at least one value")
 
     def sample(self, rng: random.Random) -> float:
+        if self.kind == "empirical":
+            value = self.values[int(rng.random() * len(self.values))]
+            return value * math.exp(rng.gauss(0.0, self.spread)) if self.spread > 0 else value
         if self.median_s == 0.0 or self.kind == "constant":
             return self.median_s
         if self.kind == "normal":
@@ -53,6 +65,8 @@ class Distribution:
         return x_min * rng.paretovariate(self.spread)
 
     def mean(self) -> float:
+        if self.kind == "empirical":
+            return math.fsum(self.values) / len(self.values) * math.exp(self.spread**2 / 2)
         if self.kind == "lognormal":
             return self.median_s * math.exp(self.spread**2 / 2)
         if self.kind == "pareto":
@@ -142,7 +156,9 @@ class Profile:
 
     def to_dict(self) -> dict[str, Any]:
         def dist(d: Distribution) -> dict[str, Any]:
-            return {"distribution": d.kind, "median_s": d.median_s, "spread": d.spread}
+            values = {"values": list(d.values)} if d.kind == "empirical" else {}
+            return {"distribution": d.kind, "median_s": d.median_s, "spread": d.spread,
+                    **values}
 
         return {
             "name": self.name,
@@ -328,6 +344,8 @@ class _Section:
             raise sec.error(
                 "distribution", f"must be one of {', '.join(DISTRIBUTIONS)}, got {kind!r}"
             )
+        if kind == "empirical":
+            return sec.empirical(), sec
         median = sec.number("median_s", high=3600.0)
         if kind == "constant":
             spread = sec.number("spread", 0.0)
@@ -336,6 +354,33 @@ class _Section:
         else:
             spread = sec.number("spread", low=0.0, high=10.0)
         return Distribution(kind, median, spread), sec
+
+    def empirical(self) -> Distribution:
+        """An empirical distribution: ``values`` (the measured seconds, inline) and
+        ``spread`` (0: resample them as they are; else the sigma of a lognormal kernel)."""
+        if "median_s" in self.data:
+            raise self.error("median_s", "must not be given with distribution = "
+                                         "'empirical': it is the median of 'values'")
+        if "values" not in self.data:
+            raise self.error("values", "is missing (an array of measured seconds)")
+        raw = self.data.pop("values")
+        if not isinstance(raw, list) or not raw:
+            raise self.error("values", f"must be a non-empty array of seconds, got {raw!r}"[:200])
+        if len(raw) > MAX_EMPIRICAL_VALUES:
+            raise self.error("values", f"holds {len(raw)} values: at most "
+                                       f"{MAX_EMPIRICAL_VALUES}")
+        values: list[float] = []
+        for i, value in enumerate(raw):
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not math.isfinite(value) or not 0.0 <= value <= 3600.0:
+                raise self.error("values", f"must hold seconds between 0 and 3600, got "
+                                           f"{value!r} at index {i}")
+            values.append(float(value))
+        spread = self.number("spread", 0.0, high=2.0)
+        ordered = sorted(values)
+        n = len(ordered)
+        median = ordered[n // 2] if n % 2 else (ordered[n // 2 - 1] + ordered[n // 2]) / 2
+        return Distribution("empirical", median, spread, tuple(values))
 
     def done(self) -> None:
         if self.data:
