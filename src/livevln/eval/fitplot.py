@@ -65,6 +65,8 @@ def plot_fit(fit: ProfileFit, path: Path) -> Path:
         "sense + l_infer per request (s)", _measured_requests(fit),
         _requests(fit, fit.parametric), _requests(fit, fit.empirical))]
     for part in ("sense", "network", "inference"):
+        if fit.measured.whole:
+            break  # one column: the part is the whole latency, drawn above
         if part in fit.parts and fit.parts[part].lognormal.kind != "constant":
             rng = random.Random(f"plot:{part}")
             title = ("model time, per-frame terms taken out (s)" if part == "inference"
@@ -90,6 +92,7 @@ def plot_fit(fit: ProfileFit, path: Path) -> Path:
         hi = sorted(measured)[-1] * 1.3
         ax.set_xlim(0.0, max(hi, 1e-3))
         ax.set_title(title, fontsize=10)
+        ax.set_xlabel("seconds")
         ax.set_ylabel("fraction of requests at or below")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
