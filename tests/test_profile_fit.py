@@ -16,7 +16,7 @@ import pytest
 
 from livevln.adapters.timemodel import ProfileError, builtin_profiles, load_profile, parse_profile
 from livevln.adapters.timemodel.fit import fit_profile, lognormal_mle, outlier_mode, regress
-from livevln.adapters.timemodel.measured import Measured, Request, from_csv
+from livevln.adapters.timemodel.measured import Request, from_csv
 from livevln.adapters.timemodel.profile import MAX_EMPIRICAL_VALUES, Distribution
 from livevln.cli.main import main
 
