@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import textwrap
 from dataclasses import dataclass, field, replace
 
 from livevln.adapters.timemodel.measured import Measured, Request, UnitRun
@@ -177,35 +178,67 @@ def _line(points: list[tuple[int, float, int]]) -> tuple[float, float]:
     return my - slope * mx, slope
 
 
+def _velocity_for(motion: MotionModel, kind: Kind, steps: int, duration: float) -> float:
+    """The velocity limit at which a unit of ``steps`` from rest takes ``duration`` (the
+    base's acceleration, dispatch and settling kept), by bisection: the time falls as the
+    limit rises."""
+    low, high = 1e-3, 20.0
+    for _ in range(60):
+        mid = math.sqrt(low * high)
+        axis = AxisLimits(mid, motion.limits(kind).max_acceleration)
+        trial = replace(motion, forward=axis) if kind is Kind.FORWARD \
+            else replace(motion, turn=axis)
+        if trial.discrete_s(ActionUnit(kind, steps)) > duration:
+            low = mid
+        else:
+            high = mid
+    return math.sqrt(low * high)
+
+
 def fit_units(measured: Measured, base: Profile, notes: list[str]
               ) -> tuple[MotionModel | None, dict[str, UnitTiming]]:
-    """Unit durations from the log's units run from rest (discrete motion): per kind a line
-    through the median duration of each step count (2 step counts at least). With a base
-    [motion], its velocity limit is the step over the slope and its acceleration what the
-    intercept leaves after the base's dispatch and settling (scaled down if they take it
-    all); without one, the lines are [units] tables. A kind the log cannot fit is the base's."""
+    """Unit durations from the log's units run from rest (discrete motion), per kind, from
+    the median duration of each step count.
+
+    Two step counts or more: a line through them. With a base [motion], the velocity limit
+    is the step over its slope and the acceleration what its intercept leaves after the
+    base's dispatch and settling (scaled down if they take it all); without one, the lines
+    are [units] tables. One step count (StreamVLN's single actions): the velocity limit (or
+    the base's line, scaled) at which that unit takes its median. A kind the log has no
+    unit of stays the base's."""
     timings = {"forward": base.forward, "turn": base.turn}
     lines: dict[str, tuple[float, float]] = {}
+    points: dict[str, list[tuple[int, float, int]]] = {}
     if measured.units and measured.motion != "discrete":
         notes.append("unit durations: from the base (the logs ran continuous motion, where a "
                      "unit's time depends on its neighbours)")
     elif measured.units:
+        said = []
         for kind in ("forward", "turn"):
-            points = _durations(measured.units, kind)
-            if len(points) >= 2:
-                intercept, slope = _line(points)
+            points[kind] = _durations(measured.units, kind)
+            if len(points[kind]) >= 2:
+                intercept, slope = _line(points[kind])
                 if slope > 0 and intercept >= 0:
                     lines[kind] = (intercept, slope)
-        kept = [k for k in ("forward", "turn") if k not in lines]
-        notes.append("unit durations: " + ", ".join(
-            f"{k} fitted ({lines[k][0]:.3f} s + {lines[k][1]:.3f} s a step)" for k in lines)
-            + ("; " if lines and kept else "") + ", ".join(
-            f"{k} from the base (fewer than 2 step counts)" for k in kept))
-    handoff = statistics.median(measured.handoffs) if measured.handoffs else None
+                    said.append(f"{kind} fitted ({intercept:.3f} s + {slope:.3f} s a step)")
+                    continue
+            if len(points[kind]) == 1:
+                steps, duration, n = points[kind][0]
+                said.append(f"{kind} fitted to {n} units of {steps} step(s) ({duration:.3f} s)")
+            else:
+                points.pop(kind)
+                said.append(f"{kind} from the base (no unit of it in the logs fits a line)")
+        notes.append("unit durations (the median of each step count): " + "; ".join(said))
+    single = {k: v[0] for k, v in points.items() if k not in lines}
+    handoff = statistics.fmean(measured.handoffs) if measured.handoffs else None
     motion = base.motion
     if motion is None:
         for kind, (intercept, slope) in lines.items():
             timings[kind] = UnitTiming(per_step_s=slope, overhead_s=intercept)
+        for kind, (steps, duration, _) in single.items():
+            t = timings[kind]
+            factor = duration / (t.overhead_s + steps * t.per_step_s)
+            timings[kind] = UnitTiming(t.per_step_s * factor, t.overhead_s * factor)
         return None, timings
     if lines:
         fixed = motion.dispatch_s + motion.stop_settle_s
@@ -223,19 +256,29 @@ def fit_units(measured: Measured, base: Profile, notes: list[str]
             velocity = step[kind] / slope
             axes[kind] = AxisLimits(velocity, velocity / max(intercept - fixed, 1e-3))
         motion = replace(motion, forward=axes["forward"], turn=axes["turn"])
-        for kind in lines:  # a unit too short to reach its velocity breaks the line
-            k = Kind.FORWARD if kind == "forward" else Kind.TURN_LEFT
-            for steps, duration, _ in _durations(measured.units, kind):
-                model = motion.discrete_s(ActionUnit(k, steps))
-                if abs(model - duration) > 0.1 * duration:
-                    raise ProfileError(
-                        f"{measured.source}: {kind} units of {steps} step(s) took "
-                        f"{duration:.3f} s, the fitted motion model gives {model:.3f} s: the "
-                        "base's [motion] does not fit them (use a --base without [motion])")
+    for kind, (steps, duration, _) in single.items():
+        k = Kind.FORWARD if kind == "forward" else Kind.TURN_LEFT
+        if duration <= motion.dispatch_s + motion.stop_settle_s:
+            raise ProfileError(f"{measured.source}: {kind} units took {duration:.3f} s, no more "
+                               "than the base's dispatch and settling: use another --base")
+        axis = AxisLimits(_velocity_for(motion, k, steps, duration),
+                          motion.limits(k).max_acceleration)
+        motion = replace(motion, forward=axis) if k is Kind.FORWARD \
+            else replace(motion, turn=axis)
+    for kind, found in points.items():  # a unit too short to reach its velocity breaks a line
+        k = Kind.FORWARD if kind == "forward" else Kind.TURN_LEFT
+        for steps, duration, _ in found:
+            model = motion.discrete_s(ActionUnit(k, steps))
+            if abs(model - duration) > 0.1 * duration:
+                raise ProfileError(
+                    f"{measured.source}: {kind} units of {steps} step(s) took "
+                    f"{duration:.3f} s, the fitted motion model gives {model:.3f} s: the "
+                    "base's [motion] does not fit them (use a --base without [motion])")
     if handoff is not None:
         motion = replace(motion, handoff_s=handoff)
-        notes.append(f"handoff_s: the median of {len(measured.handoffs)} handoffs' dead time "
-                     "(a round's first unit starting after both its reply and the empty queue)")
+        notes.append(f"handoff_s: the mean of {len(measured.handoffs)} handoffs' dead time (a "
+                     "round's first unit starting after both its reply and the empty queue; "
+                     "the mean, so that their sum, which is waiting, is kept)")
     return motion, timings
 
 
@@ -273,7 +316,8 @@ def render(name: str, base: Profile, parts: dict[str, PartFit], *, empirical: bo
     inference = parts["inference"]
     spike_p = 0.0 if empirical else inference.spike_probability
     kind = "empirical" if empirical else "lognormal"
-    lines = [*(f"# {h}".rstrip() for h in header),
+    lines = [f"# {line}".rstrip() for h in header for line in textwrap.wrap(h, 92) or [""]]
+    lines += [
              f'name = "{name}"', "version = 1", f'navigator = "{base.navigator}"',
              f'description = "fitted by livevln profile fit ({kind})"',
              "", "[sense]                 # capture, encode and post on the robot",
