@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 from pathlib import Path
 
 from livevln.cli.options import _finite
@@ -154,5 +153,5 @@ def fit(logs: list[Path], csv: Path | None, out: Path, base_name: str | None,
         from livevln.eval.fitplot import plot_fit
 
         plot_fit(result, plot)
-        print(f"wrote {plot}", file=sys.stderr)
+        print(f"wrote {plot} (measured against the fitted CDFs)")
     return 0
