@@ -209,6 +209,32 @@ def test_a_file_that_is_not_a_log_is_refused(tmp_path: Path,
     assert "x.jsonl: not a livevln event log" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("argv", "message"), [
+    ((), "give event logs or --csv FILE"),
+    (("--csv", "{csv}", "{log}"), "give event logs or --csv FILE"),
+    (("--csv", "{csv}", "--smooth", "0.1"), "--smooth smooths the empirical"),
+    (("--csv", "{csv}", "--base", "fleet-7b"), "--base fleet-7b: a [server] profile"),
+    (("--csv", "{csv}", "--base", "nope"), "unknown profile 'nope'"),
+    (("--csv", "{csv}", "--plot", "{csv}"), "--plot {csv}: expected a .png file"),
+    (("{folder}",), "no *.jsonl event log in it"),
+    (("{log}",), "a round or unit line is not one `livevln run` writes"),
+])
+def test_a_bad_command_line_is_one_line(tmp_path: Path, argv: tuple[str, ...], message: str,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    names = {"csv": str(_csv(tmp_path / "l.csv", _twenty(stalls=0))),
+             "log": str(tmp_path / "bad.jsonl"), "folder": str(tmp_path)}
+    (tmp_path / "bad.jsonl").write_text('{"line": "episode", "runtime": "blocking"}\n'
+                                        '{"line": "round", "round": 0}\n')
+    if "{folder}" in argv:
+        (tmp_path / "bad.jsonl").unlink()
+    out = tmp_path / "x.toml"
+    filled = [a.format(**names) for a in argv]
+    assert main(["profile", "fit", *filled, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message.format(**names) in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
 # ---- from a real-time run to a simulation of it ------------------------------------------
 
 

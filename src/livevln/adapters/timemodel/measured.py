@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from livevln.core.errors import ProfileError
-from livevln.drivers.eventlog import read_log
+from livevln.drivers.eventlog import LogContents, read_log
 
 CSV_PARTS = ("sense", "network", "inference")
 """The named columns a CSV of latencies may have (with or without an ``_s`` suffix); a CSV of
@@ -90,31 +90,11 @@ def from_logs(paths: list[Path]) -> Measured:
         modes.add(str(contents.meta.get("motion", "discrete")))
         if isinstance(contents.meta.get("profile"), str):
             profiles.add(contents.meta["profile"])
-        done = sorted((float(u["t_done"]), int(u["steps"])) for u in contents.units
-                      if u.get("t_done") is not None)
-        for u in contents.units:
-            if u.get("t_done") is None or u.get("kind") == "stop":
-                continue
-            kind = "forward" if u["kind"] == "forward" else "turn"
-            measured.units.append(UnitRun(kind, int(u["steps"]),
-                                          float(u["t_done"]) - float(u["t_issue"])))
-        steps_before = 0
-        for r in sorted(contents.rounds, key=lambda line: int(line["round"])):
-            t_sense = float(r["t_sense"])
-            steps = sum(s for t, s in done if t <= t_sense + 1e-9)
-            frames, steps_before = max(0, steps - steps_before) + 1, steps
-            if r.get("t_send") is None or r.get("t_recv") is None:
-                continue  # failed or never answered: nothing measured
-            n_rounds += 1
-            measured.sense.append(max(0.0, float(r["t_send"]) - t_sense))
-            measured.requests.append(Request(float(r["t_recv"]) - float(r["t_send"]), frames,
-                                             int(r.get("n_units") or 0)))
-            if r.get("applied") and None not in (r.get("t_issue"), r.get("t_done"),
-                                                  r.get("t_empty")):
-                t_issue, t_done = float(r["t_issue"]), float(r["t_done"])
-                ready = max(float(r["t_recv"]), float(r["t_empty"]))
-                if t_done > t_issue >= ready:  # a round whose first unit moved
-                    measured.handoffs.append(t_issue - ready)
+        try:
+            n_rounds += _read_episode(contents, measured)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ProfileError(f"{path}: a round or unit line is not one `livevln run` writes "
+                               f"({type(exc).__name__}: {exc})") from None
     measured.motion = "continuous" if "continuous" in modes else "discrete"
     measured.profile = profiles.pop() if len(profiles) == 1 else None
     measured.source = (f"{len(files)} event log{'s' if len(files) != 1 else ''} "
@@ -123,6 +103,39 @@ def from_logs(paths: list[Path]) -> Measured:
         raise ProfileError(f"{measured.source}: at least {MIN_SAMPLES} answered rounds are "
                            "needed to fit a profile")
     return measured
+
+
+def _read_episode(contents: LogContents, measured: Measured) -> int:
+    """Add one log's requests, sensing times, unit runs and handoffs; its answered rounds."""
+    n_rounds = 0
+    done = sorted((float(u["t_done"]), int(u["steps"])) for u in contents.units
+                  if u.get("t_done") is not None)
+    for u in contents.units:
+        if u.get("t_done") is None or u.get("kind") == "stop":
+            continue
+        kind = "forward" if u["kind"] == "forward" else "turn"
+        measured.units.append(UnitRun(kind, int(u["steps"]),
+                                      float(u["t_done"]) - float(u["t_issue"])))
+    steps_before = 0
+    for r in sorted(contents.rounds, key=lambda line: int(line["round"])):
+        t_sense = float(r["t_sense"])
+        steps = sum(s for t, s in done if t <= t_sense + 1e-9)
+        frames, steps_before = max(0, steps - steps_before) + 1, steps
+        if r.get("t_send") is None or r.get("t_recv") is None:
+            continue  # failed or never answered: nothing measured
+        l_infer = float(r["t_recv"]) - float(r["t_send"])
+        if not (math.isfinite(l_infer) and math.isfinite(t_sense)) or l_infer < 0:
+            raise ValueError(f"round {r['round']} was answered before it was sent")
+        n_rounds += 1
+        measured.sense.append(max(0.0, float(r["t_send"]) - t_sense))
+        measured.requests.append(Request(l_infer, frames, int(r.get("n_units") or 0)))
+        if r.get("applied") and None not in (r.get("t_issue"), r.get("t_done"),
+                                              r.get("t_empty")):
+            t_issue, t_done = float(r["t_issue"]), float(r["t_done"])
+            ready = max(float(r["t_recv"]), float(r["t_empty"]))
+            if t_done > t_issue >= ready:  # a round whose first unit moved
+                measured.handoffs.append(t_issue - ready)
+    return n_rounds
 
 
 def _number(cell: str, where: str) -> float:
