@@ -49,7 +49,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     profile = sub.add_parser(
         "profile", help="fit a time-model profile to your robot's logs or latencies",
         description="Time-model profiles of your own robot (docs/profiles.md).")
-    commands = profile.add_subparsers(dest="profile_command", required=True, metavar="COMMAND")
+    commands = profile.add_subparsers(dest="profile_command", required=True, metavar="COMMAND",
+                                      help="fit: write a profile fitted to your measurements")
     fit = commands.add_parser(
         "fit", help="write a profile TOML fitted to event logs or a CSV of latencies",
         description=(
