@@ -29,12 +29,15 @@ EPS = 1e-9
 @st.composite
 def profiles(draw: st.DrawFn) -> Profile:
     base = load_profile(draw(st.sampled_from(["navida-g1", "streamvln-g1"])))
-    kind = draw(st.sampled_from(["constant", "normal", "lognormal", "pareto"]))
+    kind = draw(st.sampled_from(["constant", "normal", "lognormal", "pareto", "empirical"]))
     spread = {"constant": 0.0, "normal": draw(st.floats(0.0, 0.3)),
-              "lognormal": draw(st.floats(0.0, 1.0)), "pareto": draw(st.floats(1.1, 4.0))}[kind]
+              "lognormal": draw(st.floats(0.0, 1.0)), "pareto": draw(st.floats(1.1, 4.0)),
+              "empirical": draw(st.floats(0.0, 0.5))}[kind]
+    values = tuple(draw(st.lists(st.floats(0.0, 2.0), min_size=1, max_size=20))) \
+        if kind == "empirical" else ()
     return dataclasses.replace(
         base,
-        inference=Distribution(kind, draw(st.floats(0.01, 2.0)), spread),
+        inference=Distribution(kind, draw(st.floats(0.01, 2.0)), spread, values),
         per_frame_s=draw(st.floats(0.0, 0.3)),
         spike_probability=draw(st.sampled_from([0.0, 0.1, 0.5])),
         spike_extra_s=draw(st.floats(0.0, 3.0)),
