@@ -153,6 +153,18 @@ def test_empirical_writes_the_measured_values_and_drops_the_spikes(tmp_path: Pat
     assert profile.spike_probability == 0.0  # the stalls are among the values
 
 
+def test_more_values_than_a_profile_holds_keep_their_quantiles(tmp_path: Path) -> None:
+    rng = random.Random(8)
+    values = [0.5 * math.exp(rng.gauss(0.0, 0.3)) for _ in range(MAX_EMPIRICAL_VALUES * 2 + 7)]
+    result = fit_profile(from_csv(_csv(tmp_path / "many.csv", values)),
+                         load_profile("navida-g1"), "many", empirical=True)
+    kept = sorted(result.profile.inference.values)
+    assert len(kept) == MAX_EMPIRICAL_VALUES
+    for q in (0.05, 0.5, 0.95):
+        measured = sorted(values)[int(q * len(values))]
+        assert kept[int(q * len(kept))] == pytest.approx(measured, rel=0.01)
+
+
 def test_named_columns_fit_each_part(tmp_path: Path) -> None:
     rng = random.Random(6)
     rows = [(0.03 * math.exp(rng.gauss(0, 0.1)), 0.05 * math.exp(rng.gauss(0, 0.4)),

@@ -10,7 +10,13 @@ import textwrap
 from dataclasses import dataclass, field, replace
 
 from livevln.adapters.timemodel.measured import Measured, Request, UnitRun
-from livevln.adapters.timemodel.profile import Distribution, Profile, UnitTiming, parse_profile
+from livevln.adapters.timemodel.profile import (
+    MAX_EMPIRICAL_VALUES,
+    Distribution,
+    Profile,
+    UnitTiming,
+    parse_profile,
+)
 from livevln.core.errors import ProfileError
 from livevln.core.units import ActionUnit, Kind
 from livevln.motion.model import AxisLimits, MotionModel
@@ -100,6 +106,10 @@ def fit_part(name: str, values: list[float], *, spikes: bool, smooth: float) -> 
         return PartFit(name, tuple(values), zero, zero)
     median, sigma = lognormal_mle(bulk)
     rounded = tuple(round(max(0.0, v), 4) for v in values)
+    if len(rounded) > MAX_EMPIRICAL_VALUES:  # its quantiles, evenly spaced: the same CDF
+        ordered = sorted(rounded)
+        rounded = tuple(ordered[int((i + 0.5) * len(ordered) / MAX_EMPIRICAL_VALUES)]
+                        for i in range(MAX_EMPIRICAL_VALUES))
     empirical = Distribution("empirical", statistics.median(rounded), smooth, rounded)
     return PartFit(name, tuple(values), Distribution("lognormal", median, sigma), empirical,
                    tuple(sorted(values[i] for i in out)))
