@@ -16,9 +16,10 @@ import pytest
 
 from livevln.adapters.timemodel import ProfileError, builtin_profiles, load_profile, parse_profile
 from livevln.adapters.timemodel.fit import fit_profile, lognormal_mle, outlier_mode, regress
-from livevln.adapters.timemodel.measured import Request, from_csv
+from livevln.adapters.timemodel.measured import Measured, Request, UnitRun, from_csv
 from livevln.adapters.timemodel.profile import MAX_EMPIRICAL_VALUES, Distribution
 from livevln.cli.main import main
+from livevln.core.units import ActionUnit, Kind
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 BASE = {"name": "e", "navigator": "navida", "sense": {"median_s": 0.01, "spread": 0.1},
@@ -102,6 +103,35 @@ def test_the_per_frame_term_is_fitted_and_stalls_do_not_bend_it() -> None:
     assert per_unit == load_profile("navida-g1").per_unit_s  # one unit count: not fitted
     assert statistics.median(model) == pytest.approx(0.15, rel=0.06)
     assert len(outlier_mode(model)) == 15
+
+
+def _log_like(units: list[UnitRun]) -> Measured:
+    rng = random.Random(9)
+    requests = [Request(0.3 * math.exp(rng.gauss(0, 0.1)), 1, 2) for _ in range(20)]
+    return Measured("test", sense=[0.02] * 20, requests=requests, units=units,
+                    handoffs=[0.05] * 20)
+
+
+def test_unit_durations_set_the_motion_limits_the_log_shows() -> None:
+    units = [UnitRun("forward", s, 0.3 + 0.5 * s) for s in (1, 2, 3) for _ in range(4)]
+    units += [UnitRun("turn", 1, 0.9)] * 5
+    result = fit_profile(_log_like(units), load_profile("navida-g1"), "fast")
+    motion = result.profile.motion
+    assert motion is not None and motion.handoff_s == pytest.approx(0.05)
+    assert motion.forward.max_velocity == pytest.approx(0.25 / 0.5)
+    for steps in (1, 2, 3):
+        assert motion.discrete_s(ActionUnit(Kind.FORWARD, steps)) == pytest.approx(
+            0.3 + 0.5 * steps, rel=0.01)
+    assert motion.discrete_s(ActionUnit(Kind.TURN_LEFT, 1)) == pytest.approx(0.9, rel=0.01)
+
+
+def test_durations_the_base_motion_cannot_take_become_unit_tables() -> None:
+    units = [UnitRun("turn", 1, 0.1)] * 5  # less than navida-g1's dispatch and settling
+    result = fit_profile(_log_like(units), load_profile("navida-g1"), "odd")
+    assert result.profile.motion is None
+    turn = result.profile.turn
+    assert turn.overhead_s + turn.per_step_s == pytest.approx(0.1)
+    assert "--motion continuous needs one" in result.text.replace("\n# ", " ")  # it says why
 
 
 def _csv(path: Path, values: list[float], header: str = "round_trip_s") -> Path:

@@ -242,14 +242,38 @@ def fit_units(measured: Measured, base: Profile, notes: list[str]
     single = {k: v[0] for k, v in points.items() if k not in lines}
     handoff = statistics.fmean(measured.handoffs) if measured.handoffs else None
     motion = base.motion
+    for kind, (intercept, slope) in lines.items():  # the [units] tables, if there is no model
+        timings[kind] = UnitTiming(per_step_s=slope, overhead_s=intercept)
+    for kind, (steps, duration, _) in single.items():
+        t = timings[kind]
+        factor = duration / (t.overhead_s + steps * t.per_step_s)
+        timings[kind] = UnitTiming(t.per_step_s * factor, t.overhead_s * factor)
     if motion is None:
-        for kind, (intercept, slope) in lines.items():
-            timings[kind] = UnitTiming(per_step_s=slope, overhead_s=intercept)
-        for kind, (steps, duration, _) in single.items():
-            t = timings[kind]
-            factor = duration / (t.overhead_s + steps * t.per_step_s)
-            timings[kind] = UnitTiming(t.per_step_s * factor, t.overhead_s * factor)
         return None, timings
+    try:
+        motion = _fit_motion(motion, lines, single, points, notes)
+    except _Misfit as exc:
+        notes.append(f"[motion]: {exc}, so the unit durations are [units] tables (lines "
+                     "through them) and no [motion]: --motion continuous needs one")
+        return None, timings
+    if handoff is not None:
+        motion = replace(motion, handoff_s=handoff)
+        notes.append(f"handoff_s: the mean of {len(measured.handoffs)} handoffs' dead time (a "
+                     "round's first unit starting after both its reply and the empty queue; "
+                     "the mean, so that their sum, which is waiting, is kept)")
+    return motion, timings
+
+
+class _Misfit(Exception):
+    """The base's motion model cannot take the measured unit durations."""
+
+
+def _fit_motion(motion: MotionModel, lines: dict[str, tuple[float, float]],
+                single: dict[str, tuple[int, float, int]],
+                points: dict[str, list[tuple[int, float, int]]], notes: list[str]
+                ) -> MotionModel:
+    """The base's motion model with the velocity limits (and, from lines, accelerations)
+    that give the measured durations; ``_Misfit`` when none does within 10%."""
     if lines:
         fixed = motion.dispatch_s + motion.stop_settle_s
         room = min(c for c, _ in lines.values())
@@ -269,8 +293,8 @@ def fit_units(measured: Measured, base: Profile, notes: list[str]
     for kind, (steps, duration, _) in single.items():
         k = Kind.FORWARD if kind == "forward" else Kind.TURN_LEFT
         if duration <= motion.dispatch_s + motion.stop_settle_s:
-            raise ProfileError(f"{measured.source}: {kind} units took {duration:.3f} s, no more "
-                               "than the base's dispatch and settling: use another --base")
+            raise _Misfit(f"{kind} units took {duration:.3f} s, no more than the base's "
+                          "dispatch and settling")
         axis = AxisLimits(_velocity_for(motion, k, steps, duration),
                           motion.limits(k).max_acceleration)
         motion = replace(motion, forward=axis) if k is Kind.FORWARD \
@@ -280,16 +304,9 @@ def fit_units(measured: Measured, base: Profile, notes: list[str]
         for steps, duration, _ in found:
             model = motion.discrete_s(ActionUnit(k, steps))
             if abs(model - duration) > 0.1 * duration:
-                raise ProfileError(
-                    f"{measured.source}: {kind} units of {steps} step(s) took "
-                    f"{duration:.3f} s, the fitted motion model gives {model:.3f} s: the "
-                    "base's [motion] does not fit them (use a --base without [motion])")
-    if handoff is not None:
-        motion = replace(motion, handoff_s=handoff)
-        notes.append(f"handoff_s: the mean of {len(measured.handoffs)} handoffs' dead time (a "
-                     "round's first unit starting after both its reply and the empty queue; "
-                     "the mean, so that their sum, which is waiting, is kept)")
-    return motion, timings
+                raise _Misfit(f"{kind} units of {steps} step(s) took {duration:.3f} s, the "
+                              f"base's motion model fitted to them {model:.3f} s")
+    return motion
 
 
 # ---- the TOML ---------------------------------------------------------------------------
