@@ -282,11 +282,13 @@ def test_a_bad_command_line_is_one_line(tmp_path: Path, argv: tuple[str, ...], m
 
 @pytest.fixture(scope="module")
 def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One real-time episode of each runtime: a server process and the client on loopback."""
+    """Four real-time blocking episodes: a server process and the client on loopback. Four:
+    the oracle's pose error drifts in time, so a timing drawn anew may take an episode a
+    round longer or shorter; over four, that is a few percent of N_round."""
     pytest.importorskip("mujoco")
     out = tmp_path_factory.mktemp("rt") / "run"
     done = subprocess.run([sys.executable, "-m", "livevln.cli.main", "loopback", "--runtimes",
-                           "blocking", "--episodes", "2", "--time-scale", "0.1", "--quiet",
+                           "blocking", "--episodes", "4", "--time-scale", "0.05", "--quiet",
                            "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return out
@@ -302,7 +304,7 @@ def test_a_profile_fitted_to_a_realtime_run_reproduces_its_waiting_and_rounds(
     assert profile.motion is not None and profile.per_frame_s > 0  # both from the logs
     logged = json.loads((realtime_run / "navida-g1.json").read_text())
     docs, _ = run_bench(BenchConfig(runtimes=("blocking",), profiles=(str(out),),
-                                    split="val_unseen", episodes=2, seed=0))
+                                    split="val_unseen", episodes=4, seed=0))
     real = logged["runtimes"]["blocking"]["episode_mean"]
     virtual = docs["robot"]["runtimes"]["blocking"]["episode_mean"]
     for key in ("t_wait", "n_round"):
