@@ -4,6 +4,7 @@ handoff's dead time from a log, written as a profile TOML with its reasons in it
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import textwrap
@@ -342,11 +343,11 @@ def render(name: str, base: Profile, parts: dict[str, PartFit], *, empirical: bo
 
     inference = parts["inference"]
     spike_p = 0.0 if empirical else inference.spike_probability
-    kind = "empirical" if empirical else "lognormal"
+    label = "empirical" if empirical else "lognormal"
     lines = [f"# {line}".rstrip() for h in header for line in textwrap.wrap(h, 92) or [""]]
     lines += [
-             f'name = "{name}"', "version = 1", f'navigator = "{base.navigator}"',
-             f'description = "fitted by livevln profile fit ({kind})"',
+             f"name = {json.dumps(name)}", "version = 1", f'navigator = "{base.navigator}"',
+             f'description = "fitted by livevln profile fit ({label})"',
              "", "[sense]                 # capture, encode and post on the robot",
              *_dist(pick("sense")),
              "", "[network]               # round trip robot <-> server", *_dist(pick("network")),
@@ -411,7 +412,7 @@ def fit_profile(measured: Measured, base: Profile, name: str, *, empirical: bool
     motion, timings = fit_units(measured, base, notes)
     inference = parts["inference"]
     header = [f"Fitted by `livevln profile fit` from {measured.source}; base profile "
-              f"{base.name}", "(navigator, max_frames, relative_noise and whatever the "
+              f"{base.name} (navigator, max_frames, relative_noise and whatever the "
               "measurements do not give).", "", *split, "",
               "Parametric: each part lognormal by maximum likelihood (median = exp(mean log x),",
               "spread = the standard deviation of log x), on the values outside the outlier mode.",
