@@ -61,8 +61,10 @@ def plot_fit(fit: ProfileFit, path: Path) -> Path:
     """Panels: the latency the guard covers per request, each measured part, and (from a
     log) unit durations; each the measured CDF against the lognormal and empirical fits."""
     plt = _pyplot()
+    first = "sense + l_infer per request (s)" if fit.measured.requests \
+        else "latency per request, the parts summed (s)"
     panels: list[tuple[str, list[float], list[float], list[float]]] = [(
-        "sense + l_infer per request (s)", _measured_requests(fit),
+        first, _measured_requests(fit),
         _requests(fit, fit.parametric), _requests(fit, fit.empirical))]
     for part in ("sense", "network", "inference"):
         if fit.measured.whole:
