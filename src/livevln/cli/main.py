@@ -18,6 +18,7 @@ from livevln.cli import (
     export,
     fleet,
     loopback,
+    profile,
     render,
     report,
     run,
@@ -40,7 +41,7 @@ from livevln.core.errors import LiveVLNError
 __all__ = ["BASES", "build_parser", "main"]
 
 COMMANDS: tuple[ModuleType, ...] = (simulate, fleet, bench, report, episodes, serve, run,
-                                    loopback, tiny_model, render, demo, export)
+                                    loopback, profile, tiny_model, render, demo, export)
 """The command modules, in the order ``livevln --help`` lists them: each adds its parser
 (``add_parser``) and runs its command (``dispatch``)."""
 
@@ -48,7 +49,8 @@ HANDLERS: dict[str, Callable[[argparse.Namespace, str], int]] = {
     "simulate": simulate.dispatch, "fleet": fleet.dispatch, "bench": bench.dispatch,
     "report": report.dispatch, "episodes": episodes.dispatch, "serve": serve.dispatch,
     "run": run.dispatch, "loopback": loopback.dispatch, "tiny-model": tiny_model.dispatch,
-    "render": render.dispatch, "demo": demo.dispatch, "export": export.dispatch,
+    "render": render.dispatch, "demo": demo.dispatch, "profile": profile.dispatch,
+    "export": export.dispatch,
 }
 """Each command's entry point: (its arguments, the redacted command line) -> exit code."""
 
