@@ -202,8 +202,8 @@ class ChatServer:
     def _check(self, body: dict[str, Any]) -> dict[str, Any]:
         """The request as the contract wants it: one user message of image_url parts (base64
         JPEG data URLs that decode to images) and one text part, then at most one assistant
-        message that is continued, with temperature 0 and a bounded max_tokens."""
-        assert body["temperature"] == 0 and 1 <= body["max_tokens"] <= 1024
+        message that is continued, with a temperature vLLM takes and a bounded max_tokens."""
+        assert 0 <= body["temperature"] <= 2 and 1 <= body["max_tokens"] <= 1024
         messages = body["messages"]
         assert 1 <= len(messages) <= 2 and messages[0]["role"] == "user"
         images, texts = 0, []
@@ -231,7 +231,8 @@ class ChatServer:
         priority = body.get("priority", 0)  # vLLM's: an integer, lower first
         assert type(priority) is int
         return {"model": body["model"], "prefix": prefix, "images": images,
-                "stream": body.get("stream") is True, "priority": priority}
+                "stream": body.get("stream") is True, "priority": priority, "text": texts[0],
+                "body": {k: v for k, v in body.items() if k != "messages"}}
 
 
 Serve = Callable[..., ChatServer]
@@ -557,5 +558,151 @@ def test_a_key_echoed_json_escaped_or_as_a_query_name_is_not_shown() -> None:
     with pytest.raises(ConfigError) as refused:
         chat_config(f"navida+openai://gpu:8000/v1?model=m&{KEY}")
     assert KEY not in str(refused.value) and "one not shown" in str(refused.value)
-    with pytest.raises(ConfigError, match="unknown option temperature"):
-        chat_config("navida+openai://gpu:8000/v1?temperature=1")
+    with pytest.raises(ConfigError, match="unknown option temprature") as typo:
+        chat_config("navida+openai://gpu:8000/v1?temprature=1")
+    assert "temperature, top_p, seed, stop" in str(typo.value)
+
+
+# ---- the prompt template, the grammar by name, the sampling parameters ----------------------
+
+
+def test_the_default_prompt_puts_the_instruction_on_its_own_line(serve: Serve) -> None:
+    server = serve(continuing)
+    nav = open_chat_navigator(server.url())
+    nav.infer(NavRequest(0, Observation(0, 0.0, FRAME), instruction=f"  {INSTRUCTION}  "))
+    text = server.seen[0]["text"]
+    lines = text.splitlines()
+    assert f"Instruction: {INSTRUCTION}" in lines  # nothing runs into it, before or after
+    assert lines[-1] == "What are your next actions?" and lines[0].startswith("You are")
+
+
+def test_a_template_file_gets_every_field_filled_in(serve: Serve, tmp_path: Path) -> None:
+    template = tmp_path / "prompt.txt"
+    template.write_text("Task: ${instruction}.\nRound $round, $history earlier frames.\n"
+                        "Committed: [$pending]\nAnswer as $grammar. Costs $$0.\n")
+    server = serve(continuing)
+    nav = open_chat_navigator(server.url(f"template={template}&history=2"))
+    nav.infer(request(0))
+    nav.infer(request(1, pending=(ActionUnit(Kind.FORWARD, 2),)))
+    nav.infer(request(2))
+    nav.infer(request(3))
+    from livevln.adapters.grammars import grammar
+
+    described = grammar("navida").description
+    texts = [s["text"] for s in server.seen]
+    assert texts[0] == (f"Task: {INSTRUCTION}.\nRound 0, 0 earlier frames.\nCommitted: []\n"
+                        f"Answer as {described}. Costs $0.")
+    assert texts[1].splitlines()[1:3] == ["Round 1, 1 earlier frames.",
+                                          "Committed: [forward 50 cm]"]
+    # history=2 caps the earlier frames: the template says what was sent.
+    assert [s["images"] - 1 for s in server.seen] == [0, 1, 2, 2]
+    assert [t.splitlines()[1] for t in texts[2:]] == ["Round 2, 2 earlier frames.",
+                                                      "Round 3, 2 earlier frames."]
+
+
+@pytest.mark.parametrize("text, words", [
+    ("Go: $instruction in $rooms", "unknown field \\$rooms; known fields: \\$instruction, "
+                                   "\\$history, \\$round, \\$pending, \\$grammar"),
+    ("What are your next actions?", "no \\$instruction"),
+    ("$instruction costs $5", "a \\$ that starts no field \\(write \\$\\$"),
+    ("  \n", "empty"),
+])
+def test_a_bad_template_is_refused_in_one_line_when_the_navigator_is_configured(
+        tmp_path: Path, text: str, words: str) -> None:
+    template = tmp_path / "prompt.txt"
+    template.write_text(text)
+    with pytest.raises(ConfigError, match=words) as caught:
+        chat_config(f"navida+openai://gpu:8000/v1?template={template}")
+    assert "\n" not in str(caught.value) and str(template) in str(caught.value)
+
+
+def test_a_missing_or_binary_template_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read it"):
+        chat_config(f"navida+openai://gpu:8000/v1?template={tmp_path / 'none.txt'}")
+    binary = tmp_path / "image.jpg"
+    binary.write_bytes(b"\xff\xd8\xff\xe0$instruction")
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        chat_config(f"navida+openai://gpu:8000/v1?template={binary}")
+
+
+def test_run_refuses_a_bad_template_before_anything_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from livevln.cli.main import main
+
+    template = tmp_path / "prompt.txt"
+    template.write_text("Go to $place")
+    with pytest.raises(SystemExit) as caught:
+        main(["run", "--server", f"navida+openai://gpu:8000/v1?template={template}"])
+    assert caught.value.code == 2
+    assert "unknown field $place" in capsys.readouterr().err
+
+
+def all_grammars() -> list[str]:
+    from livevln.adapters.grammars import GRAMMARS
+
+    return list(GRAMMARS)
+
+
+@pytest.mark.parametrize("name", all_grammars())
+def test_every_grammar_is_chosen_by_name_reads_the_answer_and_forces_the_prefix(
+        serve: Serve, name: str) -> None:
+    from livevln.adapters.grammars import grammar
+
+    g = grammar(name)
+    left = ActionUnit(Kind.TURN_LEFT, 1)
+    answered = g.render((left,))
+    server = serve(lambda prefix, n: answered, instruction=INSTRUCTION)
+    nav = open_chat_navigator(server.url(f"grammar={name}"))
+    first = nav.infer(request(0))
+    assert first.readable and first.units == (left,), (name, first.text)
+    nav.infer(request(1, pending=(ActionUnit(Kind.FORWARD, 1),)))
+    assert server.seen[1]["prefix"] == g.render((ActionUnit(Kind.FORWARD, 1),), trailing=True)
+
+
+def test_an_unknown_grammar_is_refused_with_every_known_one() -> None:
+    with pytest.raises(ConfigError) as caught:
+        chat_config("navida+openai://gpu:8000/v1?grammar=rt2")
+    for name in all_grammars():
+        assert name in str(caught.value)
+
+
+def test_sampling_parameters_are_sent_as_given_and_greedy_is_the_default(serve: Serve) -> None:
+    server = serve(continuing)
+    open_chat_navigator(server.url()).infer(request(0))
+    sampled = open_chat_navigator(server.url(
+        "temperature=0.2&top_p=0.9&seed=7&stop=stop&stop=halt&top_k=20&min_p=0.05"
+        "&repetition_penalty=1.1&presence_penalty=-0.5&frequency_penalty=0.5&min_tokens=2"))
+    assert sampled.infer(request(0)).readable
+    greedy, chosen = server.seen[0]["body"], server.seen[1]["body"]
+    assert greedy == {"model": "navida-7b", "temperature": 0, "max_tokens": 32}
+    assert chosen == {"model": "navida-7b", "temperature": 0.2, "max_tokens": 32,
+                      "top_p": 0.9, "seed": 7, "stop": ["stop", "halt"], "top_k": 20,
+                      "min_p": 0.05, "repetition_penalty": 1.1, "presence_penalty": -0.5,
+                      "frequency_penalty": 0.5, "min_tokens": 2}
+    assert type(chosen["seed"]) is int and type(chosen["top_p"]) is float
+
+
+def test_openais_own_sampling_parameters_pass_a_strict_openai_server(serve: Serve) -> None:
+    server = serve(continuing, strict=True)
+    nav = open_chat_navigator(server.url("prefix=skip&temperature=0.7&top_p=0.5&seed=1"))
+    assert nav.infer(request(0)).readable
+    refused = open_chat_navigator(server.url("prefix=skip&top_k=5")).infer(request(0))
+    assert not refused.readable and "Unrecognized request argument supplied: top_k" in (
+        refused.text)
+
+
+@pytest.mark.parametrize("query, words", [
+    ("temperature=3", "temperature must be 0 to 2"),
+    ("temperature=nan", "temperature must be 0 to 2"),
+    ("temperature=warm", "temperature must be 0 to 2 \\(0: greedy, the default\\), got 'warm'"),
+    ("top_p=0", "top_p must be above 0, at most 1"),
+    ("seed=1.5", "seed must be a whole number"),
+    ("stop=", "stop must be a non-empty text"),
+    ("top_k=-2", "top_k must be -1 or 0"),
+    ("min_tokens=40", "min_tokens \\(40\\) is above max_tokens \\(32\\)"),
+    ("seed=1&seed=2", "seed given more than once"),
+])
+def test_a_bad_sampling_value_is_refused_with_the_values_it_takes(query: str, words: str
+                                                                   ) -> None:
+    with pytest.raises(ConfigError, match=words):
+        chat_config(f"navida+openai://gpu:8000/v1?{query}")

@@ -25,6 +25,7 @@ class Parsed:
 
 class Grammar(Protocol):
     name: str
+    description: str  # the answer's syntax in a sentence, for a prompt (the ``$grammar`` field)
 
     def parse(self, text: str) -> Parsed: ...
 
@@ -49,6 +50,8 @@ class StreamVLNGrammar:
     """``"↑↑←STOP"``: STOP | ↑ | ← | →, one primitive each; an empty answer means STOP."""
 
     name = "streamvln"
+    description = ("a run of action symbols: ↑ (forward 25 cm), ← (turn left 15 degrees), "
+                   "→ (turn right 15 degrees), STOP to stop; for example ↑↑←")
     _TOKENS = (("STOP", STOP), ("↑", ActionUnit(Kind.FORWARD)),
                ("←", ActionUnit(Kind.TURN_LEFT)), ("→", ActionUnit(Kind.TURN_RIGHT)))
 
@@ -89,6 +92,9 @@ class NaVIDAGrammar:
 
     name = "navida"
     max_units = 3
+    description = ("up to 3 actions joined by \", \": forward N cm (N a multiple of 25, at most "
+                   "75), turn left N degree or turn right N degree (N a multiple of 15, at most "
+                   "45), stop; for example forward 50 cm, turn left 30 degree")
     _SUB = re.compile(
         r"\s*(?:(?P<fwd>forward)\s+(?P<cm>\d+(?:\.\d+)?)\s*cm"
         r"|turn\s+(?P<side>left|right)\s+(?P<deg>\d+(?:\.\d+)?)\s*degrees?"
@@ -147,6 +153,8 @@ class UniNaVidGrammar:
     """``"forward forward left stop"``: one primitive per word."""
 
     name = "uninavid"
+    description = ("words separated by spaces, one step each: forward (25 cm), left (15 "
+                   "degrees), right (15 degrees), stop; for example forward forward left")
     _WORDS: ClassVar[dict[str, ActionUnit]] = {
         "forward": ActionUnit(Kind.FORWARD), "left": ActionUnit(Kind.TURN_LEFT),
         "right": ActionUnit(Kind.TURN_RIGHT), "stop": STOP}
@@ -189,6 +197,10 @@ class SentenceGrammar:
     def __init__(self, name: str, turn_deg: float) -> None:
         self.name = name
         self.turn_deg = turn_deg
+        step = f"{turn_deg:g}"
+        self.description = (f"one action in a sentence: The next action is move forward N cm "
+                            f"(N a multiple of 25), turn left N degrees or turn right N degrees "
+                            f"(N a multiple of {step}), or stop")
 
     def parse(self, text: str) -> Parsed:
         if not isinstance(text, str):

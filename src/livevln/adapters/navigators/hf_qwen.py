@@ -9,6 +9,7 @@ turn starts; decoding is greedy with a cap on new tokens; the answer is parsed b
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import numpy as np
 
 from livevln.adapters.extras import install_hint
 from livevln.adapters.grammars import grammar
+from livevln.adapters.navigators.prompt import PromptFields, PromptTemplate, load_template
 from livevln.core.errors import ConfigError
 from livevln.core.units import ActionUnit, expand
 from livevln.core.validation import require_finite
@@ -37,8 +39,14 @@ CHAT_TEMPLATE = (
     "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
 )
 
-PROMPT = ("You are a navigation robot. These are frames of your way so far, the last one is what "
-          "you see now. Instruction: {instruction} What are your next actions?")
+def navida_prompt(instruction: str) -> str:
+    """NaVIDA's prompt for ``instruction``: the chat navigator's default template, filled."""
+    return _default_template().render(PromptFields(instruction))
+
+
+@functools.cache
+def _default_template() -> PromptTemplate:
+    return load_template()
 
 
 def _require() -> tuple[Any, Any]:
@@ -152,7 +160,7 @@ class QwenVLNavigator:
 
     def prompt(self, instruction: str, n_images: int, pending: Sequence[ActionUnit]) -> str:
         content: list[dict[str, str]] = [{"type": "image"} for _ in range(n_images)]
-        content.append({"type": "text", "text": PROMPT.format(instruction=instruction)})
+        content.append({"type": "text", "text": navida_prompt(instruction)})
         text = self.processor.apply_chat_template([{"role": "user", "content": content}],
                                                   add_generation_prompt=True, tokenize=False)
         return str(text) + self.forced_prefix(pending)
@@ -308,7 +316,8 @@ def save_tiny_model(path: Path, seed: int = 0, corpus: Sequence[str] = (),
     texts = list(corpus) or [
         "forward 25 cm, turn left 30 degree, forward 75 cm, turn right 45 degree, stop",
         "forward 50 cm, turn right 15 degree, turn left 45 degree, forward 25 cm",
-        PROMPT, "Leave the bedroom, turn left at the blue sofa and stop next to the table.",
+        navida_prompt("go"),
+        "Leave the bedroom, turn left at the blue sofa and stop next to the table.",
     ] * 10
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
@@ -381,7 +390,7 @@ def _teach_grammar(model: Any, processor: Any, tokenizer: Any, steps: int, seed:
             units[-1] = STOP
         answer = g.render(tuple(units))
         image = Image.fromarray(np.uint8(rng.random() * 255) * np.ones((112, 112, 3), np.uint8))
-        content = [{"type": "image"}, {"type": "text", "text": PROMPT.format(instruction="go")}]
+        content = [{"type": "image"}, {"type": "text", "text": navida_prompt("go")}]
         prompt = processor.apply_chat_template([{"role": "user", "content": content}],
                                                add_generation_prompt=True, tokenize=False)
         inputs = processor(text=[prompt + answer], images=[image], return_tensors="pt")

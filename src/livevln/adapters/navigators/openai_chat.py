@@ -3,11 +3,14 @@
 ``livevln run --server navida+openai://gpu:8000/v1`` (``navida+openai+https://`` for TLS)
 sends every request as ``POST {base}/chat/completions``: one user message with the frames as
 ``image_url`` parts (base64 JPEG data URLs; up to ``history`` evenly spaced earlier frames, first
-and last kept, then the current one) and the NaVIDA prompt of the Hugging Face backend; greedy
-(temperature 0) with a cap on new tokens. The committed prefix is forced as a final assistant
-message that the server continues (vLLM's ``"continue_final_message": true,
-"add_generation_prompt": false``: the reply holds only the continuation); a server without that
-runs in skip mode (``?prefix=skip``). The reply text is parsed with the action grammar.
+and last kept, then the current one) and the prompt, a template file filled in per request
+(``prompt.py``; ``?template=FILE``, by default NaVIDA's prompt, the Hugging Face backend's);
+greedy (temperature 0) with a cap on new tokens unless ``?temperature=``, ``?top_p=``, ``?seed=``
+and the other sampling parameters of ``sampling.py`` say otherwise. The committed prefix is
+forced as a final assistant message that the server continues (vLLM's
+``"continue_final_message": true, "add_generation_prompt": false``: the reply holds only the
+continuation); a server without that runs in skip mode (``?prefix=skip``). The reply text is
+parsed with the action grammar (``?grammar=NAME``, any of ``GRAMMARS``; NaVIDA's by default).
 
 The model is ``?model=NAME`` or, without it, the one model ``GET {base}/models`` lists. The API
 key (``livevln run``'s token) is sent as ``Authorization: Bearer``; it is never logged, never in
@@ -36,9 +39,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from livevln.adapters.grammars import grammar
-from livevln.adapters.navigators.hf_qwen import PROMPT, after_prefix, evenly_spaced
+from livevln.adapters.grammars import GRAMMARS, grammar
+from livevln.adapters.navigators.hf_qwen import after_prefix, evenly_spaced
+from livevln.adapters.navigators.prompt import PromptFields, load_template
 from livevln.adapters.navigators.remote import ServerError
+from livevln.adapters.navigators.sampling import SAMPLING, known_sampling, sampling_params
 from livevln.adapters.robots.deadline_http import deadline_response, kept_sending
 from livevln.core.errors import ConfigError
 from livevln.core.text import printable
@@ -52,7 +57,8 @@ log = logging.getLogger("livevln.openai_chat")
 CHAT_SCHEMES = {"navida+openai": "http", "navida+openai+https": "https"}
 """``--server`` schemes of this navigator and the transport each means."""
 
-QUERY_KEYS = ("model", "prefix", "history", "max_tokens", "priority")
+QUERY_KEYS = ("model", "prefix", "history", "max_tokens", "priority", "grammar", "template",
+              *SAMPLING)
 """What the query of a ``navida+openai://`` URL may set."""
 
 PREFIX_FIELDS = ("continue_final_message", "add_generation_prompt")
@@ -81,9 +87,15 @@ class ChatConfig:
     base_url: str  # http(s)://host:port/v1: what {base}/chat/completions is under
     model: str = ""  # "" for the one model GET {base}/models lists
     api_key: str = field(default="", repr=False)  # sent as a Bearer token, shown nowhere
-    grammar: str = "navida"
+    grammar: str = "navida"  # a name of GRAMMARS: how the answer is read and the prefix written
+    # The prompt template file ($instruction, $history, $round, $pending, $grammar); "": the
+    # default, NaVIDA's prompt (prompts/navida.txt).
+    template: str = ""
     history: int = 8  # earlier frames sent besides the current one (evenly spaced)
     max_tokens: int = 32
+    # Sampling parameters sent as they are (names of sampling.SAMPLING, checked there);
+    # without temperature, 0 (greedy).
+    sampling: tuple[tuple[str, Any], ...] = ()
     timeout_s: float = 5.0  # one whole HTTP call's deadline: connect, send, every byte, decode
     # Force the committed prefix as a final assistant message the server continues; False:
     # skip mode, for servers without continue_final_message.
@@ -111,7 +123,15 @@ class ChatConfig:
                               f"got {self.max_tokens}")
         if self.timeout_s <= 0:
             raise ConfigError(f"chat.timeout_s must be > 0, got {self.timeout_s}")
-        grammar(self.grammar)  # an unknown grammar fails here, with the known ones
+        try:
+            grammar(self.grammar)
+        except KeyError as exc:  # an unknown grammar fails here, with the known ones
+            raise ConfigError(f"chat.grammar: {exc.args[0]}") from None
+        load_template(self.template)  # a missing or bad template fails here, in one line
+        unknown = sorted({name for name, _ in self.sampling} - set(SAMPLING))
+        if unknown:
+            raise ConfigError(f"chat.sampling: unknown parameter {unknown[0]}; known: "
+                              f"{known_sampling()}")
 
 
 def is_chat_url(server: str) -> bool:
@@ -121,8 +141,8 @@ def is_chat_url(server: str) -> bool:
 
 def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatConfig:
     """The config of a ``navida+openai://host:port/v1?model=NAME`` URL (query keys: model,
-    prefix=force|skip, history, max_tokens, priority=deadline); ConfigError names what is
-    wrong."""
+    prefix=force|skip, history, max_tokens, priority=deadline, grammar, template and the
+    sampling parameters of ``SAMPLING``); ConfigError names what is wrong."""
     parts = urllib.parse.urlsplit(server)
     transport = CHAT_SCHEMES.get(parts.scheme)
     if transport is None:
@@ -140,9 +160,10 @@ def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatC
                           for k in unknown)
         raise ConfigError(f"--server: unknown option {names} in the URL's query; "
                           "known: model=NAME, prefix=force|skip, history=N, max_tokens=N, "
-                          "priority=deadline "
+                          "priority=deadline, grammar=NAME, template=FILE, and the sampling "
+                          f"parameters {known_sampling()} "
                           "(an API key goes in --token-file or $LIVEVLN_TOKEN)")
-    repeated = sorted(k for k, v in query.items() if len(v) > 1)
+    repeated = sorted(k for k, v in query.items() if len(v) > 1 and k not in SAMPLING)
     if repeated:
         raise ConfigError(f"--server: {', '.join(repeated)} given more than once in the query")
     one = {k: v[0] for k, v in query.items()}
@@ -153,10 +174,15 @@ def chat_config(server: str, api_key: str = "", timeout_s: float = 5.0) -> ChatC
     if priority not in ("none", "deadline"):
         raise ConfigError(f"--server: priority must be deadline (vLLM's "
                           f"--scheduling-policy priority) or none, got {priority!r}")
+    name = one.get("grammar", "navida")
+    if name not in GRAMMARS:
+        raise ConfigError(f"--server: unknown grammar {name!r}; known: {', '.join(GRAMMARS)}")
     base = urllib.parse.urlunsplit((transport, parts.netloc, parts.path.rstrip("/"), "", ""))
+    max_tokens = _int_option(one, "max_tokens", 32)
     return ChatConfig(base_url=base, model=one.get("model", ""), api_key=api_key,
-                      history=_int_option(one, "history", 8),
-                      max_tokens=_int_option(one, "max_tokens", 32), timeout_s=timeout_s,
+                      grammar=name, template=one.get("template", ""),
+                      history=_int_option(one, "history", 8), max_tokens=max_tokens,
+                      sampling=sampling_params(query, max_tokens), timeout_s=timeout_s,
                       continue_prefix=prefix == "force", priority=priority == "deadline")
 
 
@@ -187,6 +213,7 @@ class ChatNavigator:
     def __init__(self, config: ChatConfig) -> None:
         self.config = config
         self.grammar = grammar(config.grammar)
+        self.prompt = load_template(config.template)
         self.model = config.model
         self.history: list[str] = []  # this episode's frames, as base64 JPEG
         self._lock = threading.Lock()  # a hedge's call runs beside its round's (concurrent)
@@ -372,16 +399,25 @@ class ChatNavigator:
             return ""
         return self.grammar.render(tuple(request.pending), trailing=True)
 
+    def prompt_text(self, request: NavRequest, history: int) -> str:
+        """The template filled in for ``request``, sent with ``history`` earlier frames."""
+        pending = self.grammar.render(tuple(request.pending)) if request.pending else ""
+        return self.prompt.render(PromptFields(
+            instruction=request.instruction, history=history, round=request.round,
+            pending=pending, grammar=self.grammar.description))
+
     def body(self, request: NavRequest, images: list[str], prefix: str) -> dict[str, Any]:
-        """The chat-completions request: frames first, then the prompt; the prefix, if any,
-        as the final assistant message the server continues."""
+        """The chat-completions request: frames first (the current one last), then the prompt;
+        the prefix, if any, as the final assistant message the server continues; greedy unless
+        the sampling parameters say otherwise."""
         content: list[dict[str, Any]] = [
             {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{image}"}}
             for image in images]
-        content.append({"type": "text", "text": PROMPT.format(instruction=request.instruction)})
+        content.append({"type": "text", "text": self.prompt_text(request, len(images) - 1)})
         messages: list[dict[str, Any]] = [{"role": "user", "content": content}]
         body: dict[str, Any] = {"model": self.model, "messages": messages, "temperature": 0,
                                 "max_tokens": self.config.max_tokens}
+        body.update(self.config.sampling)
         if prefix:
             messages.append({"role": "assistant", "content": prefix})
             body["continue_final_message"] = True
