@@ -282,10 +282,10 @@ def test_a_server_lost_between_episodes_stops_the_run_and_keeps_the_first(tmp_pa
     assert json.loads((tmp_path / "navida-g1.json").read_text())["faults"] == doc["faults"]
 
 
-def _velocity_base() -> tuple[subprocess.Popen[str], str]:
+def _velocity_base(*options: str) -> tuple[subprocess.Popen[str], str]:
     base = subprocess.Popen([sys.executable, "-m", "livevln.adapters.robots.velocity_http",
-                             "--time-scale", str(SCALE)], stdout=subprocess.PIPE, text=True,
-                            stderr=subprocess.DEVNULL)
+                             "--time-scale", str(SCALE), *options], stdout=subprocess.PIPE,
+                            text=True, stderr=subprocess.DEVNULL)
     assert base.stdout is not None
     url = re.fullmatch(r"listening on (\S+)\n", base.stdout.readline())
     if not url:
@@ -323,7 +323,7 @@ def test_a_navigator_that_needs_frames_is_refused_for_a_robot_without_a_camera(
     from livevln.core.errors import ConfigError
     from livevln.deploy.field import run_field
 
-    base, url = _velocity_base()
+    base, url = _velocity_base("--camera", "none")
     try:
         with pytest.raises(ConfigError, match="needs camera frames and --robot velocity-http"):
             run_field(_field_config(server, "velocity-http", url, tmp_path,

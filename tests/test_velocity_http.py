@@ -90,7 +90,9 @@ def test_client_implements_the_port_and_checks_health(api: VelocityApiServer) ->
     robot.reset()
     status, text = _raw(api.port, "GET", "/healthz")
     assert status == 200
-    assert json.loads(text) == {"who": "test", "ok": True, "cmd_timeout_s": 0.5}
+    assert json.loads(text) == {"who": "test", "ok": True, "cmd_timeout_s": 0.5,
+                                "camera": False}
+    assert robot.camera is False
     with pytest.raises(RobotError, match=r"GET /healthz: .*cmd_timeout_s is 0\.5"):
         HttpVelocityRobot(api.url, cmd_timeout_s=0.3).reset()
 
@@ -416,7 +418,8 @@ def test_help_answers_the_questions(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     for needle in ("--scene-seed", "--episode", "--port", "--time-scale", "--cmd-timeout",
                    "--max-v", "--max-omega", "--max-accel", "--max-alpha", "--trace",
-                   "POST /cmd_vel", "GET  /odom", "last_command_t", "SIGTERM"):
+                   "POST /cmd_vel", "GET  /odom", "last_command_t", "SIGTERM", "--camera",
+                   "rgb_jpeg"):
         assert needle in out, needle
 
 

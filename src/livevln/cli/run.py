@@ -28,7 +28,8 @@ ROBOTS_EPILOG = """real robots:
   http           GET /frame (JPEG), GET /pose, POST /forward {distance_m}, /rotate
                  {angle_deg}, /stop, each answering when done (docs/deployment.md)
   velocity-http  POST /cmd_vel {v, omega} streamed at the profile's control rate, GET /odom,
-                 GET /frame, POST /stop; the base's watchdog stops it when commands stop
+                 GET /frame (pose and camera JPEG), POST /stop; the base's watchdog stops it
+                 when commands stop
   ros2           geometry_msgs/Twist on cmd_vel, nav_msgs/Odometry on odom,
                  sensor_msgs/CompressedImage, as a ROS 2 node (rclpy) or over Cyclone DDS
                  (docs/ros2.md)

@@ -224,12 +224,14 @@ def run_field(config: FieldConfig) -> dict[str, Any]:
     interrupted: str | None = None
     try:
         robot, trail = open_robot(config)
-        if needs_images(navigator) and not has_camera(config):
-            raise ConfigError(f"the server's navigator needs camera frames and --robot "
-                              f"{config.robot} sends none (velocity-http frames carry the pose "
-                              "only; ros2 needs --ros2-image)")
         try:
             reach(config, robot)
+            if needs_images(navigator) and not has_camera(config, trail):
+                raise ConfigError(
+                    f"the server's navigator needs camera frames and --robot {config.robot} "
+                    "sends none (a velocity-http base whose /healthz says camera: false "
+                    "serves the pose only: serve the simulated one without --camera none; "
+                    "ros2 needs --ros2-image)")
             _episodes(config, navigator, robot, trail, entries, faults)
         except KeyboardInterrupt as exc:  # the robot is halted: keep what was measured
             interrupted = interrupt_signal(exc).name
@@ -265,9 +267,11 @@ def reach(config: FieldConfig, robot: FieldRobot) -> None:
                          f"{config.robot}{where}): {exc}") from None
 
 
-def has_camera(config: FieldConfig) -> bool:
+def has_camera(config: FieldConfig, trail: HttpRobot | OdometryTrail) -> bool:
+    """Whether the robot's frames carry an image: a velocity-http base says so in its
+    ``/healthz`` (read by the reset)."""
     if config.robot == "velocity-http":
-        return False
+        return isinstance(trail, OdometryTrail) and getattr(trail.base, "camera", False) is True
     return config.robot != "ros2" or bool(config.ros2.get("image_topic", "x"))
 
 

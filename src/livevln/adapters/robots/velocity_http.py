@@ -11,8 +11,13 @@ The API (JSON bodies and replies, one line each; every error is ``{"error": "...
 - ``POST /stop``: zero velocity now, the base decelerates at its limits;
 - ``GET /odom``: ``{"t", "x", "y", "yaw", "v", "omega"}`` on the robot's clock;
 - ``GET /frame``: the current frame's pose ``{"x", "y", "yaw"}`` (and ``bumped`` where the
-  frame says it); no images;
-- ``GET /healthz``: ``{"ok": true, "cmd_timeout_s": ...}`` plus what the server was told.
+  frame says it), and ``rgb_jpeg``, the camera's image as base64 JPEG, where the robot has a
+  camera (its frames carry ``rgb``): what a navigator that reads images needs;
+- ``GET /healthz``: ``{"ok": true, "cmd_timeout_s": ..., "camera": true|false}`` plus what the
+  server was told (``camera``: whether ``/frame`` carries an image).
+
+The simulated base (the command line below) renders its camera on the server's side, from the
+MuJoCo world, when a frame is asked for; the client stays free of MuJoCo.
 
 The server listens on 127.0.0.1 only: the API has no authentication.
 """
@@ -20,6 +25,8 @@ The server listens on 127.0.0.1 only: the API has no authentication.
 from __future__ import annotations
 
 import argparse
+import base64
+import binascii
 import contextlib
 import http.client
 import json
@@ -54,6 +61,8 @@ log = logging.getLogger("livevln.velocity_http")
 HOST = "127.0.0.1"
 MAX_BODY_BYTES = 4096  # requests: a command is some 40 bytes
 MAX_REPLY_BYTES = 65536  # replies, as the client reads them
+MAX_FRAME_BYTES = 8 << 20  # a /frame reply with its base64 image (a 640x480 JPEG is ~70 KB)
+JPEG_START = b"\xff\xd8"
 _DRAIN_BYTES = 1 << 20  # an oversized body up to this size is read away after the 413
 REQUEST_TIMEOUT_S = 2.0  # a client that stalls mid-request loses its connection after this
 TRACE_PERIOD_S = 0.1  # the --trace file has one line per 0.1 s of robot time
@@ -223,16 +232,18 @@ class VelocityApiServer:
 
     ``port`` 0 picks a free one (read ``.port``). ``clock`` stamps each command's arrival on
     the robot's clock (``last_command_t``; default: the odometry's time, which may lag by a
-    physics step). ``info`` is added to the ``/healthz`` answer. Use as a context manager or
-    call ``close()``; the robot itself is not closed.
+    physics step). ``info`` is added to the ``/healthz`` answer. ``camera``: whether the
+    robot's frames carry an ``rgb`` image, sent with ``/frame`` as JPEG (``/healthz`` says so).
+    Use as a context manager or call ``close()``; the robot itself is not closed.
     """
 
     def __init__(self, robot: VelocityRobot, port: int = 0,
                  clock: Callable[[], float] | None = None,
-                 info: Mapping[str, Any] | None = None) -> None:
+                 info: Mapping[str, Any] | None = None, camera: bool = False) -> None:
         self.robot = robot
         self._clock = clock or (lambda: robot.odometry().t)
         self._info = dict(info or {})
+        self.camera = camera
         self._lock = threading.Lock()
         self._last_command_t: float | None = None
         self._commands = 0
@@ -316,10 +327,18 @@ class VelocityApiServer:
         bumped = frame.get("bumped") if isinstance(frame, Mapping) else None
         if isinstance(bumped, bool):
             body["bumped"] = bumped
+        rgb = frame.get("rgb") if isinstance(frame, Mapping) else None
+        if self.camera:
+            if rgb is None:
+                raise _HttpError(500, "the camera gave no image")
+            from livevln.adapters.transport.codec import jpeg_encode
+
+            body["rgb_jpeg"] = base64.b64encode(jpeg_encode(rgb)).decode("ascii")
         return body
 
     def _healthz(self) -> Mapping[str, Any]:
-        return {**self._info, "ok": True, "cmd_timeout_s": float(self.robot.cmd_timeout_s)}
+        return {**self._info, "ok": True, "cmd_timeout_s": float(self.robot.cmd_timeout_s),
+                "camera": self.camera}
 
 
 # ---- the client ---------------------------------------------------------------------------
@@ -332,7 +351,8 @@ class HttpVelocityRobot:
     ``timeout_s`` wall seconds, so ``command``, ``stop`` and ``odometry`` return within that.
     Failures, refusals and late answers raise ``RobotError`` naming the endpoint.
     ``cmd_timeout_s`` is what this client states the base's watchdog to be; ``reset`` checks
-    it against the base's ``/healthz``. Thread-safe: each call has its own connection.
+    it against the base's ``/healthz`` and reads whether it has a ``camera`` (False until
+    then). Thread-safe: each call has its own connection.
     """
 
     def __init__(self, base_url: str, timeout_s: float = 0.5, cmd_timeout_s: float = 0.5
@@ -355,24 +375,27 @@ class HttpVelocityRobot:
         self._host = parts.hostname
         self._port = port
         self._prefix = parts.path.rstrip("/")
+        self.camera = False  # what the base's /healthz said at the last reset
 
-    def _call(self, method: str, path: str, body: Mapping[str, Any] | None = None) -> Any:
-        """One request; the parsed JSON answer of a 200, else ``RobotError``."""
+    def _call(self, method: str, path: str, body: Mapping[str, Any] | None = None,
+              limit: int = MAX_REPLY_BYTES) -> Any:
+        """One request; the parsed JSON answer of a 200 (of at most ``limit`` bytes), else
+        ``RobotError``."""
         where = f"{method} {path}"
         deadline = time.monotonic() + self.timeout_s
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
         headers = {} if data is None else {"Content-Type": "application/json"}
         try:
             status, raw = deadline_request(self._host, self._port, method, self._prefix + path,
-                                           data, headers, deadline, MAX_REPLY_BYTES + 1)
+                                           data, headers, deadline, limit + 1)
         except TimeoutError:
             raise RobotError(f"{where}: no answer within {self.timeout_s:g} s "
                              f"from {self.base_url}") from None
         except (OSError, http.client.HTTPException) as exc:
             raise RobotError(f"{where}: {type(exc).__name__}: {exc} "
                              f"({self.base_url})") from None
-        if len(raw) > MAX_REPLY_BYTES:
-            raise RobotError(f"{where}: answer over {MAX_REPLY_BYTES} bytes")
+        if len(raw) > limit:
+            raise RobotError(f"{where}: answer over {limit} bytes")
         if status != 200:
             raise RobotError(f"{where}: HTTP {status}: {_error_text(raw)}")
         try:
@@ -396,6 +419,7 @@ class HttpVelocityRobot:
         if isinstance(theirs, int | float) and abs(theirs - self._cmd_timeout_s) > 1e-9:
             raise RobotError(f"GET /healthz: the base's cmd_timeout_s is {theirs}, "
                              f"this client was told {self._cmd_timeout_s}")
+        self.camera = health.get("camera") is True
         self.stop()
 
     def command(self, v: float, omega: float) -> None:
@@ -416,8 +440,9 @@ class HttpVelocityRobot:
         self._call("POST", "/stop", {})
 
     def sense(self) -> dict[str, Any]:
-        """``{"pose": [x, y, yaw]}`` (and ``"bumped"`` where the base says it); no images."""
-        body = self._call("GET", "/frame")
+        """``{"pose": [x, y, yaw]}`` (and ``"bumped"`` where the base says it), with the
+        camera's JPEG as ``"rgb_jpeg"`` bytes where the base sends one."""
+        body = self._call("GET", "/frame", limit=MAX_FRAME_BYTES)
         try:
             frame: dict[str, Any] = {
                 "pose": [_number(body, name) for name in ("x", "y", "yaw")]}
@@ -425,7 +450,20 @@ class HttpVelocityRobot:
             raise RobotError(f"GET /frame: bad frame {str(body)[:80]}: {exc}") from None
         if isinstance(body.get("bumped"), bool):
             frame["bumped"] = body["bumped"]
+        if "rgb_jpeg" in body:
+            frame["rgb_jpeg"] = _jpeg(body["rgb_jpeg"])
         return frame
+
+
+def _jpeg(text: Any) -> bytes:
+    """A ``/frame``'s ``rgb_jpeg`` (base64 text) as JPEG bytes, or ``RobotError``."""
+    try:
+        data = base64.b64decode(text, validate=True) if isinstance(text, str) else b""
+    except (binascii.Error, ValueError):
+        data = b""
+    if not data.startswith(JPEG_START):
+        raise RobotError(f"GET /frame: rgb_jpeg is not a base64 JPEG: {str(text)[:40]!r}")
+    return data
 
 
 def _error_text(raw: bytes) -> str:
@@ -496,8 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
             "                                  a refused command stops the base (400/413)\n"
             "  POST /stop                      zero velocity now (decelerates at the limits)\n"
             "  GET  /odom                      {t, x, y, yaw, v, omega}, t in robot seconds\n"
-            "  GET  /frame                     {x, y, yaw, bumped} (no images)\n"
-            "  GET  /healthz                   {ok, cmd_timeout_s, time_scale, scene_seed, ...}\n"
+            "  GET  /frame                     {x, y, yaw, bumped, rgb_jpeg}: rgb_jpeg is the\n"
+            "                                  camera's image, base64 JPEG (not with\n"
+            "                                  --camera none)\n"
+            "  GET  /healthz                   {ok, cmd_timeout_s, camera, time_scale, ...}\n"
             "\n"
             "time: robot time runs at 1/--time-scale of the wall clock (0.2: five robot seconds "
             "per\nwall second). --cmd-timeout, speeds and accelerations are in robot time; a "
@@ -525,11 +565,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene-seed", type=int, default=None, metavar="SEED",
                         help="scene to build (default: the episode's own scene; another seed "
                              "is refused, the start pose belongs to that scene)")
+    parser.add_argument("--camera", type=camera_size, default=(64, 48), metavar="WxH",
+                        help="the camera's image size, rendered from the MuJoCo world at each "
+                             "GET /frame (about 3 ms at 64x48); 'none': frames carry the pose "
+                             "only (default: 64x48)")
     parser.add_argument("--port", type=int, default=0,
                         help="port on 127.0.0.1; 0 picks a free one (default: 0). The address "
                              "is printed as 'listening on http://127.0.0.1:PORT'")
     add_base_options(parser)
     return parser
+
+
+def camera_size(text: str) -> tuple[int, int] | None:
+    """``--camera``: ``WIDTHxHEIGHT`` (8 to 1024 each) or ``none``."""
+    if text == "none":
+        return None
+    width, x, height = text.partition("x")
+    if not (x and width.isdigit() and height.isdigit()
+            and 8 <= int(width) <= 1024 and 8 <= int(height) <= 1024):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (8 to 1024 each, e.g. 64x48) "
+                                         f"or none, got {text!r}")
+    return int(width), int(height)
 
 
 def serve_main(argv: list[str] | None = None) -> int:
@@ -569,9 +625,11 @@ def serve_main(argv: list[str] | None = None) -> int:
                 previous = signal.signal(sig, on_signal)
                 if previous is not None:
                     stack.callback(signal.signal, sig, previous)
-        world = World.from_seed(seed, width=64, height=48)
+        width, height = args.camera or (64, 48)
+        world = World.from_seed(seed, width=width, height=height)
         stack.callback(world.close)
-        robot = SimVelocityRobot(world, episode.start, limits, cmd_timeout_s=args.cmd_timeout)
+        robot = SimVelocityRobot(world, episode.start, limits, cmd_timeout_s=args.cmd_timeout,
+                                 render=args.camera is not None)
         t0, wall0 = robot.odometry().t, time.monotonic()
         robot.start_realtime(scale)
         stack.callback(robot.close)
@@ -585,7 +643,8 @@ def serve_main(argv: list[str] | None = None) -> int:
                            "estop_accel": limits.estop_accel,
                            "estop_alpha": limits.estop_alpha}}
         try:
-            server = VelocityApiServer(robot, port=args.port, clock=robot_clock, info=info)
+            server = VelocityApiServer(robot, port=args.port, clock=robot_clock, info=info,
+                                       camera=args.camera is not None)
         except OSError as exc:
             print(f"cannot listen on {HOST}:{args.port}: {exc}", file=sys.stderr)
             return 1
