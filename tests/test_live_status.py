@@ -159,7 +159,11 @@ def test_the_live_line_is_rewritten_in_place_and_fits_80_columns(blocking_run: d
     last = output.rstrip("\n").split("\r")[-1].replace("\x1b[K", "")
     record: EpisodeRecord = blocking_run["record"]
     assert last.startswith("blocking ep 1/1: stopped in ")
-    assert f"{record.n_miss} misses" in last and f"waited {record.t_wait:.2f}s" in last
+    # A blocking round waits by design: its n_miss counts it, the line does not call it a miss.
+    n_round = sum(1 for r in record.rounds if r.applied)
+    assert record.n_miss == n_round - 1 >= 2
+    assert f", {n_round} stop-and-go rounds" in last and "miss" not in last
+    assert f"waited {record.t_wait:.2f}s" in last
 
 
 def _status(**changes: Any) -> Status:

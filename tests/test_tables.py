@@ -98,14 +98,18 @@ def test_wide_output_keeps_one_table(simulated: dict[str, Any]) -> None:
 def test_world_tables_fit_80_columns() -> None:
     pytest.importorskip("mujoco")
     from livevln.eval.bench import BenchConfig, run_bench
+    from livevln.eval.verdict import verdict_tables
 
     names = ("blocking", "livevln", "livevln-no-tail", "livevln-step-backup")
     docs, _ = run_bench(BenchConfig(runtimes=names, profiles=("navida-g1",), episodes=1))
     tables = tables_for(docs["navida-g1"])
-    assert [t.title.split(" (")[0].split(",")[0] for t in tables] == [
+    titles = [t.title.split(" (")[0].split(",")[0] for t in tables]
+    verdicts = len(verdict_tables(docs["navida-g1"]))
+    assert titles[:verdicts] == ["Verdict"] * verdicts and 1 <= verdicts <= 2
+    assert titles[verdicts:] == [
         "Task metrics", "Continuity", "Waiting after the bootstrap round",
         "Freshness at each unit's start: observation age and the commanded motion since it",
-        "Ablation"]
+        "Motion of the base: stops", "Ablation"]
     text = rendered(tables, 80)
     assert max(len(line) for line in text.splitlines()) <= 80 and "…" not in text
     cells = first_cells(text)

@@ -5,14 +5,18 @@ navigator, against a fake vLLM server on loopback) drives ``--robot velocity-htt
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
+import html
 import io
 import json
 import re
+import shlex
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +32,16 @@ from livevln.core.errors import RobotError
 
 SCALE = 0.2  # wall seconds per robot second
 INSTRUCTION = "turn around and look at the room"
+
+
+class _AnyUrl(str):
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, str) and other.startswith(("http://", "navida+openai://"))
+
+    __hash__ = str.__hash__
+
+
+ANY_URL = _AnyUrl("a URL")
 
 
 def _image(jpeg: bytes) -> Image.Image:
@@ -133,18 +147,28 @@ def test_the_camera_option_is_checked(capsys: pytest.CaptureFixture[str]) -> Non
         assert "expected WIDTHxHEIGHT" in capsys.readouterr().err
 
 
-def test_livevln_run_drives_a_velocity_base_with_a_camera_through_a_chat_navigator(
-        tmp_path: Path) -> None:
-    """The whole way: the base in its own process renders its camera, ``livevln run --robot
-    velocity-http`` sends each frame's JPEG to the chat server, and the base turns the way the
-    model's answers say."""
+@dataclass
+class FieldRun:
+    out: Path
+    code: int
+    stdout: str
+    seen: list[dict[str, Any]]  # the chat server's record of each request
+    sizes: set[tuple[int, int]]  # the sizes of every image it got
+    current: list[str]  # a digest of each request's current (last) frame
+
+
+@pytest.fixture(scope="module")
+def field_run(tmp_path_factory: pytest.TempPathFactory) -> FieldRun:
+    """``livevln run --robot velocity-http`` with blocking and livevln: the base in its own
+    process renders its camera, the model is a fake vLLM server on loopback that answers left
+    turns."""
     pytest.importorskip("mujoco")
     from livevln.cli.main import main
 
     chat = ChatServer(lambda prefix, n: " turn left 45 degree" if prefix else
                       "turn left 45 degree", instruction=INSTRUCTION)
     sizes: set[tuple[int, int]] = set()
-    current: list[str] = []  # a digest of each request's current (last) frame
+    current: list[str] = []
     check = chat._check
 
     def recording(body: dict[str, Any]) -> dict[str, Any]:
@@ -160,26 +184,69 @@ def test_livevln_run_drives_a_velocity_base_with_a_camera_through_a_chat_navigat
     base = subprocess.Popen([sys.executable, "-m", "livevln.adapters.robots.velocity_http",
                              "--time-scale", str(SCALE), "--camera", "64x48"],
                             stdout=subprocess.PIPE, text=True, stderr=subprocess.DEVNULL)
+    out = tmp_path_factory.mktemp("field") / "run"
+    printed = io.StringIO()
     try:
         assert base.stdout is not None
         found = re.fullmatch(r"listening on (\S+)\n", base.stdout.readline())
         assert found, "the velocity base did not start"
-        out = tmp_path / "run"
-        code = main(["run", "--server", chat.url(), "--robot", "velocity-http",
-                     "--robot-url", found.group(1), "--instruction", INSTRUCTION,
-                     "--runtimes", "livevln", "--step-limit", "12", "--time-scale", str(SCALE),
-                     "--quiet", "--format", "json", "--out", str(out)])
+        with contextlib.redirect_stdout(printed):
+            code = main(["run", "--server", chat.url(), "--robot", "velocity-http",
+                         "--robot-url", found.group(1), "--instruction", INSTRUCTION,
+                         "--runtimes", "blocking,livevln", "--step-limit", "12",
+                         "--time-scale", str(SCALE), "--quiet", "--format", "json",
+                         "--out", str(out)])
     finally:
         base.terminate()
         base.wait(timeout=20)
         chat.close()
-    assert code == 0 and not chat.violations, chat.violations
-    doc = json.loads(next(out.glob("*.json")).read_text())
+    assert not chat.violations, chat.violations
+    return FieldRun(out, code, printed.getvalue(), chat.seen, sizes, current)
+
+
+def test_livevln_run_drives_a_velocity_base_with_a_camera_through_a_chat_navigator(
+        field_run: FieldRun) -> None:
+    """The whole way: ``livevln run --robot velocity-http`` sends each frame's JPEG to the
+    chat server, and the base turns the way the model's answers say."""
+    assert field_run.code == 0
+    doc = json.loads(next(field_run.out.glob("*.json")).read_text())
     (episode,) = doc["runtimes"]["livevln"]["episodes"]
     assert episode["outcome"] == "step_limit", episode["reason"]
     assert {row[3] for row in episode["units"]} == {"turn_left"}  # the model's every unit
-    assert len(chat.seen) >= 3 and sizes == {(64, 48)}
-    assert [s["images"] for s in chat.seen[:3]] == [1, 2, 3]  # the history grows
+    assert len(field_run.seen) >= 6 and field_run.sizes == {(64, 48)}
+    assert [s["images"] for s in field_run.seen[:3]] == [1, 2, 3]  # the history grows
     # The camera turned with the base: the later rounds see other views than the first.
-    assert len(set(current)) >= 2 and current[-1] != current[0]
+    assert len(set(field_run.current)) >= 3
     assert episode["metrics"]["path_length"] < 0.2  # in place
+
+
+def test_the_field_runs_report_is_the_runs_with_its_verdict_and_no_paper_rows(
+        field_run: FieldRun, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("matplotlib")
+    from livevln.cli.main import main
+    from livevln.eval.plots import WAITING_TITLE
+
+    printed = json.loads(field_run.stdout)  # the tables run printed: the verdict first
+    assert printed[0]["title"].startswith("Verdict, profile navida-g1 (measured in real time "
+                                          "on the velocity-http robot): ")
+    assert any(t["title"].startswith("Motion of the base") for t in printed)
+    assert not any(row[0].startswith("paper ") for t in printed for row in t["rows"])
+    assert main(["report", str(field_run.out)]) == 0
+    page = (field_run.out / "report.html").read_text()
+    assert "<title>livevln run</title>" in page and "<h1>livevln run</h1>" in page
+    manifest = json.loads((field_run.out / "manifest.json").read_text())
+    assert shlex.split(manifest["command"])[1:] == [
+        "run", "--server", ANY_URL, "--robot", "velocity-http", "--robot-url", ANY_URL,
+        "--instruction", INSTRUCTION, "--runtimes", "blocking,livevln", "--step-limit", "12",
+        "--time-scale", str(SCALE), "--quiet", "--format", "json", "--out",
+        str(field_run.out)]
+    assert html.escape(f"--instruction '{INSTRUCTION}'") in page  # its quotes kept
+    assert "livevln 0.1.0; navida-g1: measured in real time on the velocity-http robot." in page
+    assert page.index("<h2>Verdict</h2>") < page.index("Waiting ratio") < page.index(
+        "<h2>Profile")
+    assert page.count("Verdict, profile navida-g1 (") == 1  # once, at the top
+    assert "paper navida" not in page and "Unitree G1" not in page
+    assert "Motion of the base" in page and "lower is better" in page
+    assert "lower is better" in WAITING_TITLE
+    tables = (field_run.out / "tables.md").read_text()
+    assert tables.startswith("# livevln run tables") and "paper navida" not in tables

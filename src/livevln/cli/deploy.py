@@ -190,7 +190,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
                            reconnect_s=reconnect_s)
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
-    write_tables(out, {profile.name: doc})
+    write_tables(out, {profile.name: doc}, heading="livevln run tables")
     failed = [e for entry in doc["runtimes"].values() for e in entry["episodes"]
               if e["outcome"] == "error"]
     with _said(doc, out):
@@ -268,7 +268,7 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
                              ca_file=ca, reconnect_s=reconnect_s)
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
-    write_tables(out, {config.profile.name: doc})
+    write_tables(out, {config.profile.name: doc}, heading="livevln run tables")
     bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
     with _said(doc, out):
         render_tables(tables_for(doc), fmt, make_console())

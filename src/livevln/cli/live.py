@@ -19,9 +19,11 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import TextIO
 
+from livevln.core.config import SenseTrigger
 from livevln.core.events import Outcome
 from livevln.core.records import EpisodeRecord
 from livevln.core.text import printable
+from livevln.core.variants import PRESETS, VARIANTS
 from livevln.drivers.status import Status, StatusSource
 
 BACK_SHOWN_S = 3.0
@@ -81,15 +83,29 @@ def _shorten(text: str, limit: int) -> str:
     return text if len(text) <= limit else text[: max(0, limit - 1)] + "~"
 
 
+def senses_when_empty(runtime: str) -> bool:
+    """Whether ``runtime`` senses only once its released units are used up (the native
+    blocking loops): each of its rounds starts with a wait by design, which ``n_miss`` counts
+    (docs/metrics.md), but no reply computed in the background came late."""
+    options = VARIANTS.get(runtime)
+    return options is not None and options(PRESETS["navida"]).get("sense") is SenseTrigger.EMPTY
+
+
 def episode_line(label: str, record: EpisodeRecord) -> str:
-    """The permanent line that ends an episode: outcome, T_episode, T_wait, misses."""
+    """The permanent line that ends an episode: outcome, T_episode, T_wait, rounds, misses
+    (none for a blocking runtime, whose every round waits by design: its rounds are said to
+    be stop-and-go instead)."""
     t_episode = (record.t_end or record.t_start) - record.t_start
     share = f" ({100 * record.t_wait / t_episode:.0f}%)" if t_episode > 0 else ""
     outcome = "unfinished" if record.outcome is None else record.outcome.value
     n_round = sum(1 for r in record.rounds if r.applied)
+    rounds = f"{n_round} round{'s' * (n_round != 1)}"
+    if senses_when_empty(record.runtime):  # no miss: nothing ran while it inferred
+        rounds = f"{n_round} stop-and-go round{'s' * (n_round != 1)}"
+    else:
+        rounds += f", {record.n_miss} miss{'es' * (record.n_miss != 1)}"
     line = (f"{label}: {outcome} in {t_episode:.1f}s, waited {record.t_wait:.2f}s{share}, "
-            f"{n_round} round{'s' * (n_round != 1)}, {record.n_miss} "
-            f"miss{'es' * (record.n_miss != 1)}")
+            f"{rounds}")
     if record.outcome is not Outcome.STOPPED and record.reason:
         line += f": {record.reason}"
     return line

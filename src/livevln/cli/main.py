@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shlex
 import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
@@ -66,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _redacted(argv: Sequence[str]) -> str:
-    """The command line for manifests, without the value of ``--token``."""
+    """The command line for manifests, as a shell would take it back (``shlex.quote``: an
+    ``--instruction`` of several words keeps its quotes), without the value of ``--token``."""
     out: list[str] = []
     hide = False
     for arg in argv:
@@ -75,9 +77,9 @@ def _redacted(argv: Sequence[str]) -> str:
         elif arg.startswith("--token="):
             out.append("--token=***")
         else:
-            out.append(arg)
+            out.append(shlex.quote(arg))
         hide = arg == "--token"
-    return "livevln " + " ".join(out)
+    return " ".join(["livevln", *out])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -140,6 +140,10 @@ def odometry_paths(paths: dict[str, Sequence[Sequence[float]]], path: Path, titl
     return _save(plt, fig, path)
 
 
+WAITING_TITLE = ("Waiting ratio eta_wait: the share of each episode the robot stood waiting "
+                 "(lower is better)")
+
+
 def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
     """eta_wait per runtime, one group of bars per profile."""
     plt = _pyplot()
@@ -153,6 +157,9 @@ def waiting_bars(values: dict[str, dict[str, float]], path: Path) -> Path:
     ax.set_xticks([i + width * (len(profiles) - 1) / 2 for i in range(len(runtimes))], runtimes,
                   rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("waiting ratio eta_wait (%)")
+    # Wrapped to the figure's width (about 11 characters an inch at this size).
+    ax.set_title("\n".join(textwrap.wrap(WAITING_TITLE, int(11 * fig.get_figwidth()))),
+                 fontsize=10, loc="left")
     ax.legend(fontsize=8)
     return _save(plt, fig, path)
 

@@ -10,7 +10,8 @@ from typing import Any
 
 from livevln import __version__
 from livevln.core.errors import LiveVLNError
-from livevln.eval.tables import tables_for, to_html, to_markdown
+from livevln.eval.tables import provenance, tables_for, to_html, to_markdown
+from livevln.eval.verdict import verdict_tables
 from livevln.files.atomic import run_folder, subfolder, write_text
 
 STYLE = """
@@ -83,6 +84,28 @@ def _page(title: str, intro: str, notes: list[str], body: str) -> str:
 """
 
 
+REPORT_COMMANDS = ("bench", "run", "demo", "loopback")
+"""The commands whose run folder ``build_report`` reads; the report is titled after its own."""
+
+
+def report_title(manifest: dict[str, Any], docs: dict[str, dict[str, Any]]) -> str:
+    """``livevln <command>`` of the command that wrote the run (``livevln run`` for a run
+    rebuilt from event logs of a real-time run, whose command line is not known)."""
+    words = str(manifest.get("command", "")).split()
+    if len(words) >= 2 and words[0] == "livevln" and words[1] in REPORT_COMMANDS:
+        return f"livevln {words[1]}"
+    scenarios = {str(doc["config"].get("scenario", "")) for doc in docs.values()}
+    if any(s == "field" or s.startswith("realtime") for s in scenarios):
+        return "livevln run"
+    return "livevln bench"
+
+
+def verdict_html(docs: dict[str, dict[str, Any]]) -> str:
+    """The verdicts of every profile, to open a report with."""
+    return "<h2>Verdict</h2>" + "".join(to_html(t) for doc in docs.values()
+                                        for t in verdict_tables(doc))
+
+
 def _episode(doc: dict[str, Any], runtime: str, index: int) -> dict[str, Any] | None:
     entry = doc["runtimes"].get(runtime)
     if entry is None:
@@ -106,7 +129,8 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
     left_out: list[str] = [] if notes is None else notes
     draw = importlib.util.find_spec("matplotlib") is not None
     run_folder(run_dir)
-    write_tables(run_dir, docs)
+    title = report_title(manifest, docs)
+    write_tables(run_dir, docs, heading=f"{title} tables")
     if not draw:
         left_out.append(no_figures())
     img = subfolder(run_dir, "img") if draw else run_dir / "img"
@@ -120,18 +144,21 @@ def build_report(run_dir: Path, docs: dict[str, dict[str, Any]], manifest: dict[
         waiting_bars(bars, img / "waiting_ratio.png")
     for profile, doc in docs.items():
         figs = _figures(doc, profile, names, episode, img, manifest, left_out) if draw else []
-        tables = "".join(to_html(t) for t in tables_for(doc))
+        tables = "".join(to_html(t) for t in tables_for(doc, verdict=False))
         sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{_pictures(figs)}")
     timing = manifest.get("timing", {})
     facts = ", ".join(f"{k} {v:.3g}" for k, v in timing.items())
+    sources = "; ".join(dict.fromkeys(f"{p}: {provenance(doc)}" for p, doc in docs.items()))
+    version = str(manifest.get("livevln_version", "")) or "(version not recorded)"
     intro = (f"<p>Command: <code>{html.escape(manifest.get('command', ''))}</code><br>\n"
-             f"livevln {html.escape(str(manifest.get('livevln_version', '')))}; "
-             f"{html.escape(facts)}</p>")
-    body = ('<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" '
-            'alt="waiting ratio per runtime">\n' if draw else "") + "".join(sections)
+             f"livevln {html.escape(version)}; {html.escape(sources)}"
+             f"{'; ' + html.escape(facts) if facts else ''}.</p>")
+    body = verdict_html(docs) + ('<h2>Waiting ratio</h2><img src="img/waiting_ratio.png" '
+                                 'alt="waiting ratio per runtime, lower is better">\n'
+                                 if draw else "") + "".join(sections)
     return write_text(run_dir / "report.html",
-                      _page("livevln bench", intro, [*manifest.get("notes", []), *left_out],
-                            body))
+                      _page(title, intro,
+                            [*manifest.get("notes", []), *left_out], body))
 
 
 def _figures(doc: dict[str, Any], profile: str, names: tuple[str, ...], episode: int,
@@ -178,13 +205,14 @@ def build_simulate_report(out: Path, docs: Sequence[dict[str, Any]], command: st
         figs: list[tuple[str, Path]] = []
         _figure(figs, left_out, f"profile {profile}", PARETO_TITLE, pareto_figure, doc,
                 img / pareto_name(profile))
-        tables = "".join(to_html(t) for t in tables_for(doc))
+        tables = "".join(to_html(t) for t in tables_for(doc, verdict=False))
         sections.append(f"<h2>Profile {html.escape(profile)}</h2>{tables}{_pictures(figs)}")
     intro = (f"<p>Command: <code>{html.escape(command)}</code><br>\n"
              f"livevln {html.escape(__version__)}; timing-only simulation in virtual time: "
              "every number on this page is simulated.</p>")
     return write_text(out / "report.html",
-                      _page("livevln simulate", intro, left_out, "".join(sections)))
+                      _page("livevln simulate", intro, left_out,
+                            verdict_html(by_profile) + "".join(sections)))
 
 
 def _figure(figs: list[tuple[str, Path]], notes: list[str], where: str, title: str,

@@ -86,14 +86,23 @@ def provenance(doc: dict[str, Any]) -> str:
     return "simulated robot, real time"
 
 
+def measured(doc: dict[str, Any]) -> bool:
+    """Whether the document's numbers were measured on a real robot (``provenance``)."""
+    return provenance(doc).startswith("measured")
+
+
 def continuity_table(doc: dict[str, Any]) -> TableData:
-    """Table II: one row per runtime, the paper's rows first for the calibrated profiles."""
+    """Table II: one row per runtime, the paper's rows first for the calibrated profiles. A
+    run measured on a real robot gets none: the paper's Unitree G1 numbers say nothing of
+    the user's robot, and beside its rows they would read as if they did."""
     has_task = any("stop_within_2m" in e["episode_mean"] for e in doc["runtimes"].values())
     columns = [c for c in TABLE2_COLUMNS if has_task or c[0] != "stop_within_2m"]
+    field_run = measured(doc)
+    navigator = None if field_run else CALIBRATED_PROFILES.get(_name(doc))
+    paper = "; paper rows: Unitree G1" if navigator is not None else ""
     table = TableData(f"Continuity (Table II layout), profile {_name(doc)}, "
-                      f"{doc['config']['episodes']} episodes ({provenance(doc)}; paper rows: "
-                      "Unitree G1)", ["runtime", *(h for _, h, _ in columns)])
-    navigator = CALIBRATED_PROFILES.get(_name(doc))
+                      f"{doc['config']['episodes']} episodes ({provenance(doc)}{paper})",
+                      ["runtime", *(h for _, h, _ in columns)])
     # Each paper row goes just above the runtime it is comparable to (at the top if absent).
     beside: dict[str, list[list[str]]] = {}
     if navigator is not None:
@@ -150,6 +159,30 @@ def freshness_table(doc: dict[str, Any]) -> TableData:
         late = None if not covered else means.get("n_late", 0.0) / covered
         table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in FRESHNESS_COLUMNS),
                            _fmt("{:.1%}", late)])
+    return table
+
+
+MOTION_COLUMNS = (
+    ("n_stop", "stops", "{:.2f}"),
+    ("mean_speed", "mean speed m/s", "{:.3f}"),
+    ("peak_accel", "peak accel m/s^2", "{:.2f}"),
+    ("rms_jerk", "RMS jerk m/s^3", "{:.2f}"),
+)
+"""The motion of a base with a velocity model, episode means (docs/motion.md)."""
+
+
+def motion_table(doc: dict[str, Any]) -> TableData | None:
+    """How the base moved: velocity stops after the first motion, mean speed, peak
+    acceleration and RMS jerk, for runs whose episodes measured them (a profile with
+    ``[motion]``: continuous motion, velocity bases, real velocity robots); else None."""
+    runtimes = doc["runtimes"]
+    if not any("n_stop" in e["episode_mean"] for e in runtimes.values()):
+        return None
+    table = TableData(f"Motion of the base: stops, speed, acceleration, jerk, {_name(doc)} "
+                      f"({provenance(doc)})", ["runtime", *(h for _, h, _ in MOTION_COLUMNS)])
+    for name, entry in runtimes.items():
+        means = entry["episode_mean"]
+        table.rows.append([name, *(_fmt(f, means.get(k)) for k, _, f in MOTION_COLUMNS)])
     return table
 
 
@@ -435,12 +468,18 @@ def to_html(data: TableData) -> str:
             f"<tbody>{''.join(body)}</tbody></table>\n")
 
 
-def tables_for(doc: dict[str, Any]) -> list[TableData]:
-    """Every table that applies to one profile's document, in reading order."""
-    out: list[TableData] = []
+def tables_for(doc: dict[str, Any], verdict: bool = True) -> list[TableData]:
+    """Every table that applies to one profile's document, in reading order: the verdict
+    first (unless ``verdict`` is False: a report that shows it above everything)."""
+    from livevln.eval.verdict import verdict_tables  # it builds on this module's tables
+
+    out: list[TableData] = verdict_tables(doc) if verdict else []
     if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()):
         out.append(task_table(doc))
     out += [continuity_table(doc), boot_table(doc), freshness_table(doc)]
+    motion = motion_table(doc)
+    if motion is not None:
+        out.append(motion)
     if any("sr" in e["episode_mean"] for e in doc["runtimes"].values()) and any(
             name in doc["runtimes"]
             for name in (*PAPER_ABLATION, *OUR_ABLATIONS) if name != "blocking"):

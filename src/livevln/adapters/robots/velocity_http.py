@@ -348,16 +348,18 @@ class HttpVelocityRobot:
     """The VelocityRobot port over the HTTP velocity API of ``base_url`` (``http://HOST:PORT``).
 
     Every call is one request with a deadline on its whole duration (connect, send, answer):
-    ``timeout_s`` wall seconds, so ``command``, ``stop`` and ``odometry`` return within that.
+    ``timeout_s`` wall seconds, so ``command``, ``stop`` and ``odometry`` return within that;
+    ``sense`` within ``frame_timeout_s`` (the base may render and encode its camera).
     Failures, refusals and late answers raise ``RobotError`` naming the endpoint.
     ``cmd_timeout_s`` is what this client states the base's watchdog to be; ``reset`` checks
     it against the base's ``/healthz`` and reads whether it has a ``camera`` (False until
     then). Thread-safe: each call has its own connection.
     """
 
-    def __init__(self, base_url: str, timeout_s: float = 0.5, cmd_timeout_s: float = 0.5
-                 ) -> None:
-        for name, value in (("timeout_s", timeout_s), ("cmd_timeout_s", cmd_timeout_s)):
+    def __init__(self, base_url: str, timeout_s: float = 0.5, cmd_timeout_s: float = 0.5,
+                 frame_timeout_s: float = 2.0) -> None:
+        for name, value in (("timeout_s", timeout_s), ("cmd_timeout_s", cmd_timeout_s),
+                            ("frame_timeout_s", frame_timeout_s)):
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"velocity_http.{name} must be a finite number > 0, "
                                   f"got {value}")
@@ -371,6 +373,7 @@ class HttpVelocityRobot:
                               f"got {base_url!r}")
         self.base_url = base_url
         self.timeout_s = timeout_s
+        self.frame_timeout_s = frame_timeout_s  # a frame may carry a camera image to encode
         self._cmd_timeout_s = cmd_timeout_s
         self._host = parts.hostname
         self._port = port
@@ -378,18 +381,19 @@ class HttpVelocityRobot:
         self.camera = False  # what the base's /healthz said at the last reset
 
     def _call(self, method: str, path: str, body: Mapping[str, Any] | None = None,
-              limit: int = MAX_REPLY_BYTES) -> Any:
-        """One request; the parsed JSON answer of a 200 (of at most ``limit`` bytes), else
-        ``RobotError``."""
+              limit: int = MAX_REPLY_BYTES, timeout_s: float | None = None) -> Any:
+        """One request within ``timeout_s`` (default ``self.timeout_s``); the parsed JSON
+        answer of a 200 (of at most ``limit`` bytes), else ``RobotError``."""
         where = f"{method} {path}"
-        deadline = time.monotonic() + self.timeout_s
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
         data = None if body is None else json.dumps(body, allow_nan=False).encode()
         headers = {} if data is None else {"Content-Type": "application/json"}
         try:
             status, raw = deadline_request(self._host, self._port, method, self._prefix + path,
                                            data, headers, deadline, limit + 1)
         except TimeoutError:
-            raise RobotError(f"{where}: no answer within {self.timeout_s:g} s "
+            raise RobotError(f"{where}: no answer within {timeout_s:g} s "
                              f"from {self.base_url}") from None
         except (OSError, http.client.HTTPException) as exc:
             raise RobotError(f"{where}: {type(exc).__name__}: {exc} "
@@ -442,7 +446,8 @@ class HttpVelocityRobot:
     def sense(self) -> dict[str, Any]:
         """``{"pose": [x, y, yaw]}`` (and ``"bumped"`` where the base says it), with the
         camera's JPEG as ``"rgb_jpeg"`` bytes where the base sends one."""
-        body = self._call("GET", "/frame", limit=MAX_FRAME_BYTES)
+        body = self._call("GET", "/frame", limit=MAX_FRAME_BYTES,
+                          timeout_s=self.frame_timeout_s)
         try:
             frame: dict[str, Any] = {
                 "pose": [_number(body, name) for name in ("x", "y", "yaw")]}
@@ -630,6 +635,8 @@ def serve_main(argv: list[str] | None = None) -> int:
         stack.callback(world.close)
         robot = SimVelocityRobot(world, episode.start, limits, cmd_timeout_s=args.cmd_timeout,
                                  render=args.camera is not None)
+        if args.camera is not None:
+            robot.sense()  # the renderer's first frame builds its GL context: not on a request
         t0, wall0 = robot.odometry().t, time.monotonic()
         robot.start_realtime(scale)
         stack.callback(robot.close)
