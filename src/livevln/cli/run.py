@@ -75,8 +75,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                           "(continue_final_message); the query may set model=NAME (default: "
                           "the one model GET /v1/models lists), prefix=skip (skip mode, for "
                           "servers without continue_final_message), history=N (earlier "
-                          "frames sent, default 8) and max_tokens=N (default 32); the token "
-                          "below is its API key, sent as a Bearer token")
+                          "frames sent, default 8), max_tokens=N (default 32), "
+                          "template=FILE (the prompt: $instruction, $history, $round, "
+                          "$pending, $grammar), grammar=NAME (streamvln, navida, uninavid, "
+                          "navila, navid; default navida) and vLLM's sampling parameters "
+                          "(temperature=0.2, top_p, seed, stop, top_k, min_p, ...; default "
+                          "greedy; docs/navigators.md); the token below is its API key, sent "
+                          "as a Bearer token")
     run.add_argument("--robot", choices=("sim", *FIELD_ROBOTS), default="sim",
                      help="sim: the embedded MuJoCo robot; http: a unit-level motion API; "
                           "velocity-http: the HTTP velocity API; ros2: ROS 2 cmd_vel/odom over "
