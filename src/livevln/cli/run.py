@@ -28,7 +28,8 @@ ROBOTS_EPILOG = """real robots:
   http           GET /frame (JPEG), GET /pose, POST /forward {distance_m}, /rotate
                  {angle_deg}, /stop, each answering when done (docs/deployment.md)
   velocity-http  POST /cmd_vel {v, omega} streamed at the profile's control rate, GET /odom,
-                 GET /frame, POST /stop; the base's watchdog stops it when commands stop
+                 GET /frame (pose and camera JPEG), POST /stop; the base's watchdog stops it
+                 when commands stop
   ros2           geometry_msgs/Twist on cmd_vel, nav_msgs/Odometry on odom,
                  sensor_msgs/CompressedImage, as a ROS 2 node (rclpy) or over Cyclone DDS
                  (docs/ros2.md)
@@ -74,8 +75,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                           "(continue_final_message); the query may set model=NAME (default: "
                           "the one model GET /v1/models lists), prefix=skip (skip mode, for "
                           "servers without continue_final_message), history=N (earlier "
-                          "frames sent, default 8) and max_tokens=N (default 32); the token "
-                          "below is its API key, sent as a Bearer token")
+                          "frames sent, default 8), max_tokens=N (default 32), "
+                          "template=FILE (the prompt: $instruction, $history, $round, "
+                          "$pending, $grammar), grammar=NAME (streamvln, navida, uninavid, "
+                          "navila, navid; default navida) and vLLM's sampling parameters "
+                          "(temperature=0.2, top_p, seed, stop, top_k, min_p, ...; default "
+                          "greedy; docs/navigators.md); the token below is its API key, sent "
+                          "as a Bearer token")
     run.add_argument("--robot", choices=("sim", *FIELD_ROBOTS), default="sim",
                      help="sim: the embedded MuJoCo robot; http: a unit-level motion API; "
                           "velocity-http: the HTTP velocity API; ros2: ROS 2 cmd_vel/odom over "
