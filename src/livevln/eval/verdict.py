@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from livevln.eval.floor import FLOOR
 from livevln.eval.tables import TableData, provenance
 
 BASELINE = "blocking"
@@ -89,6 +90,9 @@ def judge(doc: dict[str, Any]) -> Verdict:
     fair: list[tuple[float, float, str]] = []
     for name, entry in runtimes.items():
         if name == BASELINE:
+            continue
+        if name == FLOOR:  # a reference with every latency zero, not a runtime to deploy
+            found.why[name] = "the floor: inference instant, not a runtime a robot can run"
             continue
         loss = _loss(entry, base)
         means = entry["episode_mean"]
