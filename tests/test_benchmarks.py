@@ -21,7 +21,8 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 HELPERS = {"procstat"}  # modules the scripts import, not scripts
 SCRIPTS = ("batching", "calibration", "deploy_overhead", "fuzz_wire", "hostile_clients",
-           "motion_modes", "ray_serve", "record_hashes", "ros2_latency", "sim_speed", "soak")
+           "motion_modes", "profile_family", "ray_serve", "record_hashes", "ros2_latency",
+           "sim_speed", "soak")
 NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?|nan|inf)"
 
 
@@ -124,6 +125,35 @@ def test_motion_modes_quick() -> None:
     episodes, seconds = numbers(rf"\n{NUMBER} episodes in {NUMBER} s", out)
     assert episodes == 32
     positive(seconds)
+
+
+def test_profile_family_quick() -> None:
+    out = quick("profile_family")
+    assert "## held-out members 1-1 of the family" in out
+    for runtime in ("livevln", "rtc-freeze", "livevln-adaptive"):
+        wait, removable, staleness = numbers(
+            rf"\| family-01-bimodal-navida \| {runtime} \| {NUMBER} \| {NUMBER} \| {NUMBER} \|",
+            out)
+        assert 0 <= removable <= wait  # the removable part is a part of the after-boot wait
+        positive(staleness)
+    assert "- livevln-adaptive: goal as written on" in out
+
+
+def test_profile_family_members_differ_and_are_reproducible() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profile_family",
+                                                  BENCHMARKS / "profile_family.py")
+    assert spec is not None and spec.loader is not None
+    family = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(family)
+    members = [family.member(i) for i in range(12)]
+    assert len({m.name for m in members}) == 12
+    assert members[3] == family.member(3)  # the same member on every call
+    kinds = {m.name.split("-")[2] for m in members}
+    assert kinds == {"heavy", "bimodal", "slow", "drifting", "bursty", "outage"}
+    # every member keeps its robot: the paper profile's motion and handoff dead time
+    assert all(m.motion is not None and m.motion.handoff_s == 0.10 for m in members)
 
 
 def test_ray_serve_quick() -> None:
