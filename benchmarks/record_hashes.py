@@ -14,7 +14,7 @@ A hash covers each episode's outcome, reason, every ``RoundRecord`` and every ``
 (their ``to_dict``, floats written exactly by ``repr``), in order. Nothing is timed.
 
     python benchmarks/record_hashes.py --save /tmp/before.json   # about 20 minutes on 2 cores
-    python benchmarks/record_hashes.py --check /tmp/before.json
+    python benchmarks/record_hashes.py --check /tmp/before.json   # runtimes added since: "new"
     python benchmarks/record_hashes.py --quick                   # 3 episodes of each, seconds
 """
 
@@ -30,9 +30,15 @@ from typing import Any
 
 from livevln.adapters.timemodel.profile import builtin_profiles, load_profile
 from livevln.core.records import EpisodeRecord
-from livevln.core.variants import VARIANTS
+from livevln.core.variants import VARIANTS, canonical
 from livevln.deploy.motion import Carried
 from livevln.eval.runner import episodes_for, run_episode
+
+
+def renamed(key: str) -> str:
+    """A saved key under its runtime's name today (``variants.ALIASES``: an old name)."""
+    head, _, runtime = key.rpartition("/")
+    return f"{head}/{canonical(runtime)}"
 
 
 def record_lines(record: EpisodeRecord) -> Iterable[str]:
@@ -116,11 +122,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.check} was saved with {saved['episodes']} and "
                   f"{saved['world_episodes']} episodes: run with the same", file=sys.stderr)
             return 2
-        changed = sorted(k for k in saved["hashes"].keys() | hashes.keys()
-                         if saved["hashes"].get(k) != hashes.get(k))
+        before = {renamed(k): v for k, v in saved["hashes"].items()}
+        changed = sorted(k for k in before if before[k] != hashes.get(k))
         for key in changed:
             print(f"changed: {key}")
-        print(f"{len(hashes) - len(changed)} of {len(hashes)} runs identical")
+        for key in sorted(hashes.keys() - before.keys()):
+            print(f"new: {key}")
+        print(f"{len(before) - len(changed)} of {len(before)} saved runs identical")
         return 1 if changed else 0
     return 0
 

@@ -16,6 +16,13 @@ from livevln.core.policies.backup import NoBackup, StepBackup, UnitBackup, reply
 from livevln.core.policies.economy import ECONOMY_MIN_REPLIES, Economy, LoadReports, NoEconomy
 from livevln.core.policies.guard import BudgetGuard, CountGuard, FrozenWindow, WholeGuard
 from livevln.core.policies.hedge import Hedge, NoHedge
+from livevln.core.policies.lerobot import (
+    CountSend,
+    DelayPrefix,
+    DropDelay,
+    LabelledMerge,
+    ServerQueueSend,
+)
 from livevln.core.policies.refresh import NoRefresh, Refresh
 from livevln.core.policies.reply import CommittedPrefix, FrozenPrefix, Hold, NoPrefix, Replace
 from livevln.core.policies.sensing import (
@@ -55,9 +62,11 @@ COMPOSITIONS = {
     "livevln-fixed": (AtHandoff, CountGuard, CommittedPrefix, Hold, UnitBackup),
     "livevln-step-backup": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, StepBackup),
     "livevln-no-backup": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, NoBackup),
-    "lerobot-async": (AtQueueThreshold, WholeGuard, NoPrefix, Replace, NoBackup),
+    "lerobot-async-adapted": (AtQueueThreshold, WholeGuard, NoPrefix, Replace, NoBackup),
+    "lerobot-async-literal": (ServerQueueSend, WholeGuard, NoPrefix, LabelledMerge, NoBackup),
     "rtc-freeze": (EveryUnits, WholeGuard, FrozenPrefix, Replace, NoBackup),
-    "lerobot-rtc": (EveryUnits, WholeGuard, FrozenPrefix, Replace, NoBackup),
+    "lerobot-rtc-adapted": (EveryUnits, WholeGuard, FrozenPrefix, Replace, NoBackup),
+    "lerobot-rtc-literal": (CountSend, WholeGuard, DelayPrefix, DropDelay, NoBackup),
     "livevln-srtt": (AtHandoff, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
     "livevln-jit": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
     "livevln-ours": (JustInTime, BudgetGuard, CommittedPrefix, Hold, UnitBackup),
@@ -81,7 +90,8 @@ def test_every_named_runtime_is_a_composition_of_policies(name: str, preset: str
     assert [type(s) for s in slots] == expected
     extensions = EXTENSIONS.get(name, (NoHedge, NoRefresh, NoEconomy, IgnoreStreamed))
     assert [type(s) for s in (p.hedge, p.refresh, p.economy, p.streaming)] == list(extensions)
-    assert (p.window is not None) == (name in ("lerobot-async", "rtc-freeze", "lerobot-rtc"))
+    windowed = ("lerobot-async-adapted", "rtc-freeze", "lerobot-rtc-adapted", "lerobot-rtc-literal")
+    assert (p.window is not None) == (name in windowed)
 
 
 def test_turning_a_policy_off_before_the_start_recomposes() -> None:

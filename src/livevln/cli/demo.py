@@ -9,7 +9,7 @@ from livevln.cli.bench import bench
 from livevln.cli.options import _positive
 
 DEMO_RUNTIMES = ("blocking", "blocking-more-rounds", "livevln", "livevln-no-tail",
-                 "livevln-fixed", "lerobot-async", "rtc-freeze", "livevln-ours")
+                 "livevln-fixed", "lerobot-async-adapted", "rtc-freeze", "livevln-ours")
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -22,7 +22,7 @@ from livevln.cli.options import (
 )
 from livevln.cli.progress import progress
 
-FLEET_RUNTIMES = ("blocking", "livevln", "rtc-freeze", "lerobot-async", "livevln-adaptive",
+FLEET_RUNTIMES = ("blocking", "livevln", "rtc-freeze", "lerobot-async-adapted", "livevln-adaptive",
                   "livevln-fleet")
 
 

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from livevln.core.errors import ConfigError
-from livevln.core.variants import VARIANT_HELP, VARIANTS
+from livevln.core.variants import ALIASES, VARIANT_HELP, VARIANTS, canonical
 from livevln.motion.chain import MotionMode
 
 MOTION_MODES = tuple(m.value for m in MotionMode)
@@ -31,7 +31,8 @@ FLOOR = "floor"  # eval.floor.FLOOR, without importing eval
 
 
 def _runtime_list(text: str) -> tuple[str, ...]:
-    names = tuple(VARIANTS) if text.strip() == "all" else _names("runtime")(text)
+    names = (tuple(VARIANTS) if text.strip() == "all"
+             else tuple(canonical(n) for n in _names("runtime")(text)))
     unknown = [n for n in names if n not in VARIANTS and n != FLOOR]
     if unknown:
         raise argparse.ArgumentTypeError(
@@ -251,6 +252,7 @@ def _runtimes_epilog() -> str:
     lines += [f"  {name:22s} {VARIANT_HELP[name]}" for name in VARIANTS]
     lines += [f"  {FLOOR:22s} livevln on the profile with every latency zero (same robot, same "
               "episodes): the episode time no scheduler can beat; added unless --no-floor"]
+    lines += [f"  {old:22s} the old name of {new}" for old, new in ALIASES.items()]
     lines += ["", "shipped profiles: " + ", ".join(builtin_profiles()),
               "(or a path to your own .toml; format in docs/profiles.md)"]
     return "\n".join(lines)

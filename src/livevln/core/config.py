@@ -17,6 +17,10 @@ class SenseTrigger(enum.Enum):
     JIT = "jit"  # ours: at handoff + max(0, T_guard - psi), the freshest frame that still fits
     QUEUE = "queue"  # LeRobot async: when remaining / H <= threshold and nothing is in flight
     EVERY = "every"  # RTC: every s executed units
+    # LeRobot 0.4.4's async client as it runs: at every unit while remaining / H <= threshold,
+    # in flight or not; its server keeps the newest observation (core/policies/lerobot.py)
+    SERVER_QUEUE = "server-queue"
+    QUEUE_COUNT = "queue-count"  # LeRobot's RTC loop: back to back while queue <= queue_count
 
 
 class ApplyMode(enum.Enum):
@@ -24,6 +28,12 @@ class ApplyMode(enum.Enum):
 
     HOLD = "hold"  # held until the released guard is exhausted, then handed off at the boundary
     REPLACE = "replace"  # replaces the queue behind the frozen/running units as soon as it arrives
+    # LeRobot async as it runs: unit i is for the observation's last executed unit + i; those
+    # at or before the last unit issued are dropped, the rest replaces the whole queue
+    LABELLED = "labelled"
+    # LeRobot's RTC loop: drop the first ceil(latency / dt) units of the chunk, whatever ran;
+    # the rest replaces the whole queue
+    DROP_DELAY = "drop-delay"
 
 
 class GuardRule(enum.Enum):
@@ -48,6 +58,7 @@ class PrefixMode(enum.Enum):
     FORCE = "force"  # pending = committed units not finished at sensing (LiveVLN)
     NONE = "none"  # pending = []: the reply starts at the observed pose and is aligned by skipping
     FROZEN = "frozen"  # pending = the units that cover the max recent latency (RTC's frozen d)
+    DELAY = "delay"  # pending = ceil(max latency / dt) queued units (LeRobot's inference_delay)
 
 
 class Estimator(enum.Enum):
@@ -171,6 +182,11 @@ class RuntimeConfig:
     durations: DurationPrior = field(default_factory=DurationPrior)
     queue_threshold: float = 0.5  # QUEUE trigger: send when remaining / H <= this
     resend_every: int = 2  # EVERY trigger: s executed units between sends
+    queue_count: int = 30  # COUNT trigger: request while the queue holds at most this many
+    # SERVER_QUEUE: the server skips an observation whose state (the pose dead-reckoned from
+    # the units run: metres and radians) is closer than this (L2) to the last one it ran,
+    # unless the client's queue ran dry (None: no such filter)
+    state_atol: float | None = 1.0
     freeze_window: int | None = 10  # FROZEN: latencies the max is over (None: since the start)
     step_limit: int = 500  # primitive steps per episode
     time_limit_s: float | None = 600.0  # wall (or virtual) seconds per episode
@@ -211,6 +227,10 @@ class RuntimeConfig:
             )
         if self.freeze_window is not None and self.freeze_window < 1:
             raise ConfigError(f"runtime.freeze_window must be >= 1, got {self.freeze_window}")
+        if self.queue_count < 0:
+            raise ConfigError(f"runtime.queue_count must be >= 0, got {self.queue_count}")
+        if self.state_atol is not None and self.state_atol < 0:
+            raise ConfigError(f"runtime.state_atol must be >= 0, got {self.state_atol}")
         if self.resend_every < 1:
             raise ConfigError(f"runtime.resend_every must be >= 1, got {self.resend_every}")
         if self.step_limit < 1:
@@ -234,7 +254,7 @@ class RuntimeConfig:
             raise ConfigError(
                 f"runtime.max_failed_rounds must be >= 1, got {self.max_failed_rounds}"
             )
-        if self.refresh and self.apply is ApplyMode.REPLACE:
+        if self.refresh and self.apply is not ApplyMode.HOLD:
             raise ConfigError("runtime.refresh needs apply=hold: it replaces a held reply")
         if self.hedge and not self.refresh:
             raise ConfigError("runtime.hedge needs refresh: a hedge is a deep refresh")
@@ -244,8 +264,8 @@ class RuntimeConfig:
         if self.refresh and self.stop_margin_s > 0:
             raise ConfigError("runtime.refresh cannot be used with continuous motion: the held "
                               "guard is promised to the base (stop_margin_s > 0)")
-        if self.use_streamed and self.apply is ApplyMode.REPLACE:
+        if self.use_streamed and self.apply is not ApplyMode.HOLD:
             raise ConfigError("runtime.use_streamed needs apply=hold: a replacing queue takes "
                               "whole replies")
-        if self.apply is ApplyMode.REPLACE and self.keep_tail:
+        if self.apply is not ApplyMode.HOLD and self.keep_tail:
             raise ConfigError("runtime.keep_tail needs apply=hold: a replacing queue has no tail")

@@ -365,6 +365,7 @@ class Runtime:
         sample = self._measure(flight, now - flight.t_sense)
         if flight.covered and flight.shift is None:
             self._amend = sample  # scored against its guard's actual end once that is known
+        self.policies.sense.on_reply(self, event.units, now)
         units = truncate_at_stop(event.units)
         rec.n_units = len(units)
         held = Held(event.round, units, flight.t_sense, flight.obs_steps, flight.kept_until_seq)
@@ -506,6 +507,7 @@ class Runtime:
         item = self._queue.popleft()
         self._issue(item, Role.GUARD, now)
         if not self._done:
+            self.policies.sense.at_tick(self, now)
             if self._inflight is None and self._held is None:
                 self.policies.sense.at_issue(self, now)
             self._maybe_refresh(now)
@@ -592,6 +594,7 @@ class Runtime:
         self._steps_at_sense = self._steps_done
         self._issued_since_send = 0
         self._outbox.append(Sense(rnd, pending, progress if pending else 0.0))
+        self.policies.sense.on_request(self, now)
 
     def _maybe_refresh(self, now: float) -> None:
         self.policies.refresh.maybe(self, now)

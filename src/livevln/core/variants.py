@@ -54,6 +54,11 @@ AT_EMPTY: Options = {"sense": SenseTrigger.EMPTY}
 AT_HANDOFF: Options = {"sense": SenseTrigger.HANDOFF}
 JUST_IN_TIME: Options = {"sense": SenseTrigger.JIT}
 AT_HALF_QUEUE: Options = {"sense": SenseTrigger.QUEUE, "queue_threshold": 0.5}
+# LeRobot 0.4.4 as it runs (core/policies/lerobot.py): its client's chunk_size_threshold 0.5,
+# its server's observations_similar atol 1; its RTC example's action_queue_size_to_get_new_actions.
+LEROBOT_CLIENT: Options = {"sense": SenseTrigger.SERVER_QUEUE, "queue_threshold": 0.5,
+                           "state_atol": 1.0}
+LEROBOT_RTC_LOOP: Options = {"sense": SenseTrigger.QUEUE_COUNT, "queue_count": 30}
 
 
 def every_half_chunk(p: NavigatorPreset) -> Options:
@@ -90,6 +95,10 @@ REPLACE_LATEST: Options = {"apply": ApplyMode.REPLACE, "keep_tail": False,
 REPLACE_FROZEN: Options = {"apply": ApplyMode.REPLACE, "keep_tail": False,
                           "prefix": PrefixMode.FROZEN}  # the max of the last 10 latencies
 REPLACE_FROZEN_SINCE_RESET: Options = {**REPLACE_FROZEN, "freeze_window": None}
+LABELLED_LATEST: Options = {"apply": ApplyMode.LABELLED, "keep_tail": False,
+                           "prefix": PrefixMode.NONE}
+DROP_DELAY_SINCE_RESET: Options = {"apply": ApplyMode.DROP_DELAY, "keep_tail": False,
+                                  "prefix": PrefixMode.DELAY, "freeze_window": None}
 
 # What a miss does. The paper: "a previously validated one-step backup action [that] still
 # covers the overrun", where for NaVIDA "each action unit is a native controller chunk": one
@@ -152,15 +161,25 @@ TABLE: tuple[Variant, ...] = (
             AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, ONE_STEP_WHILE_DUE),
     Variant("livevln-no-backup", "LiveVLN that halts at every miss (no backup)",
             AT_HANDOFF, EMA_BUDGET, HOLD_TAIL, HALT),
-    Variant("lerobot-async",
-            "LeRobot async: send when queue/H <= 0.5, latest reply replaces the queue",
+    Variant("lerobot-async-adapted",
+            "LeRobot async, adapted: send when queue/H <= 0.5 and nothing is in flight, "
+            "latest reply replaces the queue",
             AT_HALF_QUEUE, WHOLE, REPLACE_LATEST, HALT),
+    Variant("lerobot-async-literal",
+            "LeRobot 0.4.4 async as it runs: send at every unit with queue/H <= 0.5, in "
+            "flight or not; the server keeps the newest, skips one within 1 (L2) of the last "
+            "unless the queue ran dry; a chunk's first unit is for the last unit run",
+            LEROBOT_CLIENT, WHOLE, LABELLED_LATEST, HALT),
     Variant("rtc-freeze", "Real-Time Chunking: freeze units covering the max of the last 10 "
                           "latencies, refresh every s units",
             every_half_chunk, WHOLE, REPLACE_FROZEN, HALT),
-    Variant("lerobot-rtc", "LeRobot's shipped RTC: rtc-freeze with the max of every latency "
-                           "since the episode's start",
+    Variant("lerobot-rtc-adapted", "LeRobot's shipped RTC, adapted: rtc-freeze with the max "
+                                   "of every latency since the episode's start",
             every_half_chunk, WHOLE, REPLACE_FROZEN_SINCE_RESET, HALT),
+    Variant("lerobot-rtc-literal",
+            "LeRobot 0.4.4's RTC loop as it runs: ask again at once while the queue holds <= "
+            "30 units; drop ceil(latency/dt) units of the new chunk whatever ran",
+            LEROBOT_RTC_LOOP, WHOLE, DROP_DELAY_SINCE_RESET, HALT),
     Variant("livevln-srtt", "ours: budget = SRTT + k RTTVAR (RFC 6298) instead of EMA + delta",
             AT_HANDOFF, SRTT_BUDGET, HOLD_TAIL, ONE_UNIT_WHILE_DUE),
     Variant("livevln-jit", "ours: just-in-time sensing at the last boundary that still leaves "
@@ -184,6 +203,16 @@ TABLE: tuple[Variant, ...] = (
 
 VARIANTS: dict[str, Callable[[NavigatorPreset], Options]] = {v.name: v.options for v in TABLE}
 VARIANT_HELP: dict[str, str] = {v.name: v.what for v in TABLE}
+ALIASES: dict[str, str] = {
+    # The names the adapted peers had before the literal ones came (issue 27).
+    "lerobot-async": "lerobot-async-adapted",
+    "lerobot-rtc": "lerobot-rtc-adapted",
+}
+
+
+def canonical(name: str) -> str:
+    """The runtime a name means: an old name is accepted for the one it became."""
+    return ALIASES.get(name, name)
 
 
 def make_config(
@@ -193,6 +222,7 @@ def make_config(
     **overrides: Any,
 ) -> RuntimeConfig:
     """Build the RuntimeConfig of variant ``name`` for a navigator preset."""
+    name = canonical(name)
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ConfigError(f"unknown navigator preset {preset!r}; known: {', '.join(PRESETS)}")

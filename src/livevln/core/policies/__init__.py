@@ -24,6 +24,14 @@ from livevln.core.policies.guard import (
     WholeGuard,
 )
 from livevln.core.policies.hedge import Hedge, HedgePolicy, NoHedge
+from livevln.core.policies.lerobot import (
+    AsyncServer,
+    CountSend,
+    DelayPrefix,
+    DropDelay,
+    LabelledMerge,
+    ServerQueueSend,
+)
 from livevln.core.policies.refresh import NoRefresh, Refresh, RefreshPolicy
 from livevln.core.policies.reply import (
     ApplyPolicy,
@@ -68,9 +76,12 @@ class Policies:
 def compose(config: RuntimeConfig) -> Policies:
     """The policies a RuntimeConfig names."""
     window = None
-    if config.apply is ApplyMode.REPLACE or config.prefix is PrefixMode.FROZEN:
+    if (config.apply in (ApplyMode.REPLACE, ApplyMode.DROP_DELAY)
+            or config.prefix in (PrefixMode.FROZEN, PrefixMode.DELAY)):
         # lerobot-rtc: the running maximum since the episode's start (freeze_window None).
         window = FrozenWindow(config.freeze_window or max(1, config.step_limit))
+    # LeRobot async as it runs: its client's sends and its merge share the server's state.
+    server = AsyncServer(config.horizon, config.queue_threshold, config.state_atol)
     sense: SensePolicy
     match config.sense:
         case _Sense.HANDOFF:
@@ -81,6 +92,10 @@ def compose(config: RuntimeConfig) -> Policies:
             sense = AtQueueThreshold(config.horizon, config.queue_threshold)
         case _Sense.EVERY:
             sense = EveryUnits(config.resend_every)
+        case _Sense.SERVER_QUEUE:
+            sense = ServerQueueSend(server)
+        case _Sense.QUEUE_COUNT:
+            sense = CountSend(config.queue_count)
         case _:
             sense = AtEmpty()
     guard: GuardPolicy = {
@@ -92,12 +107,21 @@ def compose(config: RuntimeConfig) -> Policies:
     if config.prefix is PrefixMode.FROZEN:
         assert window is not None
         prefix = FrozenPrefix(window)
+    elif config.prefix is PrefixMode.DELAY:
+        assert window is not None
+        prefix = DelayPrefix(window)
     else:
         prefix = NoPrefix() if config.prefix is PrefixMode.NONE else CommittedPrefix()
     apply: ApplyPolicy
     if config.apply is ApplyMode.REPLACE:
         assert window is not None
         apply = Replace(window)
+    elif config.apply is ApplyMode.LABELLED:
+        apply = LabelledMerge(server)
+    elif config.apply is ApplyMode.DROP_DELAY:
+        assert window is not None
+        apply = DropDelay(window, config.queue_count,
+                          prefix if isinstance(prefix, DelayPrefix) else None)
     else:
         apply = Hold(config.keep_tail)
     miss: MissPolicy

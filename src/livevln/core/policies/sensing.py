@@ -1,5 +1,6 @@
 """When to sense: only once the released units run out (blocking), at handoff (the paper), just
-in time (ours), at a queue threshold (LeRobot async) or every s issued units (RTC)."""
+in time (ours), at a queue threshold (LeRobot async) or every s issued units (RTC); LeRobot's
+own loops as they run are in ``lerobot.py``."""
 
 from __future__ import annotations
 
@@ -18,6 +19,15 @@ class SensePolicy:
 
     def at_issue(self, rt: Runtime, now: float) -> None:
         """A released unit was issued, and nothing is in flight or held."""
+
+    def at_tick(self, rt: Runtime, now: float) -> None:
+        """A released unit was issued, whatever is in flight or held (before ``at_issue``)."""
+
+    def on_request(self, rt: Runtime, now: float) -> None:
+        """A request was just sensed (round ``rt._next_round - 1``), whoever asked for it."""
+
+    def on_reply(self, rt: Runtime, units: tuple[ActionUnit, ...], now: float) -> None:
+        """The reply awaited came with ``units``, measured, before it is applied."""
 
     def after_handoff(self, rt: Runtime, held: Held, t_guard: float, now: float) -> None:
         """A guard of predicted length ``t_guard`` was released and nothing is in flight."""
