@@ -262,7 +262,8 @@ class DropDelay(ApplyPolicy):
     def apply(self, rt: Runtime, held: Held, rec: RoundRecord, now: float) -> None:
         rt._failed_in_row = 0
         frozen = () if self.prefix is None else self.prefix.frozen.pop(held.round, ())
-        chunk = (*frozen, *held.units)
+        # The policy's chunk is H actions from the observation, the frozen ones inpainted.
+        chunk = (*frozen, *held.units)[:rt.config.horizon]
         latency = now - held.t_obs
         d = min(units_covering(chunk, rt.durations, latency), len(chunk))
         if any(u.is_stop for u in chunk[:d]):
@@ -277,7 +278,7 @@ class DropDelay(ApplyPolicy):
         units = chunk[d:]
         rec.guard, rec.tail, rec.applied = len(units), 0, bool(units)
         rt._queue = deque(Queued(u, held.round, held.t_obs) for u in units)
+        if len(rt._queue) <= self.count:
+            rt._request(now)  # the loop goes round again at once, before the actor's next pop
         if rt._current is None:
             rt._boundary(now)
-        if not rt._done and len(rt._queue) <= self.count and rt._inflight is None:
-            rt._request(now)  # the loop goes round again at once
