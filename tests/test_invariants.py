@@ -88,8 +88,14 @@ def _never_idle_with_released_units(rt: Runtime, before: Phase, event_type: type
         f"standing still with released units {rt.queue} after {event_type.__name__}")
 
 
+# LeRobot's own loops drop units by their timestep labels and by the latency, whatever ran
+# (docs/schedulers.md): they may skip or repeat planned units. tests/test_literal_peers.py
+# checks them against LeRobot's code; here, only that they end and keep a sound timeline.
+LITERAL = ("lerobot-async-literal", "lerobot-rtc-literal")
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(profile=profiles(), variant=st.sampled_from(list(VARIANTS)),
+@given(profile=profiles(), variant=st.sampled_from([v for v in VARIANTS if v not in LITERAL]),
        index=st.integers(0, 10_000), lengths=st.sampled_from(["short", "r2r"]))
 def test_every_runtime_executes_exactly_the_intended_route(
     profile: Profile, variant: str, index: int, lengths: str
@@ -105,6 +111,26 @@ def test_every_runtime_executes_exactly_the_intended_route(
     assert record.units[-1].unit.is_stop and record.stop_issued
     assert all(r.agreed is not False for r in record.rounds)  # backups aligned
     check_timeline(record)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(profile=profiles(), variant=st.sampled_from(LITERAL),
+       index=st.integers(0, 10_000), lengths=st.sampled_from(["short", "r2r"]))
+def test_the_literal_peers_end_at_stop_with_a_sound_timeline(
+    profile: Profile, variant: str, index: int, lengths: str
+) -> None:
+    episode = generate_route(3, index, PRESETS[profile.navigator], lengths)
+    with pytest.MonkeyPatch.context() as patch:  # after every event and poll: never idle
+        patch.setattr(Runtime, "_check", _never_idle_with_released_units)
+        result = run_episode(variant, profile, episode, seed=index)
+    record = result.record
+    check_timeline(record)
+    if record.outcome is Outcome.TIME_LIMIT and variant == "lerobot-rtc-literal":
+        # Latencies longer than a chunk's units drop whole chunks: LeRobot's loop starves.
+        assert sum(not r.applied for r in record.rounds) > len(record.rounds) / 2
+        return
+    assert record.outcome is Outcome.STOPPED
+    assert record.units[-1].unit.is_stop
 
 
 @settings(max_examples=150, deadline=None)
@@ -175,6 +201,12 @@ def test_stop_ends_the_episode_and_units_after_it_are_discarded(variant: str) ->
     record, robot = _run(variant, ScriptedNavigator((FORWARD, STOP, FORWARD), (STOP, FORWARD)))
     assert record.outcome is Outcome.STOPPED
     assert record.units[-1].unit.is_stop
+    if variant == "lerobot-rtc-literal":
+        # LeRobot's RTC merge drops ceil(latency / dt) units of the first chunk too, though
+        # nothing ran: here its FORWARD (a first latency under one unit's duration).
+        assert record.rounds[0].dropped_steps == 1
+        assert [u.unit for u in record.units] == [STOP] and robot.executed == []
+        return
     assert [u.unit for u in record.units if u.role is Role.GUARD][:2] == [FORWARD, STOP]
     assert robot.executed == [FORWARD]
 
