@@ -80,7 +80,7 @@ def run(name: str, trace: bool) -> dict[str, float]:
                 # ``pending``: the units the robot will still run after this frame was taken
                 # (the executing one, ``progress`` of it done, then the released queue). The
                 # navigator answers what comes after them. rtc-freeze sends only a frozen
-                # prefix; skip mode (lerobot-async) sends none, and the core drops from the
+                # prefix; skip mode (lerobot-async-adapted) sends none, and the core drops from the
                 # reply the steps that ran meanwhile.
                 assert command.pending == (*running.values(), *core.queue)  # force-prefix runtimes
                 units = ", ".join(map(str, command.pending)) or "-"

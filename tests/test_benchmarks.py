@@ -21,7 +21,8 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 HELPERS = {"procstat"}  # modules the scripts import, not scripts
 SCRIPTS = ("batching", "calibration", "deploy_overhead", "fuzz_wire", "hostile_clients",
-           "motion_modes", "ray_serve", "record_hashes", "ros2_latency", "sim_speed", "soak")
+           "motion_modes", "peer_traces", "ray_serve", "record_hashes", "ros2_latency",
+           "sim_speed", "soak")
 NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?|nan|inf)"
 
 
@@ -165,13 +166,34 @@ def test_record_hashes_quick(tmp_path: Path) -> None:
     assert len(doc["hashes"]) == runs > 100 and any(k.startswith("world/") for k in doc["hashes"])
     key = "timing/navida-g1/livevln"
     doc["hashes"][key] = "0" * 64
+    # A run saved under a runtime's old name is compared under its new one; a runtime added
+    # since is new, not changed.
+    hashes = doc["hashes"]
+    hashes["timing/spiky/lerobot-rtc"] = hashes.pop("timing/spiky/lerobot-rtc-adapted")
+    del hashes["world/navida-g1/lerobot-async-literal"]
     saved.write_text(json.dumps(doc))
     proc = subprocess.run([sys.executable, str(BENCHMARKS / "record_hashes.py"), "--quick",
                            "--check", str(saved)], capture_output=True, text=True, timeout=240,
                           cwd=BENCHMARKS.parent)
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert f"changed: {key}\n" in proc.stdout
-    assert f"{runs - 1:g} of {runs:g} runs identical" in proc.stdout
+    assert "new: world/navida-g1/lerobot-async-literal\n" in proc.stdout
+    assert "spiky/lerobot-rtc" not in proc.stdout
+    assert f"{runs - 2:g} of {runs - 1:g} saved runs identical" in proc.stdout
+
+
+def test_peer_traces_quick() -> None:
+    """The four LeRobot peers tick by tick, and their counts over the ticks."""
+    out = quick("peer_traces")
+    assert out.startswith("| tick | lerobot-async-literal | lerobot-async-adapted |")
+    for name in ("lerobot-async-literal", "lerobot-async-adapted", "lerobot-rtc-literal",
+                 "lerobot-rtc-adapted"):
+        inferences, units, standing = numbers(
+            rf"{name} +{NUMBER} inferences, +{NUMBER} units run, +{NUMBER} ticks standing", out)
+        positive(inferences, units)
+        assert units + standing == 40
+    merges = numbers(rf"lerobot-rtc-literal .* {NUMBER} of {NUMBER} merges", out)
+    assert 0 < merges[0] <= merges[1]
 
 
 def test_sim_speed_quick() -> None:
