@@ -45,7 +45,8 @@ from livevln.motion.chain import MotionMode
 
 KINDS = ("heavy-tail", "bimodal", "slow-server", "drifting", "bursty", "outage")
 BASES = ("navida-g1", "streamvln-g1")
-PEERS = ("livevln", "lerobot-async", "rtc-freeze", "lerobot-rtc")
+PEERS = ("livevln", "lerobot-async-adapted", "lerobot-async-literal", "rtc-freeze",
+         "lerobot-rtc-adapted", "lerobot-rtc-literal")
 OURS = ("livevln-adaptive", "livevln-ours", "livevln-srtt", "livevln-jit")
 GOAL_RATIO = 0.5  # of the best peer's after-boot waiting ...
 GOAL_FLOOR_S = 0.02  # ... or at most this (docs/schedulers.md)

@@ -95,8 +95,8 @@ def test_discrete_units_on_the_velocity_base_take_the_motion_models_time(
 
 
 def test_a_velocity_episode_is_deterministic(cache: WorldCache) -> None:
-    first = _episode(cache, "streamvln-g1", 4, CONTINUOUS, "velocity")
-    second = _episode(cache, "streamvln-g1", 4, CONTINUOUS, "velocity")
+    first = _episode(cache, "streamvln-g1", 0, CONTINUOUS, "velocity")
+    second = _episode(cache, "streamvln-g1", 0, CONTINUOUS, "velocity")
     assert first["metrics"]["collisions"] >= 1  # an episode that touches a wall
     assert first["metrics"] == second["metrics"]
     assert first["trajectory"] == second["trajectory"] and first["units"] == second["units"]

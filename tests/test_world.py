@@ -209,3 +209,36 @@ def test_a_start_inside_a_wall_is_refused() -> None:
         check_start(bad, world)
     with pytest.raises(EpisodeError, match="does not exist"):
         load_episodes("nowhere.json.gz")
+
+
+def test_the_oracle_does_not_push_on_after_a_bump_even_with_units_pending() -> None:
+    """A bump is a fact about now: a plan asked while units are still to run must not start
+    with a forward step either (it did once, and in continuous motion every request has units
+    pending, so a robot pushed along walls)."""
+    from livevln.adapters.navigators.oracle import OracleConfig, OracleNavigator
+    from livevln.core.variants import PRESETS
+    from livevln.eval.world_runner import WorldCache, WorldConfig
+    from livevln.ports.navigator import NavRequest, Observation
+
+    cache = WorldCache(WorldConfig())
+    quiet = OracleConfig(pose_noise_m=0, yaw_noise_deg=0, goal_noise_m=0)
+    there_and_back = (ActionUnit(Kind.TURN_LEFT), ActionUnit(Kind.TURN_RIGHT))  # ends as it is
+
+    def first(oracle: OracleNavigator, pose: Pose, bumped: bool) -> Kind:
+        frame = {"pose": pose, "bumped": bumped}
+        request = NavRequest(1, Observation(1, 0.0, frame), pending=there_and_back)
+        return oracle.infer(request).units[0].kind
+
+    checked = 0
+    for episode in load_episodes("val_unseen")[:4]:
+        world = cache.world(episode)
+        field = geodesic_field(world.grid, episode.goal)
+        for (x0, y0), (x1, y1) in itertools.pairwise(episode.reference_path[:-3]):
+            pose = Pose(x0, y0, math.atan2(y1 - y0, x1 - x0))  # on the route, facing along it
+            if first(OracleNavigator(world, field, PRESETS["navida"], quiet), pose,
+                     False) is Kind.FORWARD:
+                checked += 1
+                bumped = first(OracleNavigator(world, field, PRESETS["navida"], quiet), pose,
+                               True)
+                assert bumped is not Kind.FORWARD, (episode.episode_id, pose)
+    assert checked >= 2  # cases where, without the bump, the plan would have stepped forward

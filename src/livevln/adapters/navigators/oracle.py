@@ -90,13 +90,9 @@ class OracleNavigator:
             pose = self.world.planned(pose, unit, remaining)
         return pose
 
-    def next_primitive(self, pose: Pose, bumped: bool = False, seen: Pose | None = None
-                       ) -> ActionUnit:
-        """Greedy step along the planning field from the estimated ``pose``; ``bumped``: the
-        robot's last forward step hit something (its bumper or odometry says so), so do not
-        push forward again; ``seen``: where the frame's geometry puts the robot (a camera sees
-        the wall in front of it however wrong the localiser is): a forward step into an
-        obstacle there is not taken (default: ``pose``)."""
+    def next_primitive(self, pose: Pose, bumped: bool = False) -> ActionUnit:
+        """Greedy step along the planning field; ``bumped``: the robot's last forward step hit
+        something (its bumper or odometry says so), so do not push forward again."""
         remaining = self.field(pose.x, pose.y)
         near = 2 * self.config.stop_radius_m
         if remaining < self.config.stop_radius_m or (bumped and remaining < near):
@@ -116,7 +112,7 @@ class OracleNavigator:
         # Turn only when the error exceeds most of a turn step: no left-right dithering.
         tolerance = 0.75 * math.radians(self.world.steps.turn_deg)
         if abs(error) <= tolerance and not bumped:
-            _, blocked = self.world.move(seen or pose, self.world.steps.forward_m)
+            _, blocked = self.world.move(pose, self.world.steps.forward_m)
             if not blocked:
                 return ActionUnit(Kind.FORWARD)
         return ActionUnit(Kind.TURN_LEFT if error > 0 else Kind.TURN_RIGHT)
@@ -124,19 +120,17 @@ class OracleNavigator:
     def infer(self, request: NavRequest) -> NavReply:
         frame = request.observation.frame
         pose = self.predict(self.estimate(frame["pose"], request.observation.t), request)
-        seen = self.predict(frame["pose"], request)
         prims: list[ActionUnit] = []
         limit = self.preset.horizon * self.preset.max_merge
         # The bumper is a fact about now whatever is still pending: the plan must not push on.
         bumped = bool(frame.get("bumped", False))
         while len(prims) < limit:
-            prim = self.next_primitive(pose, bumped, seen)
+            prim = self.next_primitive(pose, bumped)
             bumped = False
             prims.append(prim)
             if prim.is_stop:
                 break
             pose = self.world.planned(pose, prim)
-            seen = self.world.planned(seen, prim)
         units = merge_runs(prims, self.preset.max_merge)[: self.preset.horizon]
         return NavReply(round=request.round, units=tuple(units))
 
