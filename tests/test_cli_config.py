@@ -130,7 +130,8 @@ def test_a_run_from_a_file_records_what_the_file_held(tmp_path: Path) -> None:
     assert manifest["command"] == (f"livevln bench --config {path}  # {path}: runtimes = "
                                    f'"livevln", profile = "navida-g1", episodes = 1, out = '
                                    f'"{tmp_path / "out"}", format = "json"')
-    assert manifest["config"]["episodes"] == 1 and manifest["config"]["runtimes"] == ["livevln"]
+    assert manifest["config"]["episodes"] == 1
+    assert manifest["config"]["runtimes"] == ["livevln", "floor"]  # the floor is added
 
 
 def test_the_token_is_never_printed(capsys: pytest.CaptureFixture[str]) -> None:

@@ -56,7 +56,7 @@ def test_a_piped_simulate_prints_its_progress_on_stderr() -> None:
                           timeout=120)
     assert done.returncode == 0, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.startswith("livevln simulate: ")]
-    finals = [line for line in lines if "/60 episodes (100%)" in line]
+    finals = [line for line in lines if "/90 episodes (100%)" in line]  # with the floor
     assert [f.split(":")[1].strip() for f in finals] == ["navida-g1", "streamvln-g1"]
     assert len(lines) < 10  # not one per episode
     assert "livevln simulate:" not in done.stdout

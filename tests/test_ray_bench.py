@@ -61,7 +61,7 @@ def test_a_bench_on_ray_writes_what_a_bench_here_writes(
     m_ray = json.loads((on_ray / "manifest.json").read_text())
     assert m_ray["config"]["ray"] == "local" and m_here["config"]["ray"] is None
     assert m_ray["timing"]["workers"] == 2.0 and m_ray["timing"]["ray_startup_s"] >= 0
-    assert m_ray["timing"]["episodes"] == m_here["timing"]["episodes"] == 6
+    assert m_ray["timing"]["episodes"] == m_here["timing"]["episodes"] == 9  # 2 runtimes + floor
     same = ("command", "timing")
     assert {k: v for k, v in m_ray.items() if k not in same} == {
         **{k: v for k, v in m_here.items() if k not in same},

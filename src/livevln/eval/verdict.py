@@ -92,7 +92,7 @@ def judge(doc: dict[str, Any]) -> Verdict:
         if name == BASELINE:
             continue
         if name == FLOOR:  # a reference with every latency zero, not a runtime to deploy
-            found.why[name] = "the floor: inference instant, not a runtime a robot can run"
+            found.why[name] = "the floor: instant inference"
             continue
         loss = _loss(entry, base)
         means = entry["episode_mean"]
