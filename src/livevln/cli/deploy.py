@@ -32,9 +32,9 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
           profile: str | None, time_scale: float, max_frame_bytes: int, workers: int,
           model: str | None = None, cert: Path | None = None, key: Path | None = None,
           batch_window_s: float = 0.0, max_batch: int = 1,
-          scale_out: ScaleOut | None = None) -> int:
+          scale_out: ScaleOut | None = None, log_level: str = "info") -> int:
     """``livevln serve``: one server in this process, or with ``scale_out`` replicas on Ray
-    Serve behind one endpoint (``serve_on_ray``)."""
+    Serve behind one endpoint (``serve_on_ray``); logs on stderr from ``log_level`` up."""
     import asyncio
 
     import livevln.eval.served  # noqa: F401  (registers the world's oracle; no simulator yet)
@@ -59,14 +59,21 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
     if scale_out is None or scale_out.address == "local":
         check_listen(host, port)  # a cluster's proxies listen on its nodes, not here
     if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"livevln serve: listening on {host}: every host that reaches it can drive "
-              "the navigator" + ("" if token else " (no --token set)"), file=sys.stderr)
+        print(f"livevln serve: {exposure(host, bool(token), cert is not None)}",
+              file=sys.stderr)
     if profile is None and navigator in ("oracle", "null"):
         print(f"livevln serve: the {navigator} navigator answers at once and no --profile "
               "adds model time: robots will see no inference latency, unlike any real "
               "model's server (pass --profile navida-g1 to simulate one)", file=sys.stderr)
     delay = None if profile is None else profile_delay(load_profile(profile), time_scale)
 
+    level = logging.getLevelName(log_level.upper())
+    # debug is livevln's own: the libraries' debug lines (every frame of websockets) stay out
+    logging.basicConfig(level=max(level, logging.INFO), format=LOG_FORMAT)
+    logging.getLogger("livevln").setLevel(level)
+    # websockets says at INFO each plain HTTP answer (every /healthz probe, every scrape):
+    # from warning up only, its failures; livevln logs its own listening and sessions
+    logging.getLogger("websockets").setLevel(max(level, logging.WARNING))
     if scale_out is not None:  # the replicas build the navigator (and load a model) there
         from livevln.adapters.transport.ray_serve import ReplicaSpec, serve_on_ray
 
@@ -87,7 +94,6 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                                           inputs=INPUTS[navigator],
                                           batch_window_s=batch_window_s,
                                           max_batch=max_batch))
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         asyncio.run(server.serve())
     except OSError as exc:  # the port was taken since check_listen
@@ -95,6 +101,25 @@ def serve(navigator: str, preset: str, host: str, port: int, token: str,
                           f"({_bind_error(exc, port)})") from None
     print("livevln serve: stopped", file=sys.stderr)
     return 0
+
+
+def exposure(host: str, token: bool, tls: bool) -> str:
+    """What listening on ``host`` (not loopback) lets other hosts do, with or without a token
+    and TLS: the line ``serve`` prints at start."""
+    if not token:
+        return (f"warning: listening on {host} without --token: every host that reaches it "
+                "can drive the navigator" + ("" if tls else ", and frames cross the network "
+                                              "unencrypted"))
+    if not tls:
+        return (f"warning: listening on {host}: sessions need the token, but without "
+                "--cert/--key the token and the frames cross the network unencrypted "
+                "(anyone on the path can read and reuse it)")
+    return (f"listening on {host} with TLS (wss://): only clients that send the token open "
+            "sessions; GET /healthz and /metrics answer every host that reaches it")
+
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"
+"""``livevln serve``'s log lines: time, level name, logger, message."""
 
 
 def check_listen(host: str, port: int) -> None:
@@ -169,7 +194,7 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         seed: int, time_scale: float, token: str, out: Path, command: str, robot: str = "sim",
         robot_url: str = "", step_limit: int = 500, motion: str = "discrete",
         fmt: str = "table", quiet: bool = False, ca: Path | None = None,
-        reconnect_s: float = 0.0) -> int:
+        reconnect_s: float = 0.0, record_mcap: Path | None = None) -> int:
 
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.motion import parse_mode
@@ -187,10 +212,10 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
                            seed=seed, time_scale=time_scale, token=token, out=out, robot=robot,
                            robot_url=robot_url, step_limit=step_limit,
                            motion=parse_mode(motion), observer=live, ca_file=ca,
-                           reconnect_s=reconnect_s)
+                           reconnect_s=reconnect_s, record_mcap=record_mcap)
         doc = run_realtime(config)
     _write_manifest(out, {profile.name: doc}, command, split, seed)
-    write_tables(out, {profile.name: doc})
+    write_tables(out, {profile.name: doc}, heading="livevln run tables")
     failed = [e for entry in doc["runtimes"].values() for e in entry["episodes"]
               if e["outcome"] == "error"]
     with _said(doc, out):
@@ -203,6 +228,8 @@ def run(server: str, runtimes: tuple[str, ...], profile_name: str, split: str, e
         for fault in doc.get("faults", []):
             print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
+        if record_mcap is not None:
+            console.print(f"MCAP recording of the episodes in {record_mcap}")
     return _exit_code(doc, 1 if failed or doc.get("faults") else 0)
 
 
@@ -249,7 +276,8 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
               instructions: tuple[str, ...], robot: str, robot_url: str, ros2: dict[str, Any],
               seed: int, time_scale: float, token: str, out: Path, command: str,
               step_limit: int = 500, motion: str = "discrete", fmt: str = "table",
-              quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0) -> int:
+              quiet: bool = False, ca: Path | None = None, reconnect_s: float = 0.0,
+              record_mcap: Path | None = None) -> int:
     """A real robot: no world, continuity metrics; 1 when an episode ended in a fault."""
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.field import FieldConfig, failed
@@ -265,10 +293,10 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
                              robot=robot, robot_url=robot_url, ros2=ros2, seed=seed,
                              time_scale=time_scale, token=token, out=out,
                              step_limit=step_limit, motion=parse_mode(motion), observer=live,
-                             ca_file=ca, reconnect_s=reconnect_s)
+                             ca_file=ca, reconnect_s=reconnect_s, record_mcap=record_mcap)
         doc = run_episodes(config)
     _write_manifest(out, {config.profile.name: doc}, command, "field", seed)
-    write_tables(out, {config.profile.name: doc})
+    write_tables(out, {config.profile.name: doc}, heading="livevln run tables")
     bad = [e for entry in doc["runtimes"].values() for e in entry["episodes"] if failed(e)]
     with _said(doc, out):
         render_tables(tables_for(doc), fmt, make_console())
@@ -278,6 +306,8 @@ def run_field(server: str, runtimes: tuple[str, ...], profile_name: str,
         for fault in doc.get("faults", []):
             print(f"livevln run: {printable(fault)}", file=sys.stderr)
         console.print(f"results and JSONL event logs in {out}/")
+        if record_mcap is not None:
+            console.print(f"MCAP recording of the episodes in {record_mcap}")
     return _exit_code(doc, 1 if bad or doc.get("faults") else 0)
 
 

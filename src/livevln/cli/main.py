@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shlex
 import sys
 from collections.abc import Callable, Sequence
 from types import ModuleType
@@ -15,14 +16,24 @@ from livevln.cli import (
     bench,
     demo,
     episodes,
+    export,
     fleet,
     loopback,
+    profile,
     render,
     report,
     run,
     serve,
     simulate,
     tiny_model,
+)
+from livevln.cli.config import (
+    CONFIG_COMMANDS,
+    ConfigFile,
+    add_config_options,
+    apply_config,
+    effective_config,
+    settle_appends,
 )
 from livevln.cli.options import BASES
 from livevln.cli.outputs import check_outputs
@@ -31,7 +42,7 @@ from livevln.core.errors import LiveVLNError
 __all__ = ["BASES", "build_parser", "main"]
 
 COMMANDS: tuple[ModuleType, ...] = (simulate, fleet, bench, report, episodes, serve, run,
-                                    loopback, tiny_model, render, demo)
+                                    loopback, profile, tiny_model, render, demo, export)
 """The command modules, in the order ``livevln --help`` lists them: each adds its parser
 (``add_parser``) and runs its command (``dispatch``)."""
 
@@ -39,7 +50,8 @@ HANDLERS: dict[str, Callable[[argparse.Namespace, str], int]] = {
     "simulate": simulate.dispatch, "fleet": fleet.dispatch, "bench": bench.dispatch,
     "report": report.dispatch, "episodes": episodes.dispatch, "serve": serve.dispatch,
     "run": run.dispatch, "loopback": loopback.dispatch, "tiny-model": tiny_model.dispatch,
-    "render": render.dispatch, "demo": demo.dispatch,
+    "render": render.dispatch, "demo": demo.dispatch, "profile": profile.dispatch,
+    "export": export.dispatch,
 }
 """Each command's entry point: (its arguments, the redacted command line) -> exit code."""
 
@@ -62,11 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
                                 parser_class=_NoAbbrevParser)
     for module in COMMANDS:
         module.add_parser(sub)
+    for name in CONFIG_COMMANDS:
+        add_config_options(sub.choices[name])
     return parser
 
 
 def _redacted(argv: Sequence[str]) -> str:
-    """The command line for manifests, without the value of ``--token``."""
+    """The command line for manifests, as a shell would take it back (``shlex.quote``: an
+    ``--instruction`` of several words keeps its quotes), without the value of ``--token``."""
     out: list[str] = []
     hide = False
     for arg in argv:
@@ -75,9 +90,9 @@ def _redacted(argv: Sequence[str]) -> str:
         elif arg.startswith("--token="):
             out.append("--token=***")
         else:
-            out.append(arg)
+            out.append(shlex.quote(arg))
         hide = arg == "--token"
-    return "livevln " + " ".join(out)
+    return " ".join(["livevln", *out])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -86,9 +101,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     from livevln.cli.signals import stop_signals
 
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        from_file = apply_config(parser, argv)  # --config FILE: the command's defaults
+    except LiveVLNError as exc:
+        print(f"livevln: error: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
+    settle_appends(parser, args, from_file)
+    if getattr(args, "print_config", False):
+        sys.stdout.write(effective_config(parser, args))
+        _settle_streams()
+        return 0
     with contextlib.nullcontext() if args.command == "serve" else stop_signals():
-        code = _dispatch(parser, args, argv)
+        code = _dispatch(parser, args, argv, from_file)
     _settle_streams()
     return code
 
@@ -110,8 +136,10 @@ def _settle_streams() -> None:
 
 
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace,
-              argv: Sequence[str] | None) -> int:
+              argv: Sequence[str] | None, from_file: ConfigFile | None = None) -> int:
     command = _redacted(argv if argv is not None else sys.argv[1:])  # for manifests
+    if from_file is not None:  # what the file held, after a shell comment's mark
+        command += f"  # {from_file.describe()}"
     try:
         check_outputs(args)
         handler = HANDLERS.get(args.command)

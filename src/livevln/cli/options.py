@@ -18,25 +18,44 @@ from collections.abc import Callable
 from pathlib import Path
 
 from livevln.core.errors import ConfigError
-from livevln.core.variants import VARIANT_HELP, VARIANTS
+from livevln.core.variants import ALIASES, VARIANT_HELP, VARIANTS, canonical
 from livevln.motion.chain import MotionMode
 
 MOTION_MODES = tuple(m.value for m in MotionMode)
 BASES = ("units", "velocity")  # eval.world_runner.BASES, without importing the world
 FIELD_ROBOTS = ("http", "velocity-http", "ros2")  # deploy.field.ROBOTS
+FLOOR = "floor"  # eval.floor.FLOOR, without importing eval
 
 
 # ---- option types: argparse refuses a bad value in one line that names the option ----
 
 
 def _runtime_list(text: str) -> tuple[str, ...]:
-    names = tuple(VARIANTS) if text.strip() == "all" else _names("runtime")(text)
-    unknown = [n for n in names if n not in VARIANTS]
+    names = (tuple(VARIANTS) if text.strip() == "all"
+             else tuple(canonical(n) for n in _names("runtime")(text)))
+    unknown = [n for n in names if n not in VARIANTS and n != FLOOR]
     if unknown:
         raise argparse.ArgumentTypeError(
-            f"unknown runtime(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}"
+            f"unknown runtime(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)} "
+            f"(and {FLOOR})"
         )
     return names
+
+
+def _floor_option(parser: argparse.ArgumentParser) -> None:
+    """``--no-floor``: the floor row (instant inference) is added to every run unless asked."""
+    parser.add_argument("--no-floor", dest="floor", action="store_false",
+                        help=f"leave out the '{FLOOR}' row: livevln on the same episodes with "
+                             "every latency zero (the physical floor of this robot and "
+                             "navigator), run by default so that every table shows each "
+                             "runtime's T_episode / floor")
+
+
+def with_floor(runtimes: tuple[str, ...], floor: bool) -> tuple[str, ...]:
+    """``runtimes`` with the floor last (once) when ``floor``; without it, as given."""
+    if not floor:
+        return runtimes
+    return (*(n for n in runtimes if n != FLOOR), FLOOR)
 
 
 def _names(what: str) -> Callable[[str], tuple[str, ...]]:
@@ -231,6 +250,9 @@ def _runtimes_epilog() -> str:
 
     lines = ["runtimes:"]
     lines += [f"  {name:22s} {VARIANT_HELP[name]}" for name in VARIANTS]
+    lines += [f"  {FLOOR:22s} livevln on the profile with every latency zero (same robot, same "
+              "episodes): the episode time no scheduler can beat; added unless --no-floor"]
+    lines += [f"  {old:22s} the old name of {new}" for old, new in ALIASES.items()]
     lines += ["", "shipped profiles: " + ", ".join(builtin_profiles()),
               "(or a path to your own .toml; format in docs/profiles.md)"]
     return "\n".join(lines)
@@ -285,6 +307,7 @@ def _token(args: argparse.Namespace) -> str:
         token = lines[0].strip() if lines else ""
         if not token:
             raise ConfigError(f"--token-file {args.token_file}: its first line is empty")
+        warn_if_readable(args.token_file)
         return token
     env = os.environ.get(TOKEN_ENV, "").strip()
     if env:
@@ -293,6 +316,18 @@ def _token(args: argparse.Namespace) -> str:
         print(f"livevln: warning: --token is visible to every user of this machine in `ps`; "
               f"pass it with --token-file or ${TOKEN_ENV}", file=sys.stderr)
     return str(args.token)
+
+
+def warn_if_readable(path: Path) -> None:
+    """One line on stderr when other users may read ``path`` (a token, a key): its mode lets
+    its group or others read or write it, as ssh warns of a private key."""
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        return
+    if mode & 0o077:
+        print(f"livevln: warning: {path} is mode {mode:03o}: other users of this machine may "
+              f"read the token in it; chmod 600 {path}", file=sys.stderr)
 
 
 def _quiet_option(parser: argparse.ArgumentParser) -> None:

@@ -28,7 +28,8 @@ ROBOTS_EPILOG = """real robots:
   http           GET /frame (JPEG), GET /pose, POST /forward {distance_m}, /rotate
                  {angle_deg}, /stop, each answering when done (docs/deployment.md)
   velocity-http  POST /cmd_vel {v, omega} streamed at the profile's control rate, GET /odom,
-                 GET /frame, POST /stop; the base's watchdog stops it when commands stop
+                 GET /frame (pose and camera JPEG), POST /stop; the base's watchdog stops it
+                 when commands stop
   ros2           geometry_msgs/Twist on cmd_vel, nav_msgs/Odometry on odom,
                  sensor_msgs/CompressedImage, as a ROS 2 node (rclpy) or over Cyclone DDS
                  (docs/ros2.md)
@@ -74,8 +75,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                           "(continue_final_message); the query may set model=NAME (default: "
                           "the one model GET /v1/models lists), prefix=skip (skip mode, for "
                           "servers without continue_final_message), history=N (earlier "
-                          "frames sent, default 8) and max_tokens=N (default 32); the token "
-                          "below is its API key, sent as a Bearer token")
+                          "frames sent, default 8), max_tokens=N (default 32), "
+                          "template=FILE (the prompt: $instruction, $history, $round, "
+                          "$pending, $grammar), grammar=NAME (streamvln, navida, uninavid, "
+                          "navila, navid; default navida) and vLLM's sampling parameters "
+                          "(temperature=0.2, top_p, seed, stop, top_k, min_p, ...; default "
+                          "greedy; docs/navigators.md); the token below is its API key, sent "
+                          "as a Bearer token")
     run.add_argument("--robot", choices=("sim", *FIELD_ROBOTS), default="sim",
                      help="sim: the embedded MuJoCo robot; http: a unit-level motion API; "
                           "velocity-http: the HTTP velocity API; ros2: ROS 2 cmd_vel/odom over "
@@ -145,6 +151,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _quiet_option(run)
     run.add_argument("--out", type=Path, default=Path("runs/run"),
                      help="run folder: JSON, tables and logs/ (default: runs/run)")
+    run.add_argument("--record-mcap", type=Path, default=None, metavar="FILE",
+                     help="also record every episode into this MCAP file, on the wall clock "
+                          "(Foxglove; the [mcap] extra): rounds and units as timeline "
+                          "events, every sensed pose and camera frame (--robot sim: rendered "
+                          "where the robot was when the navigator takes none), a velocity "
+                          "robot's odometry, speeds and commands (channels: `livevln export "
+                          "--help`)")
     _motion_options(run, "a velocity robot crosses committed units at speed (needs a profile "
                          "with [motion]; --robot sim, velocity-http or ros2)")
 
@@ -154,6 +167,10 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
     from livevln.cli import deploy
 
     given = bool(args.instruction or args.instructions)
+    if args.record_mcap is not None:
+        from livevln.cli.export import check_mcap
+
+        check_mcap(args.record_mcap, "--record-mcap", "livevln run --record-mcap")
     if args.robot == "sim":
         if given:
             raise ConfigError("--instruction and --instructions are for real robots (--robot "
@@ -162,7 +179,8 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
         return deploy.run(args.server, args.runtimes, args.profile, args.split, args.episodes,
                           args.seed, args.time_scale, _token(args), args.out, command,
                           step_limit=args.step_limit, motion=args.motion, fmt=args.fmt,
-                          quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s)
+                          quiet=args.quiet, ca=args.ca, reconnect_s=args.reconnect_s,
+                          record_mcap=args.record_mcap)
     from livevln.deploy.field import load_instructions
 
     instructions = tuple(args.instruction or ())
@@ -180,4 +198,4 @@ def dispatch(args: argparse.Namespace, command: str) -> int:
                             args.robot, args.robot_url, ros2, args.seed, args.time_scale,
                             _token(args), args.out, command, args.step_limit, args.motion,
                             fmt=args.fmt, quiet=args.quiet, ca=args.ca,
-                            reconnect_s=args.reconnect_s)
+                            reconnect_s=args.reconnect_s, record_mcap=args.record_mcap)

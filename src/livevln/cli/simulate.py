@@ -11,13 +11,16 @@ from typing import Any
 
 from livevln.cli.console import make_console
 from livevln.cli.options import (
+    _floor_option,
     _format_option,
     _motion_options,
     _names,
     _positive,
     _runtime_list,
     _runtimes_epilog,
+    with_floor,
 )
+from livevln.cli.progress import progress
 from livevln.core.variants import VARIANTS
 
 
@@ -60,19 +63,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                           "[report] extra: matplotlib)")
     _motion_options(sim, "committed units are crossed at speed (needs a profile with [motion])",
                     blend=True)
+    _floor_option(sim)
 
 
 def dispatch(args: argparse.Namespace, command: str) -> int:
-    return simulate(args.profile, args.runtimes, args.episodes, args.seed, args.lengths,
-                    args.json, args.motion, args.blend_turns, args.fmt, args.report, command)
+    return simulate(args.profile, with_floor(args.runtimes, args.floor), args.episodes,
+                    args.seed, args.lengths, args.json, args.motion, args.blend_turns,
+                    args.fmt, args.report, command)
 
 
 def simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, seed: int,
              lengths: str, json_path: Path | None, motion: str = "discrete",
              blend_turns: bool = False, fmt: str = "table", report: Path | None = None,
              command: str = "livevln simulate") -> int:
-    from rich.progress import Progress, TaskID
-
     from livevln.adapters.timemodel.profile import load_profile
     from livevln.deploy.motion import blended, parse_mode
     from livevln.eval.simulate import (
@@ -89,13 +92,9 @@ def simulate(profiles: Sequence[str], runtimes: tuple[str, ...], episodes: int, 
                             motion=parse_mode(motion))
     docs: list[dict[str, Any]] = []
     started = time.perf_counter()
-    with Progress(console=console, transient=True) as bar:
+    with progress("simulate") as shown:
         for profile in loaded:
-            task = bar.add_task(profile.name, total=len(runtimes) * episodes)
-
-            def advance(n: int, task: TaskID = task) -> None:
-                bar.advance(task, n)
-
+            advance = shown.task(profile.name, len(runtimes) * episodes)
             docs.append(simulate_profile(profile, config, advance))
     elapsed = time.perf_counter() - started
     render_tables([t for doc in docs for t in tables_for(doc)], fmt, make_console())

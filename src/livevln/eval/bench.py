@@ -21,6 +21,7 @@ from livevln.core.errors import ConfigError, LiveVLNError
 from livevln.deploy.aggregate import MetricTable, document, summarize
 from livevln.deploy.client import unit_rows
 from livevln.deploy.motion import Carried, blended, runtime_config
+from livevln.eval.floor import resolve
 from livevln.eval.navigators import ORACLE, navigator_for, parse_navigator, world_for
 from livevln.eval.ray_tasks import LOCAL, ray_map
 from livevln.eval.spool import EpisodeSpool, SpooledEpisodes, iter_json
@@ -136,7 +137,7 @@ def _tasks(config: BenchConfig, profiles: list[Profile], episodes: list[Episode]
     processes or on Ray). The long tasks, a profile's episodes each, come first: started last,
     one would run alone after the others (the documents do not depend on the order)."""
     def carries(name: str, profile: Profile) -> bool:
-        return runtime_config(name, profile, config.motion).budget.carry
+        return runtime_config(*resolve(name, profile), config.motion).budget.carry
 
     long: list[_Task] = []
     short: list[_Task] = []
@@ -292,6 +293,29 @@ def write_run(out: Path, docs: dict[str, dict[str, Any]], timing: dict[str, floa
     written.append(write_text(out / "manifest.json", json.dumps(
         {**manifest, "timing": timing, "profiles": list(docs)}, indent=1)))
     return written
+
+
+RUN_FILES = ("manifest.json", "episodes.csv", "tables.md", "report.html")
+"""What a bench run writes into its folder besides ``<profile>.json`` and ``img/*.png``."""
+
+
+def clear_run(out: Path, manifest: dict[str, Any]) -> list[Path]:
+    """Remove what an earlier bench run (its ``manifest``) wrote into ``out``: its profiles'
+    JSON, ``RUN_FILES`` and the images of ``img/``, so that none is left beside a new run's
+    (``bench --force``); files it did not write stay. The paths removed."""
+    profiles = manifest.get("profiles")
+    names = [n for n in profiles if isinstance(n, str)] if isinstance(profiles, list) else []
+    doomed = [out / f"{n}.json" for n in names if n and Path(n).name == n and n[0] != "."]
+    doomed += [out / name for name in RUN_FILES]
+    img = out / "img"
+    if img.is_dir() and not img.is_symlink():
+        doomed += sorted(img.glob("*.png"))
+    removed = []
+    for path in doomed:
+        if path.is_symlink() or path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed
 
 
 REPORT_METRICS = ("t_wait", "eta_wait", "n_round", "n_pause")

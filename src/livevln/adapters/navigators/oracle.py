@@ -122,7 +122,8 @@ class OracleNavigator:
         pose = self.predict(self.estimate(frame["pose"], request.observation.t), request)
         prims: list[ActionUnit] = []
         limit = self.preset.horizon * self.preset.max_merge
-        bumped = bool(frame.get("bumped", False)) and not request.pending
+        # The bumper is a fact about now whatever is still pending: the plan must not push on.
+        bumped = bool(frame.get("bumped", False))
         while len(prims) < limit:
             prim = self.next_primitive(pose, bumped)
             bumped = False
