@@ -11,8 +11,7 @@ FLOOR = "floor"
 FLOOR_RUNTIME = "livevln"
 """The runtime the floor runs: with every latency zero its guard is one unit, every reply is
 there before the unit ends, and a continuous base crosses every boundary at speed."""
-FLOOR_HELP = (f"{FLOOR}: {FLOOR_RUNTIME} on the profile with every latency zero (same robot, "
-              "same episodes): the episode time no scheduler can beat")
+
 
 
 def resolve(name: str, profile: Profile) -> tuple[str, Profile]:
