@@ -13,7 +13,6 @@ FLOOR_RUNTIME = "livevln"
 there before the unit ends, and a continuous base crosses every boundary at speed."""
 
 
-
 def resolve(name: str, profile: Profile) -> tuple[str, Profile]:
     """The runtime and profile an episode of ``name`` runs: the floor's, or as named."""
     if name == FLOOR:
