@@ -6,10 +6,11 @@ import argparse
 from pathlib import Path
 
 from livevln.cli.bench import bench
-from livevln.cli.options import _positive
+from livevln.cli.options import FLOOR, _positive
 
 DEMO_RUNTIMES = ("blocking", "blocking-more-rounds", "livevln", "livevln-no-tail",
-                 "livevln-fixed", "lerobot-async-adapted", "rtc-freeze", "livevln-ours")
+                 "livevln-fixed", "lerobot-async-adapted", "rtc-freeze", "livevln-ours", FLOOR)
+"""The paper's runtimes, its ablations, two peers and ours, and the floor beside them."""
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
